@@ -1,0 +1,1 @@
+"""perception: the SurgLAT attention tracker (PyTorch)."""

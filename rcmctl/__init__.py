@@ -1,0 +1,30 @@
+"""rcmctl: laparoscope control under the trocar's remote-center-of-motion (RCM) constraint.
+
+The control core never imports torch or OpenCV; perception lives in the separate
+`perception` package and talks to the core through pixel targets.
+"""
+
+from rcmctl.camera import Intrinsics, backproject, project
+from rcmctl.errors import RcmctlError
+from rcmctl.problem import Problem
+from rcmctl.rcm import KinematicState, LambdaAt, RcmKinematics
+from rcmctl.robot import BUNDLED, Robot, load_robot
+from rcmctl.tool import Laparoscope
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BUNDLED",
+    "Intrinsics",
+    "KinematicState",
+    "LambdaAt",
+    "Laparoscope",
+    "Problem",
+    "RcmKinematics",
+    "RcmctlError",
+    "Robot",
+    "__version__",
+    "backproject",
+    "load_robot",
+    "project",
+]

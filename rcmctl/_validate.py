@@ -1,0 +1,42 @@
+"""Input checks shared by the public API (shape and finiteness), returning copies."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rcmctl.errors import InvalidShape, NonFiniteInput
+
+
+def vector(name: str, value: ArrayLike, size: int) -> NDArray[np.float64]:
+    """Return `value` as a new float64 vector of length `size`, finite, or raise."""
+    try:
+        arr = np.array(value, dtype=np.float64, copy=True)
+    except (TypeError, ValueError) as exc:
+        raise InvalidShape(name, (size,), np.shape(value) if _has_shape(value) else ()) from exc
+    if arr.ndim == 2 and 1 in arr.shape:
+        arr = arr.reshape(-1)
+    if arr.shape != (size,):
+        raise InvalidShape(name, (size,), arr.shape)
+    if not np.all(np.isfinite(arr)):
+        raise NonFiniteInput(name, arr)
+    return arr
+
+
+def scalar(name: str, value: object) -> float:
+    """Return `value` as a finite float, or raise."""
+    try:
+        out = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as exc:
+        raise InvalidShape(name, (), np.shape(value) if _has_shape(value) else ()) from exc
+    if not np.isfinite(out):
+        raise NonFiniteInput(name, out)
+    return out
+
+
+def _has_shape(value: object) -> bool:
+    try:
+        np.shape(value)
+    except Exception:
+        return False
+    return True

@@ -1,0 +1,112 @@
+"""`rcmctl` command-line entry point.
+
+Exit codes: 0 success, 2 bad input (the message names the bad value), 3 no
+feasible result.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from rcmctl.errors import InfeasibleProblem, RcmctlError
+from rcmctl.problem import Problem
+
+EXIT_OK, EXIT_BAD_INPUT, EXIT_INFEASIBLE = 0, 2, 3
+
+
+def _fmt(v: np.ndarray, digits: int = 4) -> str:
+    return "[" + ", ".join(f"{x:+.{digits}f}" for x in np.asarray(v).ravel()) + "]"
+
+
+def kinematic_summary(problem: Problem) -> str:
+    """A human-readable summary of a problem's kinematics at q0."""
+    kin = problem.kinematics()
+    robot = kin.robot
+    q0 = problem.q0_configuration(robot)
+    state = kin.state(q0)
+    p_t = np.asarray(problem.p_trocar)
+    at = state.lambda_at(p_t)
+    J = state.jacobian(at.lam)
+    sv = np.linalg.svd(J, compute_uv=False)
+    rank = int(np.sum(sv > 1e-9 * max(sv[0], 1.0)))
+    viol = robot.limit_violations(q0)
+    scope = kin.scope
+    lines = [
+        f"problem      {problem.name}: {problem.description}",
+        f"robot        {robot.name} ({robot.urdf_path.name}), nq={robot.nq}, nv={robot.nv}",
+        f"joints       {', '.join(robot.joint_names)}",
+        f"scope        mount {scope.mount_frame}, L = {scope.length:.3f} m, "
+        f"angle = {np.rad2deg(scope.angle):.1f} deg",
+        f"trocar       {_fmt(p_t)} m",
+        f"q0           {_fmt(robot.angles(q0))} rad",
+        f"limits at q0 {'within' if not viol else '; '.join(map(str, viol))}",
+        f"p_ee (q0)    {_fmt(state.p_ee)} m",
+        f"p_cam (q0)   {_fmt(state.p_cam)} m",
+        f"axis u (q0)  {_fmt(state.u)}",
+        f"lambda       {at.lam:.6f} at the trocar "
+        f"(insertion depth {at.insertion_depth * 1e3:.2f} mm, "
+        f"range [{problem.lambda_min}, {problem.lambda_max}])",
+        f"RCM error    {at.distance * 1e3:.4f} mm (trocar to shaft line)",
+        f"J_rcm        3 x {J.shape[1]}, rank {rank}, singular values {_fmt(sv)}",
+    ]
+    return "\n".join(lines)
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    print(kinematic_summary(Problem.load(args.problem)))
+    return EXIT_OK
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    print(kinematic_summary(Problem.load(args.problem)))
+    return EXIT_OK
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from rcmctl import bench
+
+    return bench.main(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rcmctl", description="Laparoscope control under the trocar's RCM constraint."
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("info", help="kinematic summary of a problem at q0")
+    p.add_argument("--problem", default="panda", help="problem TOML file or bundled name")
+    p.set_defaults(func=_cmd_info)
+
+    p = sub.add_parser("demo", help="the main job on the bundled problem (what `make demo` runs)")
+    p.add_argument("--problem", default="panda", help="problem TOML file or bundled name")
+    p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("bench", help="benchmarks printing median and worst times")
+    p.add_argument("what", choices=["kinematics"], help="what to benchmark")
+    p.add_argument("--problem", default="panda", help="problem TOML file or bundled name")
+    p.add_argument("--repeat", type=int, default=20000, help="timed evaluations")
+    p.set_defaults(func=_cmd_bench)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return func(args)
+    except InfeasibleProblem as exc:
+        print(f"rcmctl: infeasible: {exc}", file=sys.stderr)
+        return EXIT_INFEASIBLE
+    except RcmctlError as exc:
+        print(f"rcmctl: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,334 @@
+"""Declarative problem instances (TOML): robot, scope, camera, trocar, q0, weights, limits.
+
+A problem file is validated completely on load: an unknown key, a missing
+required key or a value of the wrong type raises `ProblemError` naming the key
+(as `section.key`) and what was expected. See docs/problems.md for the schema
+and problems/panda.toml for an example.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rcmctl.camera import Intrinsics
+from rcmctl.errors import ProblemError
+from rcmctl.rcm import RcmKinematics
+from rcmctl.robot import Robot, load_robot
+from rcmctl.tool import Laparoscope
+
+PROBLEMS_DIR = Path(__file__).resolve().parent.parent / "problems"
+
+_REQUIRED = object()
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _vec(n: int | None):
+    def check(v: Any) -> bool:
+        return isinstance(v, list) and (n is None or len(v) == n) and all(_number(x) for x in v)
+
+    check.__doc__ = f"a list of {n if n is not None else 'N'} finite numbers"
+    return check
+
+
+def _positive(v: Any) -> bool:
+    return _number(v) and v > 0
+
+
+def _string(v: Any) -> bool:
+    return isinstance(v, str) and v != ""
+
+
+def _strings(v: Any) -> bool:
+    return isinstance(v, list) and all(_string(x) for x in v)
+
+
+def _integer(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v > 0
+
+
+def _table(v: Any) -> bool:
+    return isinstance(v, dict)
+
+
+_number.__doc__ = "a finite number"
+_positive.__doc__ = "a number > 0"
+_string.__doc__ = "a non-empty string"
+_strings.__doc__ = "a list of strings"
+_integer.__doc__ = "an integer > 0"
+_table.__doc__ = "a table"
+
+# section -> key -> (check, default or _REQUIRED)
+_SCHEMA: dict[str, dict[str, tuple[Any, Any]]] = {
+    "": {"name": (_string, _REQUIRED), "description": (_string, "")},
+    "robot": {
+        "name": (_string, None),
+        "urdf": (_string, None),
+        "package_dirs": (_strings, []),
+        "locked_joints": (_strings, None),
+        "position_limits": (_table, {}),
+        "velocity_limits": (_table, {}),
+    },
+    "scope": {
+        "mount_frame": (_string, None),
+        "length": (_positive, _REQUIRED),
+        "angle_deg": (_number, 0.0),
+        "offset_xyz": (_vec(3), [0.0, 0.0, 0.0]),
+        "offset_rpy": (_vec(3), [0.0, 0.0, 0.0]),
+    },
+    "camera": {
+        "width": (_integer, 640),
+        "height": (_integer, 480),
+        "hfov_deg": (_positive, 70.0),
+    },
+    "trocar": {"position": (_vec(3), _REQUIRED)},
+    "initial": {"q0": (_vec(None), _REQUIRED)},
+    "insertion": {"lambda_min": (_number, 0.3), "lambda_max": (_number, 0.95)},
+    "weights": {
+        "w_kappa": (_number, 0.05),  # weight of the condition number in the init score
+        "w_m": (_number, 1.0),  # weight of the joint-limit margin in the init score
+    },
+    "initconf": {
+        "grid": (_integer, 9),  # seeds per null-space direction
+        "radius": (_positive, 1.0),  # r: alpha, beta in [-r, r] [rad]
+        "sigma_tol": (_positive, 1e-9),
+    },
+    "limits": {
+        "d_safe": (_positive, 0.02),  # [m] minimum robot-environment distance
+        "joint_margin": (_number, 0.0),  # [rad] kept from the position limits
+    },
+    "obstacles": {},  # array of tables, checked by _obstacle
+}
+
+_OBSTACLE_KEYS = {
+    "name": (_string, _REQUIRED),
+    "shape": (_string, _REQUIRED),
+    "size": (_vec(None), _REQUIRED),
+    "position": (_vec(3), _REQUIRED),
+    "rpy": (_vec(3), [0.0, 0.0, 0.0]),
+}
+_SHAPES = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2}
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """An environment object for collision limits (patient body, table)."""
+
+    name: str
+    shape: str  # box (size = x, y, z), sphere (radius), cylinder/capsule (radius, length)
+    size: tuple[float, ...]  # [m]
+    position: tuple[float, float, float]  # [m], world
+    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)  # [rad]
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A validated problem instance. Build the objects with `robot()`, `kinematics()`."""
+
+    name: str
+    description: str
+    source: Path | None
+    robot_spec: dict[str, Any]
+    scope_spec: dict[str, Any]
+    camera_spec: dict[str, Any]
+    p_trocar: tuple[float, float, float]
+    q0: tuple[float, ...]  # one value per velocity coordinate [rad or m]
+    lambda_min: float
+    lambda_max: float
+    weights: dict[str, float]
+    initconf: dict[str, Any]
+    limits: dict[str, float]
+    obstacles: tuple[Obstacle, ...] = field(default_factory=tuple)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Problem:
+        """Load a TOML problem file, or a bundled problem by name (e.g. "panda")."""
+        p = Path(path)
+        if not p.is_file() and p.suffix == "" and (PROBLEMS_DIR / f"{p.name}.toml").is_file():
+            p = PROBLEMS_DIR / f"{p.name}.toml"
+        if not p.is_file():
+            bundled = sorted(x.stem for x in PROBLEMS_DIR.glob("*.toml"))
+            raise ProblemError(
+                f"problem file not found: {str(path)!r} (bundled problems: {bundled})"
+            )
+        try:
+            data = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise ProblemError(f"{p}: not valid TOML: {exc}") from exc
+        return cls.from_dict(data, source=p)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: Path | None = None) -> Problem:
+        where = f"{source}: " if source else ""
+        sections: dict[str, dict[str, Any]] = {}
+        for key in data:
+            if key not in _SCHEMA and key not in _SCHEMA[""]:
+                known = sorted(set(_SCHEMA) - {""} | set(_SCHEMA[""]))
+                raise ProblemError(f"{where}unknown key {key!r}; expected one of {known}")
+        for section, spec in _SCHEMA.items():
+            if section == "obstacles":
+                continue
+            if section == "":
+                raw = {k: v for k, v in data.items() if k in _SCHEMA[""]}
+            else:
+                raw = data.get(section, {})
+            if not isinstance(raw, dict):
+                raise ProblemError(f"{where}[{section}] must be a table, got {type(raw).__name__}")
+            sections[section] = _check_section(where, section, raw, spec)
+
+        robot = sections["robot"]
+        if (robot["name"] is None) == (robot["urdf"] is None):
+            raise ProblemError(f"{where}[robot] needs exactly one of 'name' or 'urdf'")
+        if robot["urdf"] is not None and source is not None:
+            urdf = Path(robot["urdf"]).expanduser()
+            robot["urdf"] = str(urdf if urdf.is_absolute() else source.parent / urdf)
+            robot["package_dirs"] = [
+                str(d if Path(d).is_absolute() else source.parent / d)
+                for d in robot["package_dirs"]
+            ]
+        for key, value in robot["position_limits"].items():
+            if not _vec(2)(value) or not value[0] < value[1]:
+                raise ProblemError(
+                    f"{where}robot.position_limits.{key}: "
+                    "expected [lower, upper] with lower < upper, "
+                    f"got {value!r}"
+                )
+        for key, value in robot["velocity_limits"].items():
+            if not _positive(value):
+                raise ProblemError(
+                    f"{where}robot.velocity_limits.{key}: expected a number > 0, got {value!r}"
+                )
+        ins = sections["insertion"]
+        if not 0.0 <= ins["lambda_min"] < ins["lambda_max"] <= 1.0:
+            raise ProblemError(
+                f"{where}insertion: expected 0 <= lambda_min < lambda_max <= 1, "
+                f"got lambda_min={ins['lambda_min']}, lambda_max={ins['lambda_max']}"
+            )
+        if abs(sections["scope"]["angle_deg"]) >= 90.0:
+            raise ProblemError(
+                f"{where}scope.angle_deg: expected |angle| < 90, "
+                f"got {sections['scope']['angle_deg']}"
+            )
+        obstacles = tuple(_obstacle(where, i, o) for i, o in enumerate(_obstacle_list(where, data)))
+        return cls(
+            name=sections[""]["name"],
+            description=sections[""]["description"],
+            source=source,
+            robot_spec=robot,
+            scope_spec=sections["scope"],
+            camera_spec=sections["camera"],
+            p_trocar=tuple(float(x) for x in sections["trocar"]["position"]),  # type: ignore[arg-type]
+            q0=tuple(float(x) for x in sections["initial"]["q0"]),
+            lambda_min=float(ins["lambda_min"]),
+            lambda_max=float(ins["lambda_max"]),
+            weights={k: float(v) for k, v in sections["weights"].items()},
+            initconf=dict(sections["initconf"]),
+            limits={k: float(v) for k, v in sections["limits"].items()},
+            obstacles=obstacles,
+        )
+
+    # -- building the objects ----------------------------------------------------------
+    def robot(self) -> Robot:
+        spec = self.robot_spec
+        return load_robot(
+            spec["name"] if spec["name"] is not None else spec["urdf"],
+            package_dirs=spec["package_dirs"],
+            locked_joints=spec["locked_joints"],
+            position_limits={k: tuple(v) for k, v in spec["position_limits"].items()},
+            velocity_limits=dict(spec["velocity_limits"]),
+        )
+
+    def scope(self, robot: Robot) -> Laparoscope:
+        spec = self.scope_spec
+        mount = spec["mount_frame"] or robot.default_mount_frame
+        if mount is None:
+            raise ProblemError("scope.mount_frame is required for a robot loaded from a URDF")
+        return Laparoscope.from_xyz_rpy(
+            mount,
+            spec["length"],
+            spec["angle_deg"],
+            tuple(spec["offset_xyz"]),
+            tuple(spec["offset_rpy"]),
+        )
+
+    def kinematics(self) -> RcmKinematics:
+        """Robot + scope as `RcmKinematics`; checks that q0 has one value per joint."""
+        robot = self.robot()
+        kin = RcmKinematics(robot, self.scope(robot))
+        if len(self.q0) != robot.nv:
+            raise ProblemError(
+                f"initial.q0 has {len(self.q0)} values; robot {robot.name!r} has {robot.nv} joints "
+                f"{robot.joint_names}"
+            )
+        return kin
+
+    def q0_configuration(self, robot: Robot) -> np.ndarray:
+        return robot.configuration(self.q0)
+
+    def intrinsics(self) -> Intrinsics:
+        c = self.camera_spec
+        return Intrinsics.from_fov(c["width"], c["height"], c["hfov_deg"])
+
+
+def _check_section(
+    where: str, section: str, raw: dict[str, Any], spec: dict[str, tuple[Any, Any]]
+) -> dict[str, Any]:
+    prefix = f"{section}." if section else ""
+    out: dict[str, Any] = {}
+    for key in raw:
+        if key not in spec:
+            raise ProblemError(
+                f"{where}unknown key {prefix}{key!r}; expected one of {sorted(spec)}"
+            )
+    for key, (check, default) in spec.items():
+        if key not in raw:
+            if default is _REQUIRED:
+                raise ProblemError(f"{where}missing required key {prefix}{key}")
+            out[key] = default
+            continue
+        value = raw[key]
+        if not check(value):
+            raise ProblemError(f"{where}{prefix}{key}: expected {check.__doc__}, got {value!r}")
+        out[key] = value
+    return out
+
+
+def _obstacle_list(where: str, data: dict[str, Any]) -> list[Any]:
+    obstacles = data.get("obstacles", [])
+    if not isinstance(obstacles, list):
+        raise ProblemError(
+            f"{where}obstacles must be an array of tables ([[obstacles]]), got {obstacles!r}"
+        )
+    return obstacles
+
+
+def _obstacle(where: str, index: int, raw: Any) -> Obstacle:
+    if not isinstance(raw, dict):
+        raise ProblemError(f"{where}obstacles[{index}] must be a table, got {raw!r}")
+    o = _check_section(where, f"obstacles[{index}]", raw, _OBSTACLE_KEYS)
+    if o["shape"] not in _SHAPES:
+        raise ProblemError(
+            f"{where}obstacles[{index}].shape: expected one of {sorted(_SHAPES)}, "
+            f"got {o['shape']!r}"
+        )
+    n = _SHAPES[o["shape"]]
+    if len(o["size"]) != n or not all(s > 0 for s in o["size"]):
+        raise ProblemError(
+            f"{where}obstacles[{index}].size: a {o['shape']} takes {n} positive sizes, "
+            f"got {o['size']!r}"
+        )
+    return Obstacle(
+        o["name"],
+        o["shape"],
+        tuple(o["size"]),
+        tuple(o["position"]),
+        tuple(o["rpy"]),  # type: ignore[arg-type]
+    )
