@@ -98,7 +98,7 @@ _SCHEMA: dict[str, dict[str, tuple[Any, Any]]] = {
     },
     "initconf": {
         "grid": (_integer, 9),  # seeds per null-space direction
-        "radius": (_positive, 1.0),  # r: alpha, beta in [-r, r] [rad]
+        "radius": (_positive, 2.0),  # r: alpha, beta in [-r, r] [rad]
         "sigma_tol": (_positive, 1e-9),
     },
     "limits": {

@@ -15,4 +15,4 @@ def test_readme_python_example_runs(capsys) -> None:
         assert len(code.strip().splitlines()) <= 10
         exec(compile(code, str(README), "exec"), {})
     out = capsys.readouterr().out
-    assert "lambda 0.714, RCM error 0.0000 mm" in out
+    assert "lambda 0.714, RCM error 0.000 mm" in out
