@@ -1,0 +1,211 @@
+"""Frame encoders: an `Encoder` protocol, a DINOv3 adapter and a small trainable CNN.
+
+Every encoder takes RGB images as float tensors in [0, 1], shape (B, 3, H, W),
+and returns dense patch tokens (B, h * w, D) in row-major grid order
+(index = row * w + col). Resizing to the encoder's input size and any
+normalisation happen inside the encoder.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from perception.errors import InvalidConfig, InvalidShape, WeightsNotFound
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@runtime_checkable
+class Encoder(Protocol):
+    """What SurgLAT needs from a frame encoder."""
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        """(h, w) of the token grid."""
+        ...
+
+    @property
+    def embed_dim(self) -> int:
+        """Token width D."""
+        ...
+
+    @property
+    def frozen(self) -> bool:
+        """True when the encoder is not trained (its tokens may be cached)."""
+        ...
+
+    @property
+    def input_size(self) -> int:
+        """Side of the square input the encoder resizes to [px]."""
+        ...
+
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """images: (B, 3, H, W) RGB in [0, 1] -> tokens: (B, h * w, D)."""
+        ...
+
+
+def _check_images(images: torch.Tensor) -> None:
+    if not isinstance(images, torch.Tensor):
+        raise InvalidShape("images", "a torch.Tensor (B, 3, H, W)", (type(images).__name__,))
+    if images.ndim != 4 or images.shape[1] != 3:
+        raise InvalidShape("images", "(B, 3, H, W)", tuple(images.shape))
+    if not images.is_floating_point():
+        raise InvalidShape(
+            "images", f"a float tensor in [0, 1], got dtype {images.dtype}", tuple(images.shape)
+        )
+
+
+def _resize(images: torch.Tensor, size: int) -> torch.Tensor:
+    if images.shape[-2:] == (size, size):
+        return images
+    return F.interpolate(images, size=(size, size), mode="bilinear", align_corners=False)
+
+
+class DINOv3Encoder(nn.Module):
+    """Frozen DINOv3 ViT from a local directory (transformers `DINOv3ViTModel`).
+
+    The model's output sequence is [CLS, R register tokens, h * w patch tokens];
+    the adapter drops the first 1 + R tokens. Loading is offline only
+    (`local_files_only=True`): no weights are ever downloaded.
+    """
+
+    def __init__(self, weights_dir: str | os.PathLike[str], input_size: int = 512):
+        super().__init__()
+        path = Path(weights_dir)
+        config_file = path / "config.json"
+        weight_files = [path / "model.safetensors", path / "pytorch_model.bin"]
+        looked_for = f"{config_file} and one of {[str(p) for p in weight_files]}"
+        if not path.is_dir() or not config_file.is_file():
+            raise WeightsNotFound(path, looked_for)
+        if not any(p.is_file() for p in weight_files) and not any(path.glob("*.safetensors")):
+            raise WeightsNotFound(path, looked_for)
+        from transformers import DINOv3ViTConfig, DINOv3ViTModel
+
+        try:
+            config = DINOv3ViTConfig.from_pretrained(path, local_files_only=True)
+        except (OSError, ValueError, KeyError) as exc:
+            raise WeightsNotFound(path, f"a DINOv3ViTConfig in {config_file} ({exc})") from exc
+        if getattr(config, "model_type", None) != "dinov3_vit":
+            raise WeightsNotFound(
+                path, f"model_type 'dinov3_vit' in {config_file}, got {config.model_type!r}"
+            )
+        patch = int(config.patch_size)
+        if input_size % patch != 0:
+            raise InvalidConfig("input_size", input_size, f"a multiple of the patch size {patch}")
+        try:
+            self.model = DINOv3ViTModel.from_pretrained(path, local_files_only=True)
+        except (OSError, ValueError, RuntimeError) as exc:
+            raise WeightsNotFound(path, f"DINOv3ViTModel weights ({exc})") from exc
+        self.model.eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        self.num_prefix_tokens = 1 + int(config.num_register_tokens)
+        self._input_size = input_size
+        self._grid = (input_size // patch, input_size // patch)
+        self._embed_dim = int(config.hidden_size)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        return self._grid
+
+    @property
+    def embed_dim(self) -> int:
+        return self._embed_dim
+
+    @property
+    def frozen(self) -> bool:
+        return True
+
+    @property
+    def input_size(self) -> int:
+        return self._input_size
+
+    def train(self, mode: bool = True) -> DINOv3Encoder:
+        super().train(mode)
+        self.model.eval()  # frozen: never switch dropout / drop-path on
+        return self
+
+    @torch.no_grad()
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """images: (B, 3, H, W) RGB in [0, 1] -> tokens (B, h * w, D)."""
+        _check_images(images)
+        x = (_resize(images, self._input_size) - self.mean) / self.std
+        hidden = self.model(pixel_values=x).last_hidden_state  # (B, 1 + R + h*w, D)
+        tokens = hidden[:, self.num_prefix_tokens :, :]
+        expected = self._grid[0] * self._grid[1]
+        if tokens.shape[1] != expected:
+            raise InvalidShape("DINOv3 patch tokens", f"(B, {expected}, D)", tuple(tokens.shape))
+        return tokens
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.encode(images)
+
+
+class CNNEncoder(nn.Module):
+    """Small trainable CNN: `depth` stride-2 conv blocks, then a 3 x 3 conv to `embed_dim`.
+
+    input_size / 2**depth must be an integer; it is the grid side.
+    """
+
+    def __init__(self, input_size: int = 128, embed_dim: int = 64, depth: int = 3, width: int = 32):
+        super().__init__()
+        if input_size % (2**depth) != 0:
+            raise InvalidConfig("input_size", input_size, f"a multiple of 2**depth = {2**depth}")
+        layers: list[nn.Module] = []
+        c_in = 3
+        for i in range(depth):
+            c_out = width * (2 ** min(i, 2))
+            layers += [
+                nn.Conv2d(c_in, c_out, 3, stride=2, padding=1, bias=False),
+                nn.GroupNorm(8 if c_out % 8 == 0 else 1, c_out),
+                nn.GELU(),
+                nn.Conv2d(c_out, c_out, 3, padding=1, bias=False),
+                nn.GroupNorm(8 if c_out % 8 == 0 else 1, c_out),
+                nn.GELU(),
+            ]
+            c_in = c_out
+        layers.append(nn.Conv2d(c_in, embed_dim, 3, padding=1))
+        self.net = nn.Sequential(*layers)
+        self._input_size = input_size
+        side = input_size // (2**depth)
+        self._grid = (side, side)
+        self._embed_dim = embed_dim
+        self.depth = depth
+        self.width = width
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        return self._grid
+
+    @property
+    def embed_dim(self) -> int:
+        return self._embed_dim
+
+    @property
+    def frozen(self) -> bool:
+        return False
+
+    @property
+    def input_size(self) -> int:
+        return self._input_size
+
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """images: (B, 3, H, W) RGB in [0, 1] -> tokens (B, h * w, D)."""
+        _check_images(images)
+        x = (_resize(images, self._input_size) - self.mean) / self.std
+        feat = self.net(x)  # (B, D, h, w)
+        return feat.flatten(2).transpose(1, 2)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.encode(images)
