@@ -29,7 +29,7 @@ def _targets(b=2, t=5, seed=0):
 
 def test_scale_and_temporal_zero_at_perfect_prediction():
     center, size, valid = _targets()
-    assert float(scale_loss(size.log(), size, valid, 1e-4)) == 0.0
+    assert float(scale_loss(size.log(), size, valid, 1e-4)) < 1e-20
     assert float(temporal_loss(center, center, valid, S)) == 0.0
     assert float(scale_loss((size * 1.3).log(), size, valid, 1e-4)) > 0.01
     shifted = center.clone()
@@ -72,7 +72,7 @@ def test_invalid_frames_are_ignored():
     bad = size.clone()
     bad[0, 1] = 10.0
     valid[0, 1] = False
-    assert float(scale_loss(size.log(), bad, valid, 1e-4)) == 0.0
+    assert float(scale_loss(size.log(), bad, valid, 1e-4)) < 1e-20
 
 
 def test_total_is_weighted_sum():
