@@ -21,7 +21,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/rcmctl demo
+	$(VENV)/bin/rcmctl solve-init --problem problems/panda.toml
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -54,6 +54,52 @@ def bench_kinematics(problem: Problem, repeat: int) -> list[str]:
     ]
 
 
+def bench_solve_init(problem: str, repeat: int) -> list[str]:
+    """Whole-process wall time of `rcmctl solve-init --problem P` (interpreter start and
+    imports included), and the median share of each phase as the solver reports it."""
+    import json
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    walls, phases = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "r.json"
+        cmd = [
+            sys.executable,
+            "-m",
+            "rcmctl.cli",
+            "solve-init",
+            "--problem",
+            problem,
+            "--json",
+            str(out),
+        ]
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            subprocess.run(cmd, check=True, capture_output=True)
+            walls.append(time.perf_counter() - t0)
+            phases.append(json.loads(out.read_text())["timings"])
+    walls_a = np.array(walls)
+    lines = [
+        f"{'rcmctl solve-init (process wall time)':<38s} median {np.median(walls_a):8.3f} s    "
+        f"worst {np.max(walls_a):8.3f} s    (n={repeat})"
+    ]
+    median_total = float(np.median(walls_a))
+    for key in phases[0]:
+        med = float(np.median([p[key] for p in phases]))
+        lines.append(
+            f"  phase {key:<10s} median {med * 1e3:8.1f} ms  ({med / median_total:6.1%} of wall)"
+        )
+    solve = float(np.median([p["total"] for p in phases]))
+    lines.append(
+        f"  start-up, imports, problem load and printing: {(median_total - solve) * 1e3:.0f} ms "
+        f"({(median_total - solve) / median_total:.1%})"
+    )
+    return lines
+
+
 def main(args: argparse.Namespace) -> int:
     problem = Problem.load(args.problem)
     print(
@@ -62,6 +108,9 @@ def main(args: argparse.Namespace) -> int:
         f"python {platform.python_version()})"
     )
     if args.what == "kinematics":
-        for line in bench_kinematics(problem, args.repeat):
+        for line in bench_kinematics(problem, args.repeat or 20000):
+            print(line)
+    elif args.what == "solve-init":
+        for line in bench_solve_init(args.problem, args.repeat or 5):
             print(line)
     return 0

@@ -61,9 +61,10 @@ def _cmd_info(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _cmd_demo(args: argparse.Namespace) -> int:
-    print(kinematic_summary(Problem.load(args.problem)))
-    return EXIT_OK
+def _cmd_solve_init(args: argparse.Namespace) -> int:
+    from rcmctl import solve_init_cli
+
+    return solve_init_cli.run(args)
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -82,14 +83,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--problem", default="panda", help="problem TOML file or bundled name")
     p.set_defaults(func=_cmd_info)
 
-    p = sub.add_parser("demo", help="the main job on the bundled problem (what `make demo` runs)")
-    p.add_argument("--problem", default="panda", help="problem TOML file or bundled name")
-    p.set_defaults(func=_cmd_demo)
+    p = sub.add_parser(
+        "solve-init",
+        help="redundancy-aware initial configuration (what `make demo` runs)",
+        description="Maximise the rotation score over the self-motion of the scope pose at q0.",
+    )
+    from rcmctl.solve_init_cli import add_arguments
+
+    add_arguments(p)
+    p.set_defaults(func=_cmd_solve_init)
 
     p = sub.add_parser("bench", help="benchmarks printing median and worst times")
-    p.add_argument("what", choices=["kinematics"], help="what to benchmark")
+    p.add_argument("what", choices=["kinematics", "solve-init"], help="what to benchmark")
     p.add_argument("--problem", default="panda", help="problem TOML file or bundled name")
-    p.add_argument("--repeat", type=int, default=20000, help="timed evaluations")
+    p.add_argument(
+        "--repeat",
+        type=int,
+        default=None,
+        help="timed runs (default 20000 kinematics, 5 solve-init)",
+    )
     p.set_defaults(func=_cmd_bench)
     return parser
 

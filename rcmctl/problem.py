@@ -151,19 +151,8 @@ class Problem:
     @classmethod
     def load(cls, path: str | Path) -> Problem:
         """Load a TOML problem file, or a bundled problem by name (e.g. "panda")."""
-        p = Path(path)
-        if not p.is_file() and p.suffix == "" and (PROBLEMS_DIR / f"{p.name}.toml").is_file():
-            p = PROBLEMS_DIR / f"{p.name}.toml"
-        if not p.is_file():
-            bundled = sorted(x.stem for x in PROBLEMS_DIR.glob("*.toml"))
-            raise ProblemError(
-                f"problem file not found: {str(path)!r} (bundled problems: {bundled})"
-            )
-        try:
-            data = tomllib.loads(p.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise ProblemError(f"{p}: not valid TOML: {exc}") from exc
-        return cls.from_dict(data, source=p)
+        data, source = read_problem_file(path)
+        return cls.from_dict(data, source=source)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: Path | None = None) -> Problem:
@@ -276,6 +265,26 @@ class Problem:
     def intrinsics(self) -> Intrinsics:
         c = self.camera_spec
         return Intrinsics.from_fov(c["width"], c["height"], c["hfov_deg"])
+
+
+def resolve_problem_path(path: str | Path) -> Path:
+    """The file for `path`: an existing file, or problems/<name>.toml for a bundled name."""
+    p = Path(path)
+    if not p.is_file() and p.suffix == "" and (PROBLEMS_DIR / f"{p.name}.toml").is_file():
+        p = PROBLEMS_DIR / f"{p.name}.toml"
+    if not p.is_file():
+        bundled = sorted(x.stem for x in PROBLEMS_DIR.glob("*.toml"))
+        raise ProblemError(f"problem file not found: {str(path)!r} (bundled problems: {bundled})")
+    return p
+
+
+def read_problem_file(path: str | Path) -> tuple[dict[str, Any], Path]:
+    """The raw TOML table of a problem file (not yet validated) and its resolved path."""
+    p = resolve_problem_path(path)
+    try:
+        return tomllib.loads(p.read_text()), p
+    except tomllib.TOMLDecodeError as exc:
+        raise ProblemError(f"{p}: not valid TOML: {exc}") from exc
 
 
 def _check_section(

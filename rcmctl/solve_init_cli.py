@@ -1,0 +1,298 @@
+"""`rcmctl solve-init`: the initial-configuration optimization from a problem file or a URDF."""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rcmctl.errors import InvalidValue, ProblemError
+from rcmctl.initconf import InitConfig, InitResult, solve_initial_configuration
+from rcmctl.problem import Problem, read_problem_file
+from rcmctl.rcm import RcmKinematics
+from rcmctl.robot import Robot, load_robot
+from rcmctl.tool import Laparoscope
+
+DEFAULT_INSERTION = 0.10  # [m] trocar placed this far from the tip when --trocar is omitted
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    src = p.add_argument_group("problem source (one of)")
+    src.add_argument("--problem", help="problem TOML file or bundled name (e.g. panda)")
+    src.add_argument("--urdf", help="URDF path (or a bundled robot name); flags below fill in")
+    over = p.add_argument_group("setup (override the problem file)")
+    over.add_argument(
+        "--package-dir",
+        action="append",
+        default=None,
+        metavar="DIR",
+        help="folder for package:// URIs (repeatable)",
+    )
+    over.add_argument(
+        "--locked-joint",
+        action="append",
+        default=None,
+        metavar="JOINT",
+        help="joint to lock, e.g. a gripper finger (repeatable)",
+    )
+    over.add_argument("--mount-frame", help="frame the scope is clamped to")
+    over.add_argument("--scope-length", type=float, help="shaft length [m] (default 0.35)")
+    over.add_argument("--scope-angle", type=float, help="viewing angle of the optics [deg]")
+    over.add_argument(
+        "--trocar",
+        type=float,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        help="trocar position in the base frame [m]; default with --urdf: on the "
+        f"shaft at q0, {DEFAULT_INSERTION} m from the tip",
+    )
+    over.add_argument(
+        "--q0",
+        type=float,
+        nargs="+",
+        metavar="Q",
+        help="initial joint values, one per joint [rad or m]; default with --urdf: "
+        "the middle of the joint ranges",
+    )
+    opt = p.add_argument_group("search")
+    opt.add_argument("--grid", type=int, help="seeds per null-space direction (default 9)")
+    opt.add_argument(
+        "--radius", type=float, help="seed range r: alpha, beta in [-r, r] (default 2)"
+    )
+    opt.add_argument("--w-kappa", type=float, help="weight of kappa in the score (default 0.05)")
+    opt.add_argument("--w-m", type=float, help="weight of the joint margin (default 1.0)")
+    out = p.add_argument_group("output")
+    out.add_argument("--json", type=Path, metavar="FILE", help="write the full result as JSON")
+    out.add_argument(
+        "--plot",
+        type=Path,
+        metavar="FILE.png",
+        help="draw the null-space search landscape (needs matplotlib)",
+    )
+
+
+def problem_from_args(args: argparse.Namespace) -> Problem:
+    """A validated Problem from --problem and/or --urdf plus the override flags."""
+    if (args.problem is None) == (args.urdf is None):
+        raise ProblemError("give exactly one of --problem FILE or --urdf PATH")
+    if args.problem is not None:
+        data, source = read_problem_file(args.problem)
+        data = copy.deepcopy(data)
+    else:
+        data, source = {"name": Path(args.urdf).stem, "robot": {}}, None
+        data["robot"]["name" if Path(args.urdf).suffix == "" else "urdf"] = (
+            args.urdf if Path(args.urdf).suffix == "" else str(Path(args.urdf).resolve())
+        )
+    robot = data.setdefault("robot", {})
+    if args.urdf is not None and args.problem is not None:
+        robot.pop("name", None)
+        robot["urdf"] = str(Path(args.urdf).resolve())
+    if args.package_dir:
+        robot["package_dirs"] = [str(Path(d).resolve()) for d in args.package_dir]
+    if args.locked_joint:
+        robot["locked_joints"] = list(args.locked_joint)
+    scope = data.setdefault("scope", {})
+    if args.mount_frame:
+        scope["mount_frame"] = args.mount_frame
+    if args.scope_length is not None:
+        scope["length"] = args.scope_length
+    scope.setdefault("length", 0.35)
+    if args.scope_angle is not None:
+        scope["angle_deg"] = args.scope_angle
+    if args.q0 is not None:
+        data.setdefault("initial", {})["q0"] = list(args.q0)
+    if args.trocar is not None:
+        data.setdefault("trocar", {})["position"] = list(args.trocar)
+    search = data.setdefault("initconf", {})
+    if args.grid is not None:
+        search["grid"] = args.grid
+    if args.radius is not None:
+        search["radius"] = args.radius
+    weights = data.setdefault("weights", {})
+    if args.w_kappa is not None:
+        weights["w_kappa"] = args.w_kappa
+    if args.w_m is not None:
+        weights["w_m"] = args.w_m
+    if "initial" not in data or "position" not in data.get("trocar", {}):
+        _fill_defaults(data)
+    return Problem.from_dict(data, source=source)
+
+
+def _fill_defaults(data: dict[str, Any]) -> None:
+    """q0 = middle of the joint ranges, trocar on the shaft near the tip (--urdf only)."""
+    spec = data["robot"]
+    robot = load_robot(
+        spec.get("name") or spec["urdf"],
+        package_dirs=spec.get("package_dirs"),
+        locked_joints=spec.get("locked_joints"),
+    )
+    scope_spec = data["scope"]
+    mount = scope_spec.get("mount_frame") or robot.default_mount_frame
+    if mount is None:
+        raise ProblemError("--mount-frame is required for a robot loaded from a URDF")
+    scope = Laparoscope.from_xyz_rpy(mount, scope_spec["length"], scope_spec.get("angle_deg", 0.0))
+    kin = RcmKinematics(robot, scope)
+    initial = data.setdefault("initial", {})
+    initial.setdefault("q0", robot.angles(robot.neutral()).tolist())
+    if len(initial["q0"]) != robot.nv:
+        raise ProblemError(
+            f"--q0 has {len(initial['q0'])} values; robot {robot.name!r} has {robot.nv} joints "
+            f"{robot.joint_names}"
+        )
+    if "position" not in data.setdefault("trocar", {}):
+        lam = 1.0 - DEFAULT_INSERTION / scope.length
+        data["trocar"]["position"] = kin.p_rcm(robot.configuration(initial["q0"]), lam).tolist()
+
+
+def config_from_problem(problem: Problem) -> InitConfig:
+    return InitConfig(
+        w_kappa=problem.weights["w_kappa"],
+        w_m=problem.weights["w_m"],
+        grid=int(problem.initconf["grid"]),
+        radius=float(problem.initconf["radius"]),
+        sigma_tol=float(problem.initconf["sigma_tol"]),
+    )
+
+
+def format_result(problem: Problem, result: InitResult, robot: Robot) -> str:
+    cols = [("q0", result.q0), ("best seed", result.best_seed), ("q*", result.q_star)]
+    rows = [
+        ("rotation score", "score"),
+        ("sigma_min+", "sigma_min"),
+        ("kappa", "kappa"),
+        ("joint-limit margin", "margin"),
+        ("||e_ini||", "e_ini"),
+    ]
+    w = result.config
+    lines = [
+        f"solve-init: {problem.name}  (score = sigma_min+ - {w.w_kappa:g} kappa + {w.w_m:g} m)",
+        "",
+        f"{'':<20s}" + "".join(f"{name:>14s}" for name, _ in cols),
+    ]
+    for label, key in rows:
+        fmt = "{:>14.3e}" if key == "e_ini" else "{:>14.4f}"
+        lines.append(
+            f"{label:<20s}" + "".join(fmt.format(getattr(c.metrics, key)) for _, c in cols)
+        )
+    lines += ["", f"{'joint':<22s}{'lower':>9s}{'upper':>9s}{'q0':>10s}{'q*':>10s}"]
+    for i, name in enumerate(result.joint_names):
+        lines.append(
+            f"{name:<22s}{robot.lower[i]:>9.3f}{robot.upper[i]:>9.3f}"
+            f"{result.q0.angles[i]:>10.4f}{result.q_star.angles[i]:>10.4f}"
+        )
+    t = result.timings
+    lines += [
+        "",
+        f"lambda at trocar    {result.lambda_trocar:.4f} (insertion depth "
+        f"{result.insertion_depth * 1e3:.1f} mm)",
+        f"seeds               {result.seeds_total} on a {len(result.grid_alpha)} x "
+        f"{len(result.grid_beta)} grid, r = {w.radius:g}; {result.seeds_failed} failed to project",
+        f"IPOPT               {result.solver_status}, {result.iterations} iterations; "
+        + (
+            "q* from IPOPT"
+            if result.used == "ipopt"
+            else "q* is the best projected seed ("
+            + ("IPOPT failed" if not result.solver_success else "IPOPT did not improve on it")
+            + ")"
+        ),
+        "time [ms]           " + ", ".join(f"{k} {v * 1e3:.1f}" for k, v in t.items()),
+    ]
+    return "\n".join(lines)
+
+
+def _finite(obj: Any) -> Any:
+    """JSON-safe copy: non-finite floats become None (strict JSON has no inf/NaN)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def result_json(problem: Problem, result: InitResult) -> dict[str, Any]:
+    return _finite(
+        {
+            "problem": problem.name,
+            "source": str(problem.source) if problem.source else None,
+            "robot": problem.robot_spec.get("name") or problem.robot_spec.get("urdf"),
+            "p_trocar": list(problem.p_trocar),
+            "scope": {k: v for k, v in problem.scope_spec.items()},
+            **result.to_dict(),
+        }
+    )
+
+
+def plot_landscape(result: InitResult, path: Path) -> None:
+    """Score over the (alpha, beta) seed grid with q0, the best seed and q* marked."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as exc:  # pragma: no cover - matplotlib ships with the sim extra
+        raise InvalidValue("--plot needs matplotlib: pip install 'rcmctl[sim]'") from exc
+    scores = np.array([[np.nan if s is None else s for s in row] for row in result.grid_score])
+    fig, ax = plt.subplots(figsize=(6.0, 4.8), dpi=120)
+    a = np.asarray(result.grid_alpha)
+    if len(result.grid_beta) > 1:
+        b = np.asarray(result.grid_beta)
+        mesh = ax.pcolormesh(a, b, scores, shading="nearest", cmap="viridis")
+        fig.colorbar(mesh, ax=ax, label="rotation score of the projected seed")
+        ax.set_ylabel(r"$\beta$ [rad]")
+        marks = [
+            ("q0", result.q0, "o", "white"),
+            ("best seed", result.best_seed, "s", "orange"),
+            ("q*", result.q_star, "*", "red"),
+        ]
+        for label, cand, marker, color in marks:
+            ax.plot(
+                cand.alpha,
+                cand.beta,
+                marker,
+                color=color,
+                ms=12 if marker == "*" else 8,
+                mec="black",
+                label=label,
+            )
+    else:
+        ax.plot(a, scores[0], "-o", color="tab:blue", label="projected seeds")
+        for label, cand, color in [
+            ("q0", result.q0, "black"),
+            ("best seed", result.best_seed, "orange"),
+            ("q*", result.q_star, "red"),
+        ]:
+            ax.axvline(
+                cand.alpha, color=color, ls="--", label=f"{label} ({cand.metrics.score:.3f})"
+            )
+        ax.set_ylabel("rotation score")
+    ax.set_xlabel(r"$\alpha$ [rad]")
+    ax.set_title("null-space search of the initial configuration")
+    ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    problem = problem_from_args(args)
+    kin = problem.kinematics()
+    result = solve_initial_configuration(
+        kin, problem.q0_configuration(kin.robot), problem.p_trocar, config_from_problem(problem)
+    )
+    print(format_result(problem, result, kin.robot))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result_json(problem, result), indent=2, allow_nan=False))
+        print(f"wrote {args.json}")
+    if args.plot is not None:
+        plot_landscape(result, args.plot)
+        print(f"wrote {args.plot}")
+    return 0
