@@ -1,0 +1,206 @@
+"""Robot-environment distances through Coal (robot collision geometry vs problem obstacles).
+
+The robot's collision geometry comes from its URDF (`Robot.collision_model`); meshes are
+replaced by their convex hulls (a superset of the mesh, so distances are conservative,
+and GJK on convex shapes is ~2 us a pair). Geometry fixed to the world (the robot base)
+is skipped: no joint can move it, so no velocity constraint exists for it.
+
+For each (robot geometry, obstacle) pair, `distances(state)` returns the signed distance
+d [m], the witness points and the unit normal n pointing from the obstacle to the robot,
+with the distance rate d_dot = n^T J_p v, J_p the world-aligned point Jacobian of the
+robot witness point: J_p = J_lin(joint) - [p - p_joint]x J_ang(joint). A cheap
+bounding-sphere test skips pairs farther than `d_influence` before calling Coal.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import coal
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from rcmctl.errors import InvalidValue
+from rcmctl.problem import Obstacle
+from rcmctl.rcm import skew
+from rcmctl.robot import Robot
+from rcmctl.state import ControlState
+
+Vec = NDArray[np.float64]
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+def obstacle_shape(obstacle: Obstacle) -> coal.CollisionGeometry:
+    """The Coal shape of an obstacle (box x y z; sphere r; cylinder / capsule r, length)."""
+    s = obstacle.size
+    if obstacle.shape == "box":
+        return coal.Box(*s)
+    if obstacle.shape == "sphere":
+        return coal.Sphere(s[0])
+    if obstacle.shape == "cylinder":
+        return coal.Cylinder(s[0], s[1])
+    if obstacle.shape == "capsule":
+        return coal.Capsule(s[0], s[1])
+    raise InvalidValue(
+        f"obstacle {obstacle.name!r}: shape {obstacle.shape!r} not one of "
+        "box, sphere, cylinder, capsule"
+    )
+
+
+@dataclass(frozen=True)
+class Distance:
+    """One robot-obstacle pair at one configuration."""
+
+    pair: str  # "<robot geometry>|<obstacle>"
+    distance: float  # [m] signed (negative: penetration)
+    p_robot: Vec  # (3,) witness point on the robot [m], world
+    p_obstacle: Vec  # (3,) witness point on the obstacle [m], world
+    normal: Vec  # (3,) unit, from the obstacle toward the robot
+    jacobian: Vec  # (1, nv + 1) d distance / d xi_dot (zero lambda column)
+
+
+class _Geom:
+    def __init__(self, name: str, joint: int, placement: pin.SE3, shape: coal.CollisionGeometry):
+        self.name = name
+        self.joint = joint
+        self.placement = placement
+        self.shape = shape
+        if isinstance(shape, coal.ConvexBase):
+            pts = np.asarray(shape.points(), dtype=float).reshape(-1, 3)
+        else:
+            shape.computeLocalAABB()
+            aabb = shape.aabb_local
+            pts = np.array([aabb.min_, aabb.max_])
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        center = 0.5 * (lo + hi)  # bounding sphere, geometry frame
+        self.radius = float(np.max(np.linalg.norm(pts - center, axis=1)))
+        self.center_joint = placement.act(center)  # its centre in the parent joint frame
+
+
+class CollisionChecker:
+    """Distances between the robot's moving collision geometry and a set of obstacles.
+
+    Args:
+        robot: the robot (its URDF collision geometry is used).
+        obstacles: environment objects (e.g. `Problem.obstacles`).
+        d_influence: [m] pairs whose bounding-sphere distance exceeds this are skipped.
+        exclude: names of robot geometries to ignore (e.g. parts that always touch).
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        obstacles: Sequence[Obstacle],
+        d_influence: float = 0.05,
+        exclude: Sequence[str] = (),
+    ):
+        if not (np.isfinite(d_influence) and d_influence > 0):
+            raise InvalidValue(f"d_influence must be > 0 [m], got {d_influence}")
+        self.robot = robot
+        self.d_influence = float(d_influence)
+        gm = robot.collision_model
+        names = [g.name for g in gm.geometryObjects]
+        for e in exclude:
+            if e not in names:
+                raise InvalidValue(f"exclude: no robot collision geometry {e!r}; have {names}")
+        self.geoms: list[_Geom] = []
+        for g in gm.geometryObjects:
+            if g.parentJoint == 0 or g.name in exclude:
+                continue
+            shape = g.geometry
+            if isinstance(shape, coal.BVHModelBase):
+                shape.buildConvexRepresentation(False)
+                shape = shape.convex
+            self.geoms.append(_Geom(g.name, int(g.parentJoint), g.placement.copy(), shape))
+        self.obstacles = tuple(obstacles)
+        self._obs_shapes = [obstacle_shape(o) for o in self.obstacles]
+        self._obs_tf: list[coal.Transform3s] = []
+        self._obs_R: list[Vec] = []
+        self._obs_p: list[Vec] = []
+        for o in self.obstacles:
+            R = pin.rpy.rpyToMatrix(*o.rpy)
+            p = np.asarray(o.position, dtype=float)
+            self._obs_tf.append(coal.Transform3s(R, p))
+            self._obs_R.append(R)
+            self._obs_p.append(p)
+        self._joints = sorted({g.joint for g in self.geoms})
+        slot = {j: i for i, j in enumerate(self._joints)}
+        self._geom_slot = np.array([slot[g.joint] for g in self.geoms], dtype=int)
+        self._centers_joint = np.array([g.center_joint for g in self.geoms]).reshape(-1, 3)
+        self._radii = np.array([g.radius for g in self.geoms])
+        self._request = coal.DistanceRequest()
+        self._result = coal.DistanceResult()
+
+    @property
+    def pairs(self) -> list[str]:
+        """Every (robot geometry, obstacle) pair name, in a fixed order."""
+        return [f"{g.name}|{o.name}" for g in self.geoms for o in self.obstacles]
+
+    def _lower_bounds(self, centers: Vec) -> Vec:
+        """(n_geoms, n_obstacles) lower bounds of the pair distances from bounding spheres.
+
+        Exact signed-distance of a box for box obstacles, bounding spheres otherwise.
+        """
+        out = np.empty((centers.shape[0], len(self.obstacles)))
+        for k, o in enumerate(self.obstacles):
+            local = (centers - self._obs_p[k]) @ self._obs_R[k]
+            if o.shape == "box":
+                outside = np.maximum(np.abs(local) - 0.5 * np.asarray(o.size), 0.0)
+                out[:, k] = np.sqrt(np.einsum("ij,ij->i", outside, outside))
+            else:
+                s = o.size
+                r_obs = s[0] if o.shape == "sphere" else float(np.hypot(s[0] + 0.5 * s[1], s[0]))
+                out[:, k] = np.linalg.norm(local, axis=1) - r_obs
+        return out - self._radii[:, None]
+
+    def distances(self, state: ControlState, all_pairs: bool = False) -> list[Distance]:
+        """Pairs within `d_influence` (every pair with `all_pairs`), sorted by distance.
+
+        Reads joint placements and Jacobians from the state's pinocchio data (computed by
+        `ControlState`), so it costs no extra forward kinematics.
+        """
+        model, data = self.robot.model, self.robot.data
+        n = state.n
+        out: list[Distance] = []
+        if not self.geoms or not self.obstacles:
+            return out
+        if all_pairs:
+            near = np.ones((len(self.geoms), len(self.obstacles)), dtype=bool)
+        else:
+            R = np.array([data.oMi[j].rotation for j in self._joints])
+            p = np.array([data.oMi[j].translation for j in self._joints])
+            slot = self._geom_slot
+            centers = np.einsum("gij,gj->gi", R[slot], self._centers_joint) + p[slot]
+            near = self._lower_bounds(centers) <= self.d_influence
+        for gi in np.flatnonzero(near.any(axis=1)):
+            g = self.geoms[gi]
+            oMi = data.oMi[g.joint]
+            oMg = oMi * g.placement
+            tf = coal.Transform3s(oMg.rotation, oMg.translation)
+            for k in np.flatnonzero(near[gi]):
+                o = self.obstacles[k]
+                self._result.clear()
+                d = coal.distance(
+                    g.shape, tf, self._obs_shapes[k], self._obs_tf[k], self._request, self._result
+                )
+                p1 = np.array(self._result.getNearestPoint1())
+                p2 = np.array(self._result.getNearestPoint2())
+                normal = -np.array(self._result.normal)  # coal: from o1 (robot) to o2
+                nn = float(np.linalg.norm(normal))
+                if not np.isfinite(nn) or nn < 1e-12:
+                    continue
+                normal /= nn
+                Jj = pin.getJointJacobian(model, data, g.joint, _LWA)
+                J_p = Jj[:3] - skew(p1 - oMi.translation) @ Jj[3:]
+                J = np.zeros((1, n))
+                J[0, : state.nv] = normal @ J_p
+                out.append(Distance(f"{g.name}|{o.name}", float(d), p1, p2, normal, J))
+        out.sort(key=lambda x: x.distance)
+        return out
+
+    def min_distance(self, state: ControlState) -> float:
+        """Smallest robot-obstacle distance [m] over every pair (inf without obstacles)."""
+        ds = self.distances(state, all_pairs=True)
+        return ds[0].distance if ds else float("inf")

@@ -1,0 +1,305 @@
+"""Prioritised velocity solvers on xi_dot = [v; lambda_dot], one interface:
+
+    solver.solve(levels, limits, state) -> Solution
+
+`levels` is a sequence of priority levels (each a sequence of tasks, highest first),
+`limits` a sequence of `Limit` objects (rows G xi_dot <= h). Building (J_k, v_k, G, h)
+and solving are separate (`build`, `solve_problem`) so tests can inspect the matrices
+and benchmarks can time each half.
+
+- `PinvSolver`: the paper's damped pseudo-inverse null-space projection (Sec. IV-C),
+  recursive for N levels; limits only by uniform scaling of the result.
+- `HqpSolver`: a strict lexicographic cascade of ProxQP dense QPs; every limit is a hard
+  inequality at every level; the optimal task velocities of the higher levels are kept
+  as equalities J_i xi_dot = J_i xi_dot*_{k-1}.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import proxsuite
+from numpy.typing import NDArray
+
+from rcmctl.errors import InvalidValue
+from rcmctl.limits import Limit, LimitRows, active_rows, stack_limits
+from rcmctl.state import ControlState
+from rcmctl.tasks import Level, stack
+
+Vec = NDArray[np.float64]
+_PQP = proxsuite.proxqp
+
+
+@dataclass(frozen=True)
+class HierarchyProblem:
+    """The matrices of one tick: per level J_k (m_k, n) and v_k (m_k,), and the limits."""
+
+    jacobians: tuple[Vec, ...]
+    velocities: tuple[Vec, ...]
+    limits: LimitRows
+    n: int  # nv + 1
+
+
+@dataclass(frozen=True)
+class Solution:
+    """Result of one solve.
+
+    Attributes:
+        xi_dot: (nv + 1,) [v; lambda_dot], always finite.
+        residuals: one ||J_k xi_dot - v_k|| per level.
+        active_limits: labels of the limit rows active or violated at xi_dot.
+        status: one status string per level ("solved", "closest_feasible", "failed", ...).
+        solve_time: [s] wall time of `solve_problem`.
+        scale: the uniform scale applied to the result (pinv; 1.0 for hqp).
+    """
+
+    xi_dot: Vec
+    residuals: tuple[float, ...]
+    active_limits: tuple[str, ...]
+    status: tuple[str, ...]
+    solve_time: float
+    scale: float = 1.0
+
+
+def build(
+    levels: Sequence[Level], limits: Sequence[Limit], state: ControlState
+) -> HierarchyProblem:
+    """Evaluate every task (J_k, v_k = K e_k) and limit (G, h) at the state."""
+    if not levels:
+        raise InvalidValue("a hierarchy needs at least one level, got none")
+    Js, vs = [], []
+    for level in levels:
+        J, v = stack(level, state)
+        Js.append(J)
+        vs.append(v)
+    return HierarchyProblem(tuple(Js), tuple(vs), stack_limits(limits, state), state.n)
+
+
+def _residuals(problem: HierarchyProblem, xi: Vec) -> tuple[float, ...]:
+    return tuple(
+        float(np.linalg.norm(J @ xi - v))
+        for J, v in zip(problem.jacobians, problem.velocities, strict=True)
+    )
+
+
+class Solver:
+    """Common interface of the hierarchical solvers."""
+
+    name = "solver"
+
+    def solve(
+        self, levels: Sequence[Level], limits: Sequence[Limit], state: ControlState
+    ) -> Solution:
+        return self.solve_problem(build(levels, limits, state))
+
+    def solve_problem(self, problem: HierarchyProblem) -> Solution:
+        raise NotImplementedError
+
+    def reset(self) -> None:
+        """Forget warm-start data (no-op for stateless solvers)."""
+
+
+def damped_pinv(A: Vec, damping: float, threshold: float, rank_tol: float = 1e-10):
+    """Damped pseudo-inverse A^# (n, m) and an orthonormal basis V_r of A's row space.
+
+    Singular-value-dependent damping (Maciejewski & Klein): with A = U S V^T,
+    A^# = V diag(s / (s^2 + mu^2)) U^T, mu^2 = damping^2 (1 - (s / threshold)^2) for
+    s < threshold, 0 above; singular values below rank_tol are dropped.
+    """
+    U, s, Vt = np.linalg.svd(A, full_matrices=False)
+    smax = s[0] if s.size else 0.0
+    keep = s > rank_tol * max(1.0, smax)
+    mu2 = np.where(s < threshold, damping**2 * (1.0 - (s / threshold) ** 2), 0.0)
+    inv = np.where(keep, s / (s**2 + mu2 + (~keep)), 0.0)
+    return (Vt.T * inv) @ U.T, Vt[keep].T
+
+
+class PinvSolver(Solver):
+    """Damped pseudo-inverse null-space projection (paper Sec. IV-C), N levels.
+
+    Two levels (the paper):
+        xi_dot = J_1^# v_1 + N_1 (J_2 N_1)^# (v_2 - J_2 J_1^# v_1),  N_1 = I - J_1^# J_1.
+    Recursively, with xi_0 = 0 and N_0 = I:
+        xi_k = xi_{k-1} + (J_k N_{k-1})^# (v_k - J_k xi_{k-1}),
+        N_k  = N_{k-1} - V_k V_k^T   (V_k: row space of J_k N_{k-1}),
+    using N (J N)^# = (J N)^# for the symmetric projector N.
+
+    A projection has no inequalities. Limits are handled only by a uniform scale
+    s in (0, 1] of the result (which keeps the direction, hence the priorities):
+    `limit_mode="velocity"` scales to the velocity-limit rows; `"all"` scales to every
+    row with h >= 0 (position dampers and collisions included: at a bound the whole
+    motion, RCM correction included, stops). Rows still violated are reported in
+    `active_limits`.
+    """
+
+    name = "pinv"
+
+    def __init__(
+        self, damping: float = 1e-3, threshold: float = 1e-2, limit_mode: str = "velocity"
+    ):
+        if not (np.isfinite(damping) and damping >= 0):
+            raise InvalidValue(f"damping must be >= 0, got {damping}")
+        if not (np.isfinite(threshold) and threshold > 0):
+            raise InvalidValue(f"threshold must be > 0, got {threshold}")
+        if limit_mode not in ("velocity", "all", "none"):
+            raise InvalidValue(
+                f"limit_mode must be 'velocity', 'all' or 'none', got {limit_mode!r}"
+            )
+        self.damping = float(damping)
+        self.threshold = float(threshold)
+        self.limit_mode = limit_mode
+
+    def solve_problem(self, problem: HierarchyProblem) -> Solution:
+        t0 = time.perf_counter()
+        n = problem.n
+        xi = np.zeros(n)
+        N = np.eye(n)
+        status = []
+        for J, v in zip(problem.jacobians, problem.velocities, strict=True):
+            A = J @ N
+            A_pinv, V = damped_pinv(A, self.damping, self.threshold)
+            xi = xi + A_pinv @ (v - J @ xi)
+            N = N - V @ V.T
+            status.append("solved")
+        scale = 1.0
+        rows = problem.limits
+        if self.limit_mode != "none" and rows.size:
+            if self.limit_mode == "velocity":
+                sel = np.array([lab.startswith("velocity:") for lab in rows.labels])
+            else:
+                sel = rows.h >= 0.0
+            gx = rows.G @ xi
+            over = sel & (gx > rows.h) & (rows.h >= 0.0)
+            if np.any(over):
+                scale = float(np.clip(np.min(rows.h[over] / gx[over]), 0.0, 1.0))
+                xi = xi * scale
+        if not np.all(np.isfinite(xi)):
+            xi = np.zeros(n)
+            status = ["failed"] * len(status)
+        return Solution(
+            xi,
+            _residuals(problem, xi),
+            active_rows(rows, xi),
+            tuple(status),
+            time.perf_counter() - t0,
+            scale,
+        )
+
+
+_STATUS = {
+    _PQP.PROXQP_SOLVED: "solved",
+    _PQP.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE: "closest_feasible",
+    _PQP.PROXQP_MAX_ITER_REACHED: "max_iter",
+    _PQP.PROXQP_PRIMAL_INFEASIBLE: "primal_infeasible",
+    _PQP.PROXQP_DUAL_INFEASIBLE: "dual_infeasible",
+    _PQP.PROXQP_NOT_RUN: "not_run",
+}
+
+
+class HqpSolver(Solver):
+    """Strict lexicographic hierarchical QP (ProxQP dense), all limits hard at every level.
+
+    Level k solves
+
+        min_x  ||J_k x - v_k||^2 + reg ||x||^2
+        s.t.   J_i x = J_i x*_{k-1}   for every level i < k      (previous optima kept)
+               G x <= h                                         (all limits, hard)
+
+    with x*_{k-1} the solution of level k - 1 (x*_0 = 0 and no equality at level 1).
+    Keeping the achieved task velocities as equalities (rather than reducing to a
+    null-space basis Z of the stacked Jacobians) keeps every QP the same size from tick
+    to tick, so each level's ProxQP object is built once and then only `update()`d and
+    warm-started from the previous tick's primal-dual solution; rank-deficient stacked
+    equalities are handled by ProxQP's proximal (augmented-Lagrangian) method without an
+    SVD per tick. A level whose task is infeasible with the limits minimises its
+    residual (that is the least-squares objective: the residual is the slack) and
+    reports it; if the limits themselves conflict, ProxQP returns the closest feasible
+    point (`primal_infeasibility_solving`) and the level's status says so. A level whose
+    result is not finite keeps the previous level's solution ("failed").
+    """
+
+    name = "hqp"
+
+    def __init__(self, regularization: float = 1e-6, eps_abs: float = 1e-9, max_iter: int = 200):
+        if not (np.isfinite(regularization) and regularization > 0):
+            raise InvalidValue(f"regularization must be > 0, got {regularization}")
+        self.regularization = float(regularization)
+        self.eps_abs = float(eps_abs)
+        self.max_iter = int(max_iter)
+        self._qps: list = []
+        self._dims: list[tuple[int, int, int]] = []
+
+    def reset(self) -> None:
+        self._qps, self._dims = [], []
+
+    def _qp(self, k: int, n: int, n_eq: int, n_in: int):
+        dims = (n, n_eq, n_in)
+        if k < len(self._qps) and self._dims[k] == dims:
+            return self._qps[k], True
+        qp = _PQP.dense.QP(n, n_eq, n_in)
+        s = qp.settings
+        s.eps_abs = self.eps_abs
+        s.eps_rel = 0.0
+        s.max_iter = self.max_iter
+        s.primal_infeasibility_solving = True
+        s.initial_guess = _PQP.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
+        if k < len(self._qps):
+            self._qps[k], self._dims[k] = qp, dims
+        else:
+            self._qps.append(qp)
+            self._dims.append(dims)
+        return qp, False
+
+    def solve_problem(self, problem: HierarchyProblem) -> Solution:
+        t0 = time.perf_counter()
+        n = problem.n
+        rows = problem.limits
+        C = rows.G
+        u = rows.h
+        lo = np.full(rows.size, -np.inf)
+        reg = self.regularization * np.eye(n)
+        x_prev = np.zeros(n)
+        eq_rows: list[Vec] = []
+        status: list[str] = []
+        for k, (J, v) in enumerate(zip(problem.jacobians, problem.velocities, strict=True)):
+            H = J.T @ J + reg
+            g = -J.T @ v
+            A = np.vstack(eq_rows) if eq_rows else np.zeros((0, n))
+            b = A @ x_prev
+            qp, warm = self._qp(k, n, A.shape[0], rows.size)
+            Aq, bq = (A, b) if A.shape[0] else (None, None)
+            Cq, lq, uq = (C, lo, u) if rows.size else (None, None, None)
+            if warm:
+                qp.update(H=H, g=g, A=Aq, b=bq, C=Cq, l=lq, u=uq, update_preconditioner=True)
+            else:
+                qp.init(H, g, Aq, bq, Cq, lq, uq)
+                qp.settings.initial_guess = _PQP.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+            qp.solve()
+            x = np.asarray(qp.results.x, dtype=float)
+            st = _STATUS.get(qp.results.info.status, str(qp.results.info.status))
+            if x.shape != (n,) or not np.all(np.isfinite(x)):
+                x = x_prev
+                st = "failed"
+            status.append(st)
+            x_prev = x.copy()
+            eq_rows.append(J)
+        xi = x_prev
+        return Solution(
+            xi,
+            _residuals(problem, xi),
+            active_rows(rows, xi),
+            tuple(status),
+            time.perf_counter() - t0,
+        )
+
+
+def make_solver(name: str, **options) -> Solver:
+    """`"pinv"` -> PinvSolver(**options), `"hqp"` -> HqpSolver(**options)."""
+    if name == "pinv":
+        return PinvSolver(**options)
+    if name == "hqp":
+        return HqpSolver(**options)
+    raise InvalidValue(f"hierarchy must be 'hqp' or 'pinv', got {name!r}")

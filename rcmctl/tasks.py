@@ -1,0 +1,209 @@
+"""Tasks on xi = [q; lambda] (pink style): one small class per task.
+
+Every task has a value f(xi) and a target; it exposes
+
+    error(state)    e = target - f(xi)            (m,)
+    jacobian(state) J = d f / d xi_dot            (m, nv + 1)   so that  e_dot = -J xi_dot
+    velocity(state) v = K e  (norm-saturated)     (m,)
+
+and a hierarchy imposes J xi_dot = v (paper Sec. IV-C: v = K e), so that e_dot = -K e.
+Tasks never see the solver; solvers see only (J, v) (`stack`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import ArrayLike, NDArray
+
+from rcmctl import _validate
+from rcmctl.errors import InvalidShape, InvalidValue
+from rcmctl.rcm import skew
+from rcmctl.state import ControlState
+
+Vec = NDArray[np.float64]
+
+
+def _positive(name: str, value: float) -> float:
+    value = _validate.scalar(name, value)
+    if value <= 0:
+        raise InvalidValue(f"{name} must be > 0, got {value}")
+    return value
+
+
+def rotation_matrix(name: str, R: ArrayLike) -> Vec:
+    """Validate a rotation matrix (3, 3): finite, orthonormal, det +1. Returns a copy."""
+    M = np.array(R, dtype=float, copy=True)
+    if M.shape != (3, 3):
+        raise InvalidShape(name, (3, 3), M.shape)
+    if not np.all(np.isfinite(M)):
+        raise InvalidValue(f"{name} must be finite, got {M.tolist()}")
+    if np.linalg.norm(M.T @ M - np.eye(3)) > 1e-6 or np.linalg.det(M) < 0:
+        raise InvalidValue(f"{name} must be a rotation matrix (R^T R = I, det R = 1), got {M}")
+    return M
+
+
+class Task:
+    """Base class: gain K [1/s] and an optional saturation of ||v|| (max_speed)."""
+
+    name = "task"
+
+    def __init__(self, gain: float, max_speed: float | None = None):
+        self.gain = _positive(f"{self.name} gain", gain)
+        self.max_speed = None if max_speed is None else _positive("max_speed", max_speed)
+
+    def error(self, state: ControlState) -> Vec:
+        raise NotImplementedError
+
+    def jacobian(self, state: ControlState) -> Vec:
+        raise NotImplementedError
+
+    def velocity(self, state: ControlState) -> Vec:
+        """v = K e, scaled down to ||v|| <= max_speed when a saturation is set."""
+        v = self.gain * self.error(state)
+        if self.max_speed is not None:
+            norm = float(np.linalg.norm(v))
+            if norm > self.max_speed:
+                v *= self.max_speed / norm
+        return v
+
+
+class RcmTask(Task):
+    """RCM: e = p_trocar - p_rcm(q, lambda) (3,), J = J_rcm (3, nv + 1) (paper Sec. IV-A).
+
+    p_rcm = p_ee + lambda (p_cam - p_ee); J_rcm = [(1 - lambda) J_p_ee + lambda J_p_cam,
+    p_cam - p_ee].
+    """
+
+    name = "rcm"
+
+    def __init__(self, p_trocar: ArrayLike, gain: float = 100.0):
+        super().__init__(gain)
+        self.p_trocar = _validate.vector("p_trocar", p_trocar, 3)
+
+    def error(self, state: ControlState) -> Vec:
+        return self.p_trocar - state.p_rcm
+
+    def jacobian(self, state: ControlState) -> Vec:
+        return state.J_rcm
+
+
+class OrientationTask(Task):
+    """Camera orientation toward R_des.
+
+    Full (3 rows): e = log(R_des R_cam^T) (world-frame rotation vector), and with
+    R_cam_dot = [omega]x R_cam, e_dot = -Jlog(R_des R_cam^T) omega, so
+    J = Jlog(R_des R_cam^T) [J_omega, 0] (Jlog: pinocchio's right Jacobian inverse of log3).
+
+    Axis only (2 rows; roll about the optical axis left free): with a the optical axis
+    and a_des = R_des e_z, e = T^T (a x a_des), T = R_des[:, :2]; e_dot = -J xi_dot with
+    J = -T^T [a_des]x [a]x [J_omega, 0].
+    """
+
+    name = "orientation"
+
+    def __init__(
+        self,
+        R_des: ArrayLike,
+        gain: float = 5.0,
+        axis_only: bool = False,
+        max_speed: float | None = 1.0,
+    ):
+        super().__init__(gain, max_speed)
+        self.axis_only = bool(axis_only)
+        self.R_des = rotation_matrix("R_des", R_des)
+
+    def set_target(self, R_des: ArrayLike) -> None:
+        self.R_des = rotation_matrix("R_des", R_des)
+
+    @property
+    def rows(self) -> int:
+        return 2 if self.axis_only else 3
+
+    def error(self, state: ControlState) -> Vec:
+        R = state.kinematics.R_cam_world
+        if self.axis_only:
+            a, a_des = R[:, 2], self.R_des[:, 2]
+            return self.R_des[:, :2].T @ np.cross(a, a_des)
+        return np.asarray(pin.log3(self.R_des @ R.T))
+
+    def jacobian(self, state: ControlState) -> Vec:
+        R = state.kinematics.R_cam_world
+        J_w = state.J_omega_xi
+        if self.axis_only:
+            a, a_des = R[:, 2], self.R_des[:, 2]
+            return -self.R_des[:, :2].T @ skew(a_des) @ skew(a) @ J_w
+        return np.asarray(pin.Jlog3(self.R_des @ R.T)) @ J_w
+
+    def angle(self, state: ControlState) -> float:
+        """Rotation angle [rad] from the camera orientation to R_des (axis angle if axis_only)."""
+        R = state.kinematics.R_cam_world
+        if self.axis_only:
+            c = float(np.clip(R[:, 2] @ self.R_des[:, 2], -1.0, 1.0))
+            return float(np.arccos(c))
+        return float(np.linalg.norm(pin.log3(self.R_des @ R.T)))
+
+
+class InsertionTask(Task):
+    """Insertion: e = lambda_target - lambda (1,), J = [0 ... 0, 1] (1, nv + 1) (paper e_s)."""
+
+    name = "insertion"
+
+    def __init__(self, lambda_target: float, gain: float = 5.0):
+        super().__init__(gain)
+        self.lambda_target = _validate.scalar("lambda_target", lambda_target)
+
+    def set_target(self, lambda_target: float) -> None:
+        self.lambda_target = _validate.scalar("lambda_target", lambda_target)
+
+    def error(self, state: ControlState) -> Vec:
+        return np.array([self.lambda_target - state.lam])
+
+    def jacobian(self, state: ControlState) -> Vec:
+        J = np.zeros((1, state.n))
+        J[0, -1] = 1.0
+        return J
+
+
+class PostureTask(Task):
+    """Posture toward a reference q_ref (e.g. q*): e = q_ref (-) q (nv,), J = [I, 0].
+
+    (-) is pinocchio.difference, so continuous joints take the short way round; the
+    derivative of q_ref (-) q with respect to v is exactly -I for revolute, prismatic and
+    continuous joints.
+    """
+
+    name = "posture"
+
+    def __init__(self, robot_model: pin.Model, q_ref: ArrayLike, gain: float = 2.0):
+        super().__init__(gain)
+        self.model = robot_model
+        self.q_ref = _validate.vector("q_ref", q_ref, robot_model.nq)
+
+    def set_target(self, q_ref: ArrayLike) -> None:
+        self.q_ref = _validate.vector("q_ref", q_ref, self.model.nq)
+
+    def error(self, state: ControlState) -> Vec:
+        return np.asarray(pin.difference(self.model, state.q, self.q_ref))
+
+    def jacobian(self, state: ControlState) -> Vec:
+        J = np.zeros((state.nv, state.n))
+        J[:, : state.nv] = np.eye(state.nv)
+        return J
+
+
+Level = Sequence[Task]
+
+
+def stack(level: Level, state: ControlState) -> tuple[Vec, Vec]:
+    """(J, v) of one priority level: the tasks' rows stacked, J (m, nv + 1), v (m,)."""
+    if len(level) == 0:
+        raise InvalidValue("a priority level needs at least one task, got an empty level")
+    if len(level) == 1:
+        return level[0].jacobian(state), level[0].velocity(state)
+    return (
+        np.vstack([t.jacobian(state) for t in level]),
+        np.concatenate([t.velocity(state) for t in level]),
+    )

@@ -1,0 +1,146 @@
+"""Limits G xi_dot <= h: rows against finite differences and their damper semantics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rcmctl.collision import CollisionChecker
+from rcmctl.errors import InvalidValue
+from rcmctl.limits import (
+    CollisionLimit,
+    InsertionLimit,
+    JointPositionLimit,
+    VelocityLimit,
+    active_rows,
+    stack_limits,
+)
+from rcmctl.problem import Obstacle, Problem
+from rcmctl.state import ControlState
+
+from .conftest import make_kinematics, random_configurations
+
+
+@pytest.fixture(scope="module")
+def panda():
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    return problem, kin
+
+
+def test_collision_rows_match_distance_finite_differences(panda):
+    _, kin = panda
+    rng = np.random.default_rng(0)
+    obstacles = [
+        Obstacle("ball", "sphere", (0.08,), (0.45, 0.1, 0.45)),
+        Obstacle("slab", "box", (0.6, 0.6, 0.05), (0.4, 0.0, 0.2), (0.1, 0.2, 0.0)),
+        Obstacle("rod", "capsule", (0.03, 0.3), (0.3, -0.2, 0.5)),
+    ]
+    checker = CollisionChecker(kin.robot, obstacles)
+    eps = 1e-6
+    checked = 0
+    for q in random_configurations(kin, 6, seed=1):
+        state = ControlState(kin, q, 0.7)
+        for d in checker.distances(state, all_pairs=True):
+            if d.distance < 0.01:  # witness points of penetrating pairs are not smooth
+                continue
+            v = rng.normal(size=kin.nv + 1)
+            dist = {}
+            for sign in (1, -1):
+                s = ControlState(kin, kin.robot.integrate(q, v[:-1], sign * eps), 0.7)
+                dist[sign] = {x.pair: x.distance for x in checker.distances(s, all_pairs=True)}
+            fd = (dist[1][d.pair] - dist[-1][d.pair]) / (2 * eps)
+            assert (d.jacobian @ v)[0] == pytest.approx(fd, abs=1e-4 * (1 + abs(fd)))
+            checked += 1
+    assert checked > 50
+
+
+def test_broad_phase_keeps_every_pair_within_influence(panda):
+    problem, kin = panda
+    checker = CollisionChecker(kin.robot, problem.obstacles, d_influence=0.1)
+    for q in random_configurations(kin, 10, seed=5):
+        state = ControlState(kin, q, 0.7)
+        near = {d.pair for d in checker.distances(state)}
+        for d in checker.distances(state, all_pairs=True):
+            if d.distance <= 0.1:
+                assert d.pair in near
+
+
+def test_collision_limit_row_is_the_velocity_damper(panda):
+    _, kin = panda
+    q = problem_q0(panda)
+    state = ControlState(kin, q, 0.7)
+    ball = Obstacle(
+        "ball", "sphere", (0.05,), tuple(state.kinematics.p_ee + np.array([0.0, 0.0, 0.12]))
+    )
+    checker = CollisionChecker(kin.robot, [ball], d_influence=0.2)
+    lim = CollisionLimit(checker, d_safe=0.02, dt=1e-3, gain=0.5, max_pairs=4)
+    rows = lim.rows(state)
+    assert rows.size == 4
+    ds = checker.distances(state)
+    for i, d in enumerate(ds[:4]):
+        np.testing.assert_allclose(rows.G[i], -d.jacobian[0])
+        assert rows.h[i] == pytest.approx(max(0.5 * (d.distance - 0.02) / 1e-3, -0.05))
+
+
+def problem_q0(panda):
+    problem, kin = panda
+    return problem.q0_configuration(kin.robot)
+
+
+def test_joint_position_damper_never_crosses_the_bound():
+    kin = make_kinematics("panda")
+    robot = kin.robot
+    lim = JointPositionLimit(robot, dt=1e-3, gain=0.5)
+    theta = robot.angles(robot.neutral())
+    theta[3] = robot.upper[3] - 0.01
+    q = robot.configuration(theta)
+    for _ in range(200):  # push joint 3 up as hard as the rows allow
+        rows = lim.rows(ControlState(kin, q, 0.5))
+        i = rows.labels.index("joint_position:panda_joint4:upper")
+        v = np.zeros(robot.nv)
+        v[3] = rows.h[i]
+        q = robot.integrate(q, v, 1e-3)
+        assert robot.angles(q)[3] <= robot.upper[3]
+    assert robot.angles(q)[3] > robot.upper[3] - 1e-6
+
+
+def test_violated_bounds_stay_feasible():
+    kin = make_kinematics("panda")
+    robot = kin.robot
+    theta = robot.angles(robot.neutral())
+    theta[0] = robot.upper[0] + 0.1
+    state = ControlState(kin, robot.configuration(theta), 0.1)
+    rows = stack_limits(
+        [JointPositionLimit(robot, 1e-3), InsertionLimit(0.3, 0.9, robot.nv, 1e-3)], state
+    )
+    assert np.all(rows.h >= 0.0)  # xi_dot = 0 is always feasible
+    xi = np.zeros(robot.nv + 1)
+    xi[0] = 1.0
+    assert "joint_position:panda_joint1:upper" in active_rows(rows, xi)
+
+
+def test_velocity_and_insertion_rows():
+    kin = make_kinematics("xarm7")
+    robot = kin.robot
+    state = ControlState(kin, robot.neutral(), 0.8)
+    rows = VelocityLimit(robot, scale=0.5, lambda_rate=0.2).rows(state)
+    n = robot.nv + 1
+    assert rows.G.shape == (2 * n, n)
+    np.testing.assert_allclose(rows.h[:n], np.append(0.5 * robot.velocity_limit, 0.2))
+    ins = InsertionLimit(0.3, 0.9, robot.nv, dt=1e-3, gain=0.5).rows(state)
+    np.testing.assert_allclose(ins.h, [0.5 * 0.1 / 1e-3, 0.5 * 0.5 / 1e-3])
+
+
+def test_bad_limit_settings_raise():
+    kin = make_kinematics("panda")
+    with pytest.raises(InvalidValue, match="dt"):
+        JointPositionLimit(kin.robot, dt=0.0)
+    with pytest.raises(InvalidValue, match="joint_margin"):
+        JointPositionLimit(kin.robot, dt=1e-3, margin=5.0)
+    with pytest.raises(InvalidValue, match="lambda_min < lambda_max"):
+        InsertionLimit(0.9, 0.3, 7, 1e-3)
+    with pytest.raises(InvalidValue, match="d_influence"):
+        CollisionChecker(kin.robot, [], d_influence=-1.0)
+    with pytest.raises(InvalidValue, match="exclude"):
+        CollisionChecker(kin.robot, [], exclude=["nope"])
