@@ -99,3 +99,11 @@ class PointBehindCamera(RcmctlError, ValueError):
 
 class InfeasibleProblem(RcmctlError):
     """No configuration satisfying the constraints was found."""
+
+
+class SimError(RcmctlError):
+    """The MuJoCo testbed cannot build or run a scene (bad scene setting, unreadable mesh)."""
+
+
+class RenderUnavailable(SimError):
+    """No OpenGL context can be made for offscreen rendering (MUJOCO_GL, drivers)."""
