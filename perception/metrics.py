@@ -136,7 +136,12 @@ def nce_curve(errors_px: list[np.ndarray], diagonals: list[float], bins: int = 1
         b = np.minimum((progress * bins).astype(int), bins - 1)
         nce = np.asarray(err, float) / diag
         per_video.append([nce[b == k].mean() if np.any(b == k) else np.nan for k in range(bins)])
-    return np.nanmean(np.array(per_video, float), axis=0) if per_video else np.full(bins, np.nan)
+    if not per_video:
+        return np.full(bins, np.nan)
+    table = np.array(per_video, float)
+    counts = np.isfinite(table).sum(axis=0)
+    sums = np.where(np.isfinite(table), table, 0.0).sum(axis=0)
+    return np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
 
 
 def temporal_instability(pred_center: np.ndarray, gt_center: np.ndarray, diagonal: float) -> float:

@@ -1,0 +1,7 @@
+"""Entry point of `python -m perception`."""
+
+import sys
+
+from perception.cli import main
+
+sys.exit(main())

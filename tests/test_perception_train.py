@@ -1,0 +1,260 @@
+"""Two-stage training: loss decreases, resume continues, DDP with 2 gloo processes, CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from perception.checkpoint import load_model, read_checkpoint
+from perception.config import LossWeights, SurgLATConfig
+from perception.data.arrays import load_split
+from perception.data.synthetic import SyntheticConfig, write_split
+from perception.losses import surglat_loss
+from perception.train import STAGE1, STAGE2, TrainConfig, train
+
+REPO = Path(__file__).resolve().parents[1]
+MODEL = SurgLATConfig(
+    input_size=32,
+    grid=8,
+    embed_dim=16,
+    hidden_dim=16,
+    num_heads=2,
+    num_evidence_tokens=4,
+    num_state_tokens=2,
+    short_cache=4,
+    long_cache=8,
+    num_prototypes=2,
+    heatmap_size=8,
+)
+ENCODER = {"type": "cnn", "input_size": 32, "embed_dim": 16, "depth": 2, "width": 8}
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    cfg = SyntheticConfig(width=48, height=40, frames_min=20, frames_max=24)
+    write_split(root, "train", 3, seed=3, cfg=cfg)
+    return root
+
+
+def _cfg(data, out, **stage1) -> TrainConfig:
+    return TrainConfig(
+        data_root=str(data),
+        out_dir=str(out),
+        model=MODEL,
+        encoder=ENCODER,
+        stage1=replace(STAGE1, seq_len=8, lr=3e-3, batch_size=2, warmup_steps=0, **stage1),
+        stage2=replace(
+            STAGE2, epochs=1, seq_len=8, lr=1e-3, batch_size=2, warmup_steps=0, max_steps=3
+        ),
+        num_threads=1,
+        checkpoint_every=2,
+    )
+
+
+def _clip_loss(model, data) -> float:
+    videos, _ = load_split(data, "train", 32)
+    v = videos[0]
+    x = torch.from_numpy(v.images[:16]).permute(0, 3, 1, 2).float().div(255).unsqueeze(0)
+    with torch.no_grad():
+        out, _ = model.eval()(x)
+    c = torch.from_numpy(v.centers[:16]).float().unsqueeze(0)
+    s = torch.from_numpy(v.sizes[:16]).float().unsqueeze(0)
+    return float(surglat_loss(out, c, s, torch.ones(1, 16, dtype=torch.bool), LossWeights()).total)
+
+
+def test_training_reduces_loss_and_writes_artifacts(data, tmp_path):
+    cfg = _cfg(data, tmp_path / "run", epochs=6, max_steps=30)
+    path = train(cfg)
+    assert path == tmp_path / "run" / "model.pt"
+    assert (tmp_path / "run" / "last.pt").is_file()
+    log = (tmp_path / "run" / "train.log").read_text()
+    assert "stage 2 epoch 0" in log and "done in" in log
+    trained = load_model(path)
+    torch.manual_seed(cfg.seed)
+    from perception.checkpoint import build_encoder
+    from perception.model import SurgLAT
+
+    initial = SurgLAT(build_encoder(ENCODER), MODEL)  # same seed -> the run's initial weights
+    assert _clip_loss(trained, data) < 0.8 * _clip_loss(initial, data)
+    meta = read_checkpoint(path)["extra"]
+    assert meta["global_steps"] == 33 and meta["videos"] == 3 and meta["train_time_s"] > 0
+
+
+def test_resume_continues_from_last_checkpoint(data, tmp_path):
+    out = tmp_path / "run"
+    train(_cfg(data, out, epochs=1, max_steps=4))
+    first = read_checkpoint(out / "model.pt")["extra"]["global_steps"]
+    assert first == 4 + 3
+    # a longer stage 1 resumed from last.pt (which recorded the end of both stages)
+    resumed = train(_cfg(data, out, epochs=1, max_steps=4), resume=True)
+    assert read_checkpoint(resumed)["extra"]["global_steps"] == first
+    assert "resumed at" in (out / "train.log").read_text()
+
+
+def test_resume_without_checkpoint_names_the_file(data, tmp_path):
+    from perception.errors import WeightsNotFound
+
+    with pytest.raises(WeightsNotFound, match="last.pt"):
+        train(_cfg(data, tmp_path / "empty", epochs=1, max_steps=1), resume=True)
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ, OMP_NUM_THREADS="1", HF_HUB_OFFLINE="1")
+    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def test_ddp_two_gloo_processes(data, tmp_path):
+    out = tmp_path / "ddp"
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node=2",
+        "--standalone",
+        "-m",
+        "perception",
+        "train",
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "--encoder",
+        "cnn",
+        "--input-size",
+        "32",
+        "--cnn-depth",
+        "2",
+        "--cnn-width",
+        "8",
+        "--cnn-embed-dim",
+        "16",
+        "--hidden-dim",
+        "16",
+        "--num-heads",
+        "2",
+        "--heatmap-size",
+        "8",
+        "--clip-len",
+        "8",
+        "--seg-len",
+        "8",
+        "--batch-size",
+        "1",
+        "--stage1-epochs",
+        "1",
+        "--stage2-epochs",
+        "1",
+        "--stage1-max-steps",
+        "3",
+        "--stage2-max-steps",
+        "2",
+        "--threads",
+        "1",
+    ]
+    proc = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=240, cwd=REPO)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    log = (out / "train.log").read_text()
+    assert "world size 2" in log
+    meta = read_checkpoint(out / "model.pt")["extra"]
+    assert meta["world_size"] == 2 and meta["global_steps"] == 5
+    assert np.isfinite(_clip_loss(load_model(out / "model.pt"), data))
+
+
+def test_cli_frozen_dinov3_with_cached_tokens(data, tmp_path):
+    from transformers import DINOv3ViTConfig, DINOv3ViTModel
+
+    weights = tmp_path / "dino"
+    DINOv3ViTModel(
+        DINOv3ViTConfig(
+            hidden_size=16,
+            intermediate_size=32,
+            num_hidden_layers=1,
+            num_attention_heads=2,
+            patch_size=8,
+            num_register_tokens=2,
+        )
+    ).save_pretrained(weights)
+    out = tmp_path / "dino_run"
+    from perception.cli import main
+
+    rc = main(
+        [
+            "train",
+            "--data",
+            str(data),
+            "--out",
+            str(out),
+            "--encoder",
+            "dinov3",
+            "--dinov3-dir",
+            str(weights),
+            "--input-size",
+            "32",
+            "--hidden-dim",
+            "16",
+            "--num-heads",
+            "2",
+            "--heatmap-size",
+            "8",
+            "--clip-len",
+            "8",
+            "--seg-len",
+            "8",
+            "--batch-size",
+            "2",
+            "--stage1-epochs",
+            "1",
+            "--stage2-epochs",
+            "1",
+            "--stage1-max-steps",
+            "2",
+            "--stage2-max-steps",
+            "2",
+            "--threads",
+            "1",
+        ]
+    )
+    assert rc == 0
+    payload = read_checkpoint(out / "model.pt")
+    assert not any(k.startswith("encoder.") for k in payload["state_dict"])  # frozen: not stored
+    assert "cached tokens True" in (out / "train.log").read_text()
+    model = load_model(out / "model.pt")
+    assert model.encoder.frozen and model.config.grid == 4
+
+
+def test_cli_reports_missing_dinov3_dir(data, tmp_path, capsys):
+    from perception.cli import main
+
+    rc = main(
+        [
+            "train",
+            "--data",
+            str(data),
+            "--out",
+            str(tmp_path / "x"),
+            "--dinov3-dir",
+            str(tmp_path / "missing"),
+        ]
+    )
+    assert rc == 2
+    assert "missing" in capsys.readouterr().err
+
+
+def test_config_round_trip_in_log(data, tmp_path):
+    cfg = _cfg(data, tmp_path / "r", epochs=1, max_steps=1)
+    train(cfg)
+    line = next(
+        ln for ln in (tmp_path / "r" / "train.log").read_text().splitlines() if " config " in ln
+    )
+    logged = json.loads(line.split(" config ", 1)[1])
+    assert SurgLATConfig.from_dict(logged["model"]) == MODEL
