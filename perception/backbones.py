@@ -96,13 +96,26 @@ class DINOv3Encoder(nn.Module):
             raise WeightsNotFound(
                 path, f"model_type 'dinov3_vit' in {config_file}, got {config.model_type!r}"
             )
+        try:
+            model = DINOv3ViTModel.from_pretrained(path, local_files_only=True)
+        except (OSError, ValueError, RuntimeError) as exc:
+            raise WeightsNotFound(path, f"DINOv3ViTModel weights ({exc})") from exc
+        self._wrap(model, input_size)
+
+    @classmethod
+    def from_model(cls, model: nn.Module, input_size: int = 512) -> DINOv3Encoder:
+        """Wrap an already built `DINOv3ViTModel` (e.g. a random-init one for timing)."""
+        self = cls.__new__(cls)
+        nn.Module.__init__(self)
+        self._wrap(model, input_size)
+        return self
+
+    def _wrap(self, model: nn.Module, input_size: int) -> None:
+        config = model.config
         patch = int(config.patch_size)
         if input_size % patch != 0:
             raise InvalidConfig("input_size", input_size, f"a multiple of the patch size {patch}")
-        try:
-            self.model = DINOv3ViTModel.from_pretrained(path, local_files_only=True)
-        except (OSError, ValueError, RuntimeError) as exc:
-            raise WeightsNotFound(path, f"DINOv3ViTModel weights ({exc})") from exc
+        self.model = model
         self.model.eval()
         for p in self.model.parameters():
             p.requires_grad_(False)
