@@ -73,6 +73,23 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return bench.main(args)
 
 
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from rcmctl import compare
+
+    return compare.main(args)
+
+
+def _cmd_track(args: argparse.Namespace) -> int:
+    from rcmctl import compare
+
+    return compare.track_main(args)
+
+
+_SCENARIO_NAMES = (
+    "trajectory_following, target_reaching, tissue_manipulation, bleeding, depth_change"
+)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rcmctl", description="Laparoscope control under the trocar's RCM constraint."
@@ -103,6 +120,37 @@ def build_parser() -> argparse.ArgumentParser:
         help="timed runs (default 20000 kinematics, 5 solve-init)",
     )
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser(
+        "compare",
+        help="pinv vs hqp vs PlaCo on identical MuJoCo closed-loop scenarios",
+        description="Writes summary.json, summary.md, PNG plots and the episode logs to --out.",
+    )
+    p.add_argument("--problem", default="panda", help="problem TOML file or bundled name")
+    p.add_argument("--scenario", default="all", help=f"'all' or comma-separated: {_SCENARIO_NAMES}")
+    p.add_argument("--methods", default="pinv,hqp,placo", help="comma-separated: pinv, hqp, placo")
+    p.add_argument("--seed", type=int, default=0, help="scenario and perception seed")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds per scenario")
+    p.add_argument("--camera-rate", type=float, default=30.0, help="camera frames per second")
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(func=_cmd_compare)
+
+    p = sub.add_parser(
+        "track",
+        help="one MuJoCo closed-loop run recorded as a laparoscope video",
+        description="Renders the laparoscope view with the target and the image centre drawn.",
+    )
+    p.add_argument("--problem", default="panda", help="problem TOML file or bundled name")
+    p.add_argument("--scenario", default="trajectory_following", help=_SCENARIO_NAMES)
+    p.add_argument("--method", default="hqp", choices=["pinv", "hqp", "placo"])
+    p.add_argument("--video", required=True, help="output video file (.mp4, mp4v codec)")
+    p.add_argument("--seed", type=int, default=0, help="scenario and perception seed")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds")
+    p.add_argument("--camera-rate", type=float, default=30.0, help="camera (and video) fps")
+    p.add_argument("--width", type=int, default=320, help="video width [px]")
+    p.add_argument("--height", type=int, default=240, help="video height [px]")
+    p.add_argument("--log", default=None, help="also save the episode log (.npz)")
+    p.set_defaults(func=_cmd_track)
     return parser
 
 

@@ -4,7 +4,9 @@ Control-rate arrays (one row per tick k, before the physics step of tick k):
     t (N,) [s], q (N, nq) measured configuration (pinocchio coordinates), lam (N,)
     the lambda fed to the controller, q_cmd (N, nq), qdot_cmd (N, nv), lam_cmd (N,),
     rcm_error_ctrl (N,) [m] the controller's own diagnostic, tick_time (N,) [s] wall time
-    of the controller's step, stopped (N,) bool.
+    of the method's step call as the loop sees it, solve_time (N,) [s] the method's own
+    measure of its step (diagnostics.solve_time: state update + tasks + limits + solve),
+    stopped (N,) bool.
 Camera-rate arrays (one row per frame f):
     frame_t (F,) [s], target_world (F, 3), pixel_gt (F, 2) [px] ground-truth projection,
     depth_gt (F,) [m], pixel_obs (F, 2), obs_valid (F,) bool, obs_reason (F,) int
@@ -35,6 +37,7 @@ CONTROL_FIELDS = (
     "lam_cmd",
     "rcm_error_ctrl",
     "tick_time",
+    "solve_time",
     "stopped",
 )
 FRAME_FIELDS = (
@@ -64,6 +67,7 @@ class EpisodeLog:
     lam_cmd: NDArray[np.float64]
     rcm_error_ctrl: NDArray[np.float64]
     tick_time: NDArray[np.float64]
+    solve_time: NDArray[np.float64]
     stopped: NDArray[np.bool_]
     frame_t: NDArray[np.float64]
     target_world: NDArray[np.float64]
@@ -93,6 +97,7 @@ class EpisodeLog:
             lam_cmd=np.zeros(n_ticks, f),
             rcm_error_ctrl=np.zeros(n_ticks, f),
             tick_time=np.zeros(n_ticks, f),
+            solve_time=np.zeros(n_ticks, f),
             stopped=np.zeros(n_ticks, b),
             frame_t=np.zeros(n_frames, f),
             target_world=np.zeros((n_frames, 3), f),

@@ -99,8 +99,9 @@ def episode_summary(log: EpisodeLog, kin: RcmKinematics) -> dict[str, float]:
     the measured q and the controller's lambda), shaft_max_mm (trocar to shaft line),
     center_mean_px, center_final_px, iou_mean, smoothness_mm, limit_violations (ticks
     with a joint beyond its limits), limit_excess_max, min_distance_mm, tick_median_us,
-    tick_p99_us, track_median_ms, valid_fraction, stopped_ticks, depth_error_mean_mm
-    (|camera-frame target depth - working distance|).
+    tick_p99_us (the method's own step time, diagnostics.solve_time), loop_median_us
+    (wall time of the step call in the loop), track_median_ms, valid_fraction,
+    stopped_ticks, depth_error_mean_mm (|camera-frame target depth - working distance|).
     """
     meta = log.meta
     p_trocar = np.asarray(meta["p_trocar"], dtype=float)
@@ -115,7 +116,7 @@ def episode_summary(log: EpisodeLog, kin: RcmKinematics) -> dict[str, float]:
     excess = joint_limit_excess(kin.robot, log.q)
     p_mm = 1e3 * log.p_cam
     wd = float(meta.get("working_distance", np.nan))
-    tick_us = 1e6 * log.tick_time
+    tick_us = 1e6 * log.solve_time
     return {
         "rcm_mean_mm": float(1e3 * rcm.mean()),
         "rcm_max_mm": float(1e3 * rcm.max()),
@@ -131,6 +132,7 @@ def episode_summary(log: EpisodeLog, kin: RcmKinematics) -> dict[str, float]:
         else float("nan"),
         "tick_median_us": float(np.median(tick_us)),
         "tick_p99_us": float(np.percentile(tick_us, 99)),
+        "loop_median_us": float(1e6 * np.median(log.tick_time)),
         "track_median_ms": float(1e3 * np.median(log.track_time)),
         "valid_fraction": float(np.mean(log.obs_valid)),
         "stopped_ticks": int(np.count_nonzero(log.stopped)),

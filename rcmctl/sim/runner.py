@@ -44,7 +44,7 @@ FrameCallback = Callable[[Scene, WorldState, Observation, int], None]
 
 def default_target_factory() -> Callable[[Observation], Any]:
     """Observation -> rcmctl.Target (imported here: the controller is optional for the scene)."""
-    from rcmctl import Target
+    from rcmctl.controller import Target
 
     def make(obs: Observation) -> Any:
         return Target(
@@ -168,6 +168,7 @@ def run_episode(
         log.t[k], log.q[k], log.lam[k] = t, q, lam
         log.q_cmd[k], log.qdot_cmd[k], log.lam_cmd[k] = cmd.q_next, cmd.qdot, cmd.lam_next
         log.rcm_error_ctrl[k] = d.rcm_error
+        log.solve_time[k] = d.solve_time
         log.stopped[k] = d.stopped
         if d.stopped and d.reason != last_reason:
             log.stop_reasons.append(f"t={t:.3f}s: {d.reason}")

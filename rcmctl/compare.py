@@ -1,0 +1,334 @@
+"""`rcmctl compare`: pseudo-inverse vs HQP vs PlaCo on identical closed-loop scenarios.
+
+Every method runs in the same MuJoCo scene (rcmctl.sim), through the same
+scenario (same seed: same instrument motion, occlusions and bleeding) and the
+same oracle perception (same seed: same noise and dropouts per frame). The
+output directory receives
+
+    summary.json, summary.md       per scenario and method: the metrics of
+                                   `rcmctl.sim.metrics.episode_summary`
+    errors_<scenario>.png          RCM / centering error and IoU over time
+    joints_<scenario>.png          joint positions against the limits
+    tick_times.png                 histogram of the controller's tick time
+    trajectories/<scenario>__<method>.npz   the episode logs (`EpisodeLog`)
+
+The metrics are computed from the logged trajectories only, so anyone can
+recompute them from the .npz files (RCM error from the joint logs through
+`RcmKinematics`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rcmctl.errors import SimError
+from rcmctl.problem import Problem
+from rcmctl.sim.log import EpisodeLog
+from rcmctl.sim.metrics import episode_summary
+from rcmctl.sim.oracle import OracleConfig, OraclePerception
+from rcmctl.sim.runner import ClosedLoopMethod, run_episode
+from rcmctl.sim.scenarios import SCENARIOS, make_scenario
+from rcmctl.sim.scene import Scene, SceneConfig
+
+METHODS = ("pinv", "hqp", "placo")
+
+# (key in episode_summary, column header, format)
+COLUMNS = (
+    ("rcm_mean_mm", "RCM mean [mm]", "{:.4f}"),
+    ("rcm_max_mm", "RCM max [mm]", "{:.4f}"),
+    ("center_mean_px", "center mean [px]", "{:.1f}"),
+    ("center_final_px", "center final [px]", "{:.1f}"),
+    ("iou_mean", "IoU", "{:.3f}"),
+    ("smoothness_mm", "smooth. [mm]", "{:.4f}"),
+    ("limit_violations", "limit viol. [ticks]", "{:d}"),
+    ("min_distance_mm", "min dist [mm]", "{:.1f}"),
+    ("tick_median_us", "tick median [us]", "{:.0f}"),
+    ("tick_p99_us", "tick p99 [us]", "{:.0f}"),
+    ("stopped_ticks", "stops [ticks]", "{:d}"),
+)
+
+
+class PeerMethod:
+    """A peer solver driven through the controller's references.
+
+    The controller turns each target into references (`track`, camera rate) and
+    shapes them per tick inside its `step`, which is the only public way to advance
+    them; its command is discarded and the peer solves `step(q, lam, references)`
+    for the same tick. The peer's own `diagnostics.solve_time` is its tick time
+    (the summary's tick columns); the loop's wall time (`loop_median_us`) also
+    contains the reference controller's step.
+    """
+
+    def __init__(self, controller: Any, peer: Any):
+        self.controller = controller
+        self.peer = peer
+
+    def track(self, target: Any, q: Any, lam: float) -> object:
+        return self.controller.track(target, q, lam)
+
+    def step(self, q: Any, lam: float) -> Any:
+        self.controller.step(q, lam)
+        return self.peer.step(q, lam, self.controller.references)
+
+
+def make_method(name: str, problem: Problem, dt: float) -> ClosedLoopMethod:
+    """The closed-loop method `name` ("pinv", "hqp" or "placo") for `problem`."""
+    if name not in METHODS:
+        raise SimError(f"unknown method {name!r}; expected one of {list(METHODS)}")
+    from rcmctl.controller import LaparoscopeController
+
+    if name in ("pinv", "hqp"):
+        return LaparoscopeController.from_problem(problem, hierarchy=name, dt=dt)
+    try:
+        from rcmctl.peers.placo_rcm import PlacoRcmSolver
+    except ImportError as exc:
+        raise SimError(
+            f"method 'placo' needs PlaCo: pip install 'rcmctl[compare]' ({exc})"
+        ) from exc
+    # the controller only provides the references (R_des, lambda_target, posture); pinv is
+    # the cheaper of the two to run alongside
+    ctrl = LaparoscopeController.from_problem(problem, hierarchy="pinv", dt=dt)
+    peer = PlacoRcmSolver(
+        ctrl.kinematics, ctrl.p_trocar, dt, (problem.lambda_min, problem.lambda_max)
+    )
+    return PeerMethod(ctrl, peer)
+
+
+@dataclass(frozen=True)
+class CompareSettings:
+    scenarios: tuple[str, ...]
+    methods: tuple[str, ...] = METHODS
+    seed: int = 0
+    duration: float = 10.0  # [s] per scenario
+    camera_rate: float = 30.0  # [Hz]
+    oracle: OracleConfig = field(default_factory=OracleConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+
+
+def parse_scenarios(spec: str) -> tuple[str, ...]:
+    """'all' or a comma-separated list of scenario names."""
+    if spec == "all":
+        return tuple(SCENARIOS)
+    names = tuple(s.strip() for s in spec.split(",") if s.strip())
+    for n in names:
+        if n not in SCENARIOS:
+            raise SimError(f"unknown scenario {n!r}; expected 'all' or some of {list(SCENARIOS)}")
+    if not names:
+        raise SimError(f"no scenario in {spec!r}; expected 'all' or some of {list(SCENARIOS)}")
+    return names
+
+
+def parse_methods(spec: str) -> tuple[str, ...]:
+    names = tuple(s.strip() for s in spec.split(",") if s.strip())
+    bad = [n for n in names if n not in METHODS]
+    if bad or not names:
+        raise SimError(f"unknown methods {bad or spec!r}; expected some of {list(METHODS)}")
+    return names
+
+
+def run_compare(
+    problem: Problem,
+    settings: CompareSettings,
+    out_dir: str | Path,
+    *,
+    progress: Callable[[str], None] | None = None,
+    command: str = "",
+) -> dict[str, Any]:
+    """Run every (scenario, method) pair, write all outputs to `out_dir`; return the summary."""
+    from rcmctl.sim.plots import plot_errors, plot_joints, plot_tick_times
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    say = progress or (lambda _msg: None)
+    scene = Scene(problem, settings.scene)
+    dt = float(scene.model.opt.timestep)
+    results: dict[str, dict[str, dict[str, Any]]] = {}
+    files: dict[str, dict[str, str]] = {}
+    per_method: dict[str, list[EpisodeLog]] = {m: [] for m in settings.methods}
+    plots: list[str] = []
+    for sc_name in settings.scenarios:
+        scenario = make_scenario(
+            sc_name, scene.anatomy, seed=settings.seed, duration=settings.duration
+        )
+        logs: dict[str, EpisodeLog] = {}
+        for m in settings.methods:
+            method = make_method(m, problem, dt)
+            oracle = OraclePerception(
+                scene.intrinsics,
+                settings.oracle,
+                seed=settings.seed,
+                working_distance=scene.config.working_distance,
+            )
+            t0 = time.perf_counter()
+            log = run_episode(
+                scene, scenario, method, oracle, method_name=m, camera_rate=settings.camera_rate
+            )
+            wall = time.perf_counter() - t0
+            rel = f"trajectories/{sc_name}__{m}.npz"
+            log.save(out / rel)
+            summary = episode_summary(log, scene.kin)
+            summary["wall_s"] = wall
+            summary["stop_reasons"] = log.stop_reasons[:5]
+            results.setdefault(sc_name, {})[m] = summary
+            files.setdefault(sc_name, {})[m] = rel
+            logs[m] = log
+            per_method[m].append(log)
+            say(
+                f"{sc_name:<22s} {m:<6s} RCM max {summary['rcm_max_mm']:.3f} mm, "
+                f"center final {summary['center_final_px']:.1f} px, "
+                f"IoU {summary['iou_mean']:.3f}, tick median {summary['tick_median_us']:.0f} us "
+                f"({wall:.1f} s)"
+            )
+        title = f"{problem.name}: {sc_name} (seed {settings.seed})"
+        plots.append(plot_errors(logs, scene.kin, out / f"errors_{sc_name}.png", title).name)
+        plots.append(plot_joints(logs, scene.kin, out / f"joints_{sc_name}.png", title).name)
+    plots.append(
+        plot_tick_times(per_method, out / "tick_times.png", f"{problem.name}: tick times").name
+    )
+    summary_all = {
+        "command": command,
+        "problem": str(problem.source) if problem.source else problem.name,
+        "problem_name": problem.name,
+        "seed": settings.seed,
+        "duration_s": settings.duration,
+        "camera_rate_hz": settings.camera_rate,
+        "dt_s": dt,
+        "oracle": vars(settings.oracle),
+        "scenarios": list(settings.scenarios),
+        "methods": list(settings.methods),
+        "machine": f"{platform.machine()} {platform.processor()}, python "
+        f"{platform.python_version()}",
+        "results": results,
+        "trajectories": files,
+        "plots": plots,
+    }
+    (out / "summary.json").write_text(json.dumps(summary_all, indent=2, allow_nan=True) + "\n")
+    (out / "summary.md").write_text(summary_markdown(summary_all))
+    return summary_all
+
+
+def _fmt(value: Any, fmt: str) -> str:
+    if isinstance(value, float) and value != value:  # NaN
+        return "n/a"
+    return fmt.format(value)
+
+
+def summary_table(summary: dict[str, Any]) -> str:
+    """The Markdown table of a compare summary (one row per scenario and method)."""
+    head = "| scenario | method | " + " | ".join(c[1] for c in COLUMNS) + " |"
+    sep = "|---|---|" + "---:|" * len(COLUMNS)
+    rows = [head, sep]
+    for sc, per in summary["results"].items():
+        for m, r in per.items():
+            cells = " | ".join(_fmt(r[k], f) for k, _, f in COLUMNS)
+            rows.append(f"| {sc} | {m} | {cells} |")
+    return "\n".join(rows) + "\n"
+
+
+def summary_markdown(summary: dict[str, Any]) -> str:
+    lines = [
+        f"# rcmctl compare: {summary['problem_name']}",
+        "",
+        f"Command: `{summary['command']}`" if summary["command"] else "",
+        "",
+        f"Problem `{summary['problem']}`, seed {summary['seed']}, "
+        f"{summary['duration_s']:g} s per scenario, physics and control at "
+        f"{1.0 / summary['dt_s']:.0f} Hz, camera {summary['camera_rate_hz']:g} Hz; "
+        f"{summary['machine']}.",
+        "",
+        "RCM error: ||p_trocar - p_rcm(q, lambda)|| from the measured joints and the "
+        "controller's lambda. Centering error and center-reference IoU (ROI box of 1/3 of "
+        "the image) of the ground-truth target at camera frames. Smoothness: mean "
+        "||p_{t+1} - 2 p_t + p_{t-1}|| of the camera position at camera frames. Limit "
+        "violations: control ticks with a joint beyond its position limits. Min dist: "
+        "robot links (scope excluded) to the obstacles. Tick: wall time of one controller "
+        "step.",
+        "",
+        summary_table(summary),
+        "Plots: " + ", ".join(f"[{p}]({p})" for p in summary["plots"]),
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Entry point of `rcmctl compare` (arguments from rcmctl.cli)."""
+    problem = Problem.load(args.problem)
+    if not (args.duration > 0):
+        raise SimError(f"--duration must be > 0 [s], got {args.duration}")
+    settings = CompareSettings(
+        scenarios=parse_scenarios(args.scenario),
+        methods=parse_methods(args.methods),
+        seed=int(args.seed),
+        duration=float(args.duration),
+        camera_rate=float(args.camera_rate),
+    )
+    command = " ".join(
+        [
+            "rcmctl compare",
+            f"--problem {args.problem}",
+            f"--scenario {args.scenario}",
+            f"--methods {args.methods}",
+            f"--seed {args.seed}",
+            f"--duration {args.duration:g}",
+            f"--out {args.out}",
+        ]
+    )
+    summary = run_compare(problem, settings, args.out, progress=print, command=command)
+    print(summary_table(summary), end="")
+    print(f"wrote {Path(args.out) / 'summary.json'} and {len(summary['plots'])} plots")
+    return 0
+
+
+def track_main(args: argparse.Namespace) -> int:
+    """Entry point of `rcmctl track`: one closed-loop run recorded as a video."""
+    from rcmctl.sim.video import VideoRecorder
+
+    problem = Problem.load(args.problem)
+    if args.scenario not in SCENARIOS:
+        raise SimError(f"unknown scenario {args.scenario!r}; expected one of {list(SCENARIOS)}")
+    if not (args.duration > 0):
+        raise SimError(f"--duration must be > 0 [s], got {args.duration}")
+    scene = Scene(problem)
+    dt = float(scene.model.opt.timestep)
+    scenario = make_scenario(
+        args.scenario, scene.anatomy, seed=int(args.seed), duration=float(args.duration)
+    )
+    method = make_method(args.method, problem, dt)
+    oracle = OraclePerception(
+        scene.intrinsics, seed=int(args.seed), working_distance=scene.config.working_distance
+    )
+    with VideoRecorder(
+        scene,
+        args.video,
+        fps=args.camera_rate,
+        width=args.width,
+        height=args.height,
+        label=f"{args.method} {args.scenario}",
+    ) as video:
+        log = run_episode(
+            scene,
+            scenario,
+            method,
+            oracle,
+            method_name=args.method,
+            camera_rate=args.camera_rate,
+            on_frame=video,
+        )
+    if args.log:
+        log.save(args.log)
+    s = episode_summary(log, scene.kin)
+    print(
+        f"{args.scenario} {args.method}: RCM max {s['rcm_max_mm']:.3f} mm, center mean "
+        f"{s['center_mean_px']:.1f} px, final {s['center_final_px']:.1f} px, IoU "
+        f"{s['iou_mean']:.3f}, smoothness {s['smoothness_mm']:.4f} mm"
+    )
+    print(f"wrote {video.frames} frames to {args.video}")
+    return 0
