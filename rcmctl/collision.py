@@ -8,8 +8,9 @@ is skipped: no joint can move it, so no velocity constraint exists for it.
 For each (robot geometry, obstacle) pair, `distances(state)` returns the signed distance
 d [m], the witness points and the unit normal n pointing from the obstacle to the robot,
 with the distance rate d_dot = n^T J_p v, J_p the world-aligned point Jacobian of the
-robot witness point: J_p = J_lin(joint) - [p - p_joint]x J_ang(joint). A cheap
-bounding-sphere test skips pairs farther than `d_influence` before calling Coal.
+robot witness point: J_p = J_lin(joint) - [p - p_joint]x J_ang(joint). A bounding-sphere
+broad phase skips pairs farther than `d_influence` before calling Coal, and is itself
+reused while the robot provably cannot have closed the smallest skipped margin.
 """
 
 from __future__ import annotations
@@ -125,11 +126,31 @@ class CollisionChecker:
             self._obs_tf.append(coal.Transform3s(R, p))
             self._obs_R.append(R)
             self._obs_p.append(p)
+        # broad phase: one bounding sphere per geometry, grouped by parent joint
         self._joints = sorted({g.joint for g in self.geoms})
-        slot = {j: i for i, j in enumerate(self._joints)}
-        self._geom_slot = np.array([slot[g.joint] for g in self.geoms], dtype=int)
-        self._centers_joint = np.array([g.center_joint for g in self.geoms]).reshape(-1, 3)
-        self._radii = np.array([g.radius for g in self.geoms])
+        self._joint_geoms = [
+            np.array([i for i, g in enumerate(self.geoms) if g.joint == j]) for j in self._joints
+        ]
+        self._geom_centers = [
+            np.array([self.geoms[i].center_joint for i in ids]) for ids in self._joint_geoms
+        ]
+        self._geom_radii = np.array([g.radius for g in self.geoms])
+        self._half = [0.5 * np.asarray(o.size, dtype=float) for o in self.obstacles]
+        # Upper bound of how far any robot point moves per unit of ||dq||_1 (a point at
+        # distance r from a joint axis moves r |dq_i|): the sum of the joint offsets plus
+        # the farthest geometry from its joint, at least 1 (prismatic joints).
+        model = robot.model
+        chain = sum(
+            float(np.linalg.norm(model.jointPlacements[j].translation))
+            for j in range(1, model.njoints)
+        )
+        far = max(
+            (float(np.linalg.norm(g.center_joint)) + g.radius for g in self.geoms), default=0.0
+        )
+        self._reach = max(chain + far, 1.0)
+        self._q_broad: Vec | None = None
+        self._near = np.zeros((len(self.geoms), len(self.obstacles)), dtype=bool)
+        self._slack = -1.0
         self._request = coal.DistanceRequest()
         self._result = coal.DistanceResult()
 
@@ -138,22 +159,51 @@ class CollisionChecker:
         """Every (robot geometry, obstacle) pair name, in a fixed order."""
         return [f"{g.name}|{o.name}" for g in self.geoms for o in self.obstacles]
 
-    def _lower_bounds(self, centers: Vec) -> Vec:
-        """(n_geoms, n_obstacles) lower bounds of the pair distances from bounding spheres.
+    def _lower_bounds(self, centers: Vec, radii: Vec) -> Vec:
+        """(n, n_obstacles) lower bounds of the sphere-obstacle distances.
 
-        Exact signed-distance of a box for box obstacles, bounding spheres otherwise.
+        Exact signed distance of a box for box obstacles, bounding spheres otherwise.
         """
         out = np.empty((centers.shape[0], len(self.obstacles)))
         for k, o in enumerate(self.obstacles):
             local = (centers - self._obs_p[k]) @ self._obs_R[k]
             if o.shape == "box":
-                outside = np.maximum(np.abs(local) - 0.5 * np.asarray(o.size), 0.0)
+                outside = np.maximum(np.abs(local) - self._half[k], 0.0)
                 out[:, k] = np.sqrt(np.einsum("ij,ij->i", outside, outside))
             else:
                 s = o.size
-                r_obs = s[0] if o.shape == "sphere" else float(np.hypot(s[0] + 0.5 * s[1], s[0]))
+                if o.shape == "sphere":
+                    r_obs = s[0]
+                elif o.shape == "capsule":
+                    r_obs = s[0] + 0.5 * s[1]
+                else:  # cylinder
+                    r_obs = float(np.hypot(s[0], 0.5 * s[1]))
                 out[:, k] = np.linalg.norm(local, axis=1) - r_obs
-        return out - self._radii[:, None]
+        return out - radii[:, None]
+
+    def _broad_phase(self, state: ControlState) -> Vec:
+        """(n_geoms, n_obstacles) mask of the pairs that may be within d_influence.
+
+        Recomputed only when the robot may have moved enough since the last broad phase
+        to bring a skipped pair within d_influence: with the smallest skipped margin
+        m = min(lower bound - d_influence) and ||q (-) q_broad||_1 reach < m, every
+        skipped pair is still farther than d_influence (conservative, no false skip).
+        """
+        data = self.robot.data
+        if self._q_broad is not None:
+            dq = pin.difference(self.robot.model, self._q_broad, state.q)
+            if float(np.abs(dq).sum()) * self._reach < self._slack:
+                return self._near
+        centers = np.empty((len(self.geoms), 3))
+        for j, ids, c in zip(self._joints, self._joint_geoms, self._geom_centers, strict=True):
+            M = data.oMi[j]
+            centers[ids] = c @ M.rotation.T + M.translation
+        lb = self._lower_bounds(centers, self._geom_radii)
+        self._near = lb <= self.d_influence
+        skipped = lb[~self._near]
+        self._slack = float(skipped.min() - self.d_influence) if skipped.size else np.inf
+        self._q_broad = state.q.copy()
+        return self._near
 
     def distances(self, state: ControlState, all_pairs: bool = False) -> list[Distance]:
         """Pairs within `d_influence` (every pair with `all_pairs`), sorted by distance.
@@ -169,12 +219,10 @@ class CollisionChecker:
         if all_pairs:
             near = np.ones((len(self.geoms), len(self.obstacles)), dtype=bool)
         else:
-            R = np.array([data.oMi[j].rotation for j in self._joints])
-            p = np.array([data.oMi[j].translation for j in self._joints])
-            slot = self._geom_slot
-            centers = np.einsum("gij,gj->gi", R[slot], self._centers_joint) + p[slot]
-            near = self._lower_bounds(centers) <= self.d_influence
-        for gi in np.flatnonzero(near.any(axis=1)):
+            near = self._broad_phase(state)
+        rows = np.flatnonzero(near.any(axis=1))
+        joint_jac: dict[int, Vec] = {}
+        for gi in rows:
             g = self.geoms[gi]
             oMi = data.oMi[g.joint]
             oMg = oMi * g.placement
@@ -192,7 +240,9 @@ class CollisionChecker:
                 if not np.isfinite(nn) or nn < 1e-12:
                     continue
                 normal /= nn
-                Jj = pin.getJointJacobian(model, data, g.joint, _LWA)
+                Jj = joint_jac.get(g.joint)
+                if Jj is None:
+                    Jj = joint_jac[g.joint] = pin.getJointJacobian(model, data, g.joint, _LWA)
                 J_p = Jj[:3] - skew(p1 - oMi.translation) @ Jj[3:]
                 J = np.zeros((1, n))
                 J[0, : state.nv] = normal @ J_p

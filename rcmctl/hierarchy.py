@@ -25,7 +25,7 @@ import proxsuite
 from numpy.typing import NDArray
 
 from rcmctl.errors import InvalidValue
-from rcmctl.limits import Limit, LimitRows, active_rows, stack_limits
+from rcmctl.limits import Limit, LimitRows, LimitSet, active_rows, stack_limits
 from rcmctl.state import ControlState
 from rcmctl.tasks import Level, stack
 
@@ -53,7 +53,7 @@ class Solution:
         active_limits: labels of the limit rows active or violated at xi_dot.
         status: one status string per level ("solved", "closest_feasible", "failed", ...).
         solve_time: [s] wall time of `solve_problem`.
-        scale: the uniform scale applied to the result (pinv; 1.0 for hqp).
+        scales: per level, the scale applied to its contribution (pinv; empty for hqp).
     """
 
     xi_dot: Vec
@@ -61,7 +61,7 @@ class Solution:
     active_limits: tuple[str, ...]
     status: tuple[str, ...]
     solve_time: float
-    scale: float = 1.0
+    scales: tuple[float, ...] = ()
 
 
 def build(
@@ -75,13 +75,14 @@ def build(
         J, v = stack(level, state)
         Js.append(J)
         vs.append(v)
-    return HierarchyProblem(tuple(Js), tuple(vs), stack_limits(limits, state), state.n)
+    rows = limits.rows(state) if isinstance(limits, LimitSet) else stack_limits(limits, state)
+    return HierarchyProblem(tuple(Js), tuple(vs), rows, state.n)
 
 
 def _residuals(problem: HierarchyProblem, xi: Vec) -> tuple[float, ...]:
     return tuple(
-        float(np.linalg.norm(J @ xi - v))
-        for J, v in zip(problem.jacobians, problem.velocities, strict=True)
+        float(np.sqrt(r @ r))
+        for r in (J @ xi - v for J, v in zip(problem.jacobians, problem.velocities, strict=True))
     )
 
 
@@ -91,7 +92,7 @@ class Solver:
     name = "solver"
 
     def solve(
-        self, levels: Sequence[Level], limits: Sequence[Limit], state: ControlState
+        self, levels: Sequence[Level], limits: Sequence[Limit] | LimitSet, state: ControlState
     ) -> Solution:
         return self.solve_problem(build(levels, limits, state))
 
@@ -102,19 +103,32 @@ class Solver:
         """Forget warm-start data (no-op for stateless solvers)."""
 
 
-def damped_pinv(A: Vec, damping: float, threshold: float, rank_tol: float = 1e-10):
-    """Damped pseudo-inverse A^# (n, m) and an orthonormal basis V_r of A's row space.
+def damped_pinv(A: Vec, damping: float, threshold: float, rank_tol: float = 1e-7):
+    """Damped pseudo-inverse A^# (n, m) and an orthonormal basis V_r (n, r) of A's row space.
 
     Singular-value-dependent damping (Maciejewski & Klein): with A = U S V^T,
     A^# = V diag(s / (s^2 + mu^2)) U^T, mu^2 = damping^2 (1 - (s / threshold)^2) for
-    s < threshold, 0 above; singular values below rank_tol are dropped.
+    s < threshold, 0 above; singular values below rank_tol * max(1, s_max) are dropped.
+    Computed from the symmetric eigen-decomposition A A^T = U S^2 U^T (m <= 7 rows:
+    cheaper than an SVD), with V_r = A^T U_r / s_r and A^# = A^T U diag(1 / (s^2 + mu^2)) U^T.
     """
-    U, s, Vt = np.linalg.svd(A, full_matrices=False)
-    smax = s[0] if s.size else 0.0
-    keep = s > rank_tol * max(1.0, smax)
-    mu2 = np.where(s < threshold, damping**2 * (1.0 - (s / threshold) ** 2), 0.0)
-    inv = np.where(keep, s / (s**2 + mu2 + (~keep)), 0.0)
-    return (Vt.T * inv) @ U.T, Vt[keep].T
+    m = A.shape[0]
+    if m == 1:  # one row: closed form
+        a = A[0]
+        s2 = float(a @ a)
+        s_ = np.sqrt(s2)
+        if s_ <= rank_tol:
+            return np.zeros((A.shape[1], 1)), np.zeros((A.shape[1], 0))
+        mu2 = damping**2 * (1.0 - (s_ / threshold) ** 2) if s_ < threshold else 0.0
+        return (a / (s2 + mu2))[:, None], (a / s_)[:, None]
+    s2, U = np.linalg.eigh(A @ A.T)
+    s2 = np.maximum(s2, 0.0)
+    s_ = np.sqrt(s2)
+    keep = s_ > rank_tol * max(1.0, float(s_[-1]))
+    mu2 = np.where(s_ < threshold, damping**2 * (1.0 - (s_ / threshold) ** 2), 0.0)
+    inv = np.where(keep, 1.0 / np.where(keep, s2 + mu2, 1.0), 0.0)
+    AtU = A.T @ U
+    return (AtU * inv) @ U.T, AtU[:, keep] / s_[keep]
 
 
 class PinvSolver(Solver):
@@ -127,12 +141,16 @@ class PinvSolver(Solver):
         N_k  = N_{k-1} - V_k V_k^T   (V_k: row space of J_k N_{k-1}),
     using N (J N)^# = (J N)^# for the symmetric projector N.
 
-    A projection has no inequalities. Limits are handled only by a uniform scale
-    s in (0, 1] of the result (which keeps the direction, hence the priorities):
-    `limit_mode="velocity"` scales to the velocity-limit rows; `"all"` scales to every
-    row with h >= 0 (position dampers and collisions included: at a bound the whole
-    motion, RCM correction included, stops). Rows still violated are reported in
-    `active_limits`.
+    A projection has no inequalities. Limits are handled only by scaling the levels'
+    contributions dxi_k = xi_k - xi_{k-1} (priority-ordered task scaling): from the
+    highest level down, s_k in [0, 1] is the largest scale with
+    sum_{i<k} s_i dxi_i + s_k dxi_k within the rows, so a secondary task is sacrificed
+    before the RCM correction, and xi_dot = 0 (always feasible for h >= 0) bounds the
+    result. `limit_mode="velocity"` scales to the
+    velocity-limit rows; `"all"` to every row with h >= 0 (position dampers and
+    collisions included: at a bound the motion stops instead of sliding along it, which
+    only a QP can do); `"none"` returns the raw projection. Rows still violated are
+    reported in `active_limits`.
     """
 
     name = "pinv"
@@ -151,6 +169,8 @@ class PinvSolver(Solver):
         self.damping = float(damping)
         self.threshold = float(threshold)
         self.limit_mode = limit_mode
+        self._mask_labels: tuple[str, ...] | None = None
+        self._mask = np.zeros(0, dtype=bool)
 
     def solve_problem(self, problem: HierarchyProblem) -> Solution:
         t0 = time.perf_counter()
@@ -158,24 +178,34 @@ class PinvSolver(Solver):
         xi = np.zeros(n)
         N = np.eye(n)
         status = []
+        parts = []
         for J, v in zip(problem.jacobians, problem.velocities, strict=True):
             A = J @ N
             A_pinv, V = damped_pinv(A, self.damping, self.threshold)
-            xi = xi + A_pinv @ (v - J @ xi)
+            dxi = A_pinv @ (v - J @ xi)
+            xi = xi + dxi
+            parts.append(dxi)
             N = N - V @ V.T
             status.append("solved")
-        scale = 1.0
         rows = problem.limits
+        scales = [1.0] * len(parts)
         if self.limit_mode != "none" and rows.size:
             if self.limit_mode == "velocity":
-                sel = np.array([lab.startswith("velocity:") for lab in rows.labels])
+                if rows.labels is not self._mask_labels:
+                    self._mask = np.array([lab.startswith("velocity:") for lab in rows.labels])
+                    self._mask_labels = rows.labels
+                sel = self._mask
             else:
                 sel = rows.h >= 0.0
-            gx = rows.G @ xi
-            over = sel & (gx > rows.h) & (rows.h >= 0.0)
-            if np.any(over):
-                scale = float(np.clip(np.min(rows.h[over] / gx[over]), 0.0, 1.0))
-                xi = xi * scale
+            G, h = rows.G[sel], rows.h[sel]
+            xi = np.zeros(n)
+            for k, part in enumerate(parts):
+                gd = G @ part
+                room = np.maximum(h - G @ xi, 0.0)
+                over = gd > room
+                if np.any(over):
+                    scales[k] = float(np.clip(np.min(room[over] / gd[over]), 0.0, 1.0))
+                xi = xi + scales[k] * part
         if not np.all(np.isfinite(xi)):
             xi = np.zeros(n)
             status = ["failed"] * len(status)
@@ -185,7 +215,7 @@ class PinvSolver(Solver):
             active_rows(rows, xi),
             tuple(status),
             time.perf_counter() - t0,
-            scale,
+            tuple(scales),
         )
 
 
@@ -219,6 +249,11 @@ class HqpSolver(Solver):
     reports it; if the limits themselves conflict, ProxQP returns the closest feasible
     point (`primal_infeasibility_solving`) and the level's status says so. A level whose
     result is not finite keeps the previous level's solution ("failed").
+
+    Rows of G with a single non-zero entry (joint position dampers, velocity limits,
+    the insertion range) are passed to ProxQP as box constraints l_box <= x <= u_box
+    (the tightest per variable); only the others (collision rows) are general
+    inequalities. The preconditioner is computed at a QP's first solve and kept.
     """
 
     name = "hqp"
@@ -231,21 +266,43 @@ class HqpSolver(Solver):
         self.max_iter = int(max_iter)
         self._qps: list = []
         self._dims: list[tuple[int, int, int]] = []
+        self._split_labels: tuple[str, ...] | None = None
+        self._general = np.zeros(0, dtype=bool)
 
     def reset(self) -> None:
         self._qps, self._dims = [], []
+        self._split_labels = None
+
+    def _split(self, rows: LimitRows, n: int) -> tuple[Vec, Vec, Vec, Vec]:
+        """(C, u, l_box, u_box): general rows C x <= u and box bounds from single-entry rows."""
+        if rows.labels is not self._split_labels or rows.size != self._general.size:
+            G = rows.G
+            nnz = np.count_nonzero(G, axis=1)
+            single = np.flatnonzero(nnz == 1)
+            cols = np.argmax(G[single] != 0.0, axis=1)
+            self._single, self._cols = single, cols
+            self._coef = G[single, cols]
+            self._pos = self._coef > 0
+            self._general = nnz != 1
+            self._split_labels = rows.labels
+        bound = rows.h[self._single] / self._coef
+        u_box = np.full(n, np.inf)
+        l_box = np.full(n, -np.inf)
+        np.minimum.at(u_box, self._cols[self._pos], bound[self._pos])
+        np.maximum.at(l_box, self._cols[~self._pos], bound[~self._pos])
+        return rows.G[self._general], rows.h[self._general], l_box, u_box
 
     def _qp(self, k: int, n: int, n_eq: int, n_in: int):
         dims = (n, n_eq, n_in)
         if k < len(self._qps) and self._dims[k] == dims:
             return self._qps[k], True
-        qp = _PQP.dense.QP(n, n_eq, n_in)
+        qp = _PQP.dense.QP(n, n_eq, n_in, True)  # with box constraints
         s = qp.settings
         s.eps_abs = self.eps_abs
         s.eps_rel = 0.0
         s.max_iter = self.max_iter
         s.primal_infeasibility_solving = True
-        s.initial_guess = _PQP.InitialGuess.EQUALITY_CONSTRAINED_INITIAL_GUESS
+        s.initial_guess = _PQP.InitialGuess.NO_INITIAL_GUESS
         if k < len(self._qps):
             self._qps[k], self._dims[k] = qp, dims
         else:
@@ -257,9 +314,9 @@ class HqpSolver(Solver):
         t0 = time.perf_counter()
         n = problem.n
         rows = problem.limits
-        C = rows.G
-        u = rows.h
-        lo = np.full(rows.size, -np.inf)
+        C, u, l_box, u_box = self._split(rows, n)
+        n_in = u.shape[0]
+        lo = np.full(n_in, -np.inf)
         reg = self.regularization * np.eye(n)
         x_prev = np.zeros(n)
         eq_rows: list[Vec] = []
@@ -269,15 +326,27 @@ class HqpSolver(Solver):
             g = -J.T @ v
             A = np.vstack(eq_rows) if eq_rows else np.zeros((0, n))
             b = A @ x_prev
-            qp, warm = self._qp(k, n, A.shape[0], rows.size)
+            qp, warm = self._qp(k, n, A.shape[0], n_in)
             Aq, bq = (A, b) if A.shape[0] else (None, None)
-            Cq, lq, uq = (C, lo, u) if rows.size else (None, None, None)
+            Cq, lq, uq = (C, lo, u) if n_in else (None, None, None)
             if warm:
-                qp.update(H=H, g=g, A=Aq, b=bq, C=Cq, l=lq, u=uq, update_preconditioner=True)
+                qp.update(
+                    H=H,
+                    g=g,
+                    A=Aq,
+                    b=bq,
+                    C=Cq,
+                    l=lq,
+                    u=uq,
+                    l_box=l_box,
+                    u_box=u_box,
+                    update_preconditioner=False,
+                )
             else:
-                qp.init(H, g, Aq, bq, Cq, lq, uq)
-                qp.settings.initial_guess = _PQP.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+                qp.init(H, g, Aq, bq, Cq, lq, uq, l_box, u_box)
             qp.solve()
+            # from the second solve on, start from the previous tick's primal-dual solution
+            qp.settings.initial_guess = _PQP.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
             x = np.asarray(qp.results.x, dtype=float)
             st = _STATUS.get(qp.results.info.status, str(qp.results.info.status))
             if x.shape != (n,) or not np.all(np.isfinite(x)):

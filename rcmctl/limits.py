@@ -198,7 +198,7 @@ class CollisionLimit(Limit):
 
 
 def stack_limits(limits: Sequence[Limit], state: ControlState) -> LimitRows:
-    """All limits' rows stacked: G (m, nv + 1), h (m,), labels."""
+    """All limits' rows stacked: G (m, nv + 1), h (m,), labels (allocates; see `LimitSet`)."""
     if not limits:
         return LimitRows(np.zeros((0, state.n)), np.zeros(0), ())
     parts = [lim.rows(state) for lim in limits]
@@ -209,11 +209,53 @@ def stack_limits(limits: Sequence[Limit], state: ControlState) -> LimitRows:
     )
 
 
+class LimitSet:
+    """A fixed list of limits stacked into preallocated buffers (the per-tick path).
+
+    Every `Limit` has a fixed row count, so G and h are laid out once and `rows(state)`
+    fills them in place; the label tuple is rebuilt only when a limit's labels change
+    (collision pairs). The returned arrays are overwritten by the next call.
+    """
+
+    def __init__(self, limits: Sequence[Limit]):
+        self.limits = list(limits)
+        self._G = np.zeros((0, 0))
+        self._h = np.zeros(0)
+        self._slices: list[slice] = []
+        self._part_labels: list[tuple[str, ...]] = []
+        self._labels: tuple[str, ...] = ()
+
+    def __len__(self) -> int:
+        return len(self.limits)
+
+    def rows(self, state: ControlState) -> LimitRows:
+        parts = [lim.rows(state) for lim in self.limits]
+        if self._G.shape[1] != state.n or len(self._slices) != len(parts):
+            m = sum(p.size for p in parts)
+            self._G = np.zeros((m, state.n))
+            self._h = np.zeros(m)
+            self._slices, start = [], 0
+            for p in parts:
+                self._slices.append(slice(start, start + p.size))
+                start += p.size
+            self._part_labels = [()] * len(parts)
+        changed = False
+        for i, (p, sl) in enumerate(zip(parts, self._slices, strict=True)):
+            self._G[sl] = p.G
+            self._h[sl] = p.h
+            if p.labels is not self._part_labels[i] and p.labels != self._part_labels[i]:
+                self._part_labels[i] = p.labels
+                changed = True
+        if changed:
+            self._labels = tuple(label for labels in self._part_labels for label in labels)
+        return LimitRows(self._G, self._h, self._labels)
+
+
 def active_rows(rows: LimitRows, xi_dot: Vec, tol: float = 1e-6) -> tuple[str, ...]:
     """Labels of the rows active (G xi_dot >= h - tol (1 + |h|)) or violated at xi_dot."""
     if rows.size == 0:
         return ()
-    slack = rows.G @ xi_dot - rows.h
-    nonzero = np.any(rows.G != 0.0, axis=1)
-    hit = np.flatnonzero(nonzero & (slack >= -tol * (1.0 + np.abs(rows.h))))
-    return tuple(rows.labels[i] for i in hit)
+    Gx = rows.G @ xi_dot
+    hit = np.flatnonzero(Gx - rows.h >= -tol * (1.0 + np.abs(rows.h)))
+    # a padding row (G = 0) cannot be active: 0 <= h
+    return tuple(rows.labels[i] for i in hit if rows.G[i].any())

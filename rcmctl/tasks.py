@@ -46,13 +46,18 @@ def rotation_matrix(name: str, R: ArrayLike) -> Vec:
 
 
 class Task:
-    """Base class: gain K [1/s] and an optional saturation of ||v|| (max_speed)."""
+    """Base class: gain K [1/s], an optional feedforward v_ff (m,) and saturation of ||v||.
+
+    velocity(state) = sat(K e + v_ff, max_speed); v_ff is the reference's own rate (e.g.
+    from a Ruckig-shaped reference), None for a constant target.
+    """
 
     name = "task"
 
     def __init__(self, gain: float, max_speed: float | None = None):
         self.gain = _positive(f"{self.name} gain", gain)
         self.max_speed = None if max_speed is None else _positive("max_speed", max_speed)
+        self.feedforward: Vec | None = None
 
     def error(self, state: ControlState) -> Vec:
         raise NotImplementedError
@@ -61,8 +66,10 @@ class Task:
         raise NotImplementedError
 
     def velocity(self, state: ControlState) -> Vec:
-        """v = K e, scaled down to ||v|| <= max_speed when a saturation is set."""
+        """v = K e + v_ff, scaled down to ||v|| <= max_speed when a saturation is set."""
         v = self.gain * self.error(state)
+        if self.feedforward is not None:
+            v = v + self.feedforward
         if self.max_speed is not None:
             norm = float(np.linalg.norm(v))
             if norm > self.max_speed:
@@ -115,8 +122,9 @@ class OrientationTask(Task):
         self.axis_only = bool(axis_only)
         self.R_des = rotation_matrix("R_des", R_des)
 
-    def set_target(self, R_des: ArrayLike) -> None:
-        self.R_des = rotation_matrix("R_des", R_des)
+    def set_target(self, R_des: ArrayLike, validate: bool = True) -> None:
+        """Set R_des; `validate=False` skips the checks (for a caller that built R_des itself)."""
+        self.R_des = rotation_matrix("R_des", R_des) if validate else np.asarray(R_des)
 
     @property
     def rows(self) -> int:
@@ -155,8 +163,10 @@ class InsertionTask(Task):
         super().__init__(gain)
         self.lambda_target = _validate.scalar("lambda_target", lambda_target)
 
-    def set_target(self, lambda_target: float) -> None:
-        self.lambda_target = _validate.scalar("lambda_target", lambda_target)
+    def set_target(self, lambda_target: float, validate: bool = True) -> None:
+        self.lambda_target = (
+            _validate.scalar("lambda_target", lambda_target) if validate else float(lambda_target)
+        )
 
     def error(self, state: ControlState) -> Vec:
         return np.array([self.lambda_target - state.lam])
@@ -182,8 +192,8 @@ class PostureTask(Task):
         self.model = robot_model
         self.q_ref = _validate.vector("q_ref", q_ref, robot_model.nq)
 
-    def set_target(self, q_ref: ArrayLike) -> None:
-        self.q_ref = _validate.vector("q_ref", q_ref, self.model.nq)
+    def set_target(self, q_ref: ArrayLike, validate: bool = True) -> None:
+        self.q_ref = _validate.vector("q_ref", q_ref, self.model.nq) if validate else q_ref
 
     def error(self, state: ControlState) -> Vec:
         return np.asarray(pin.difference(self.model, state.q, self.q_ref))

@@ -1,0 +1,107 @@
+"""`rcmctl bench control`: tick time of the hierarchies and of PlaCo, side by side.
+
+One closed-loop tracking run (targets changing at camera rate, alignment outside the
+timed region) steps every solver once per tick, round-robin, so that all of them see
+the same machine load. A tick is the whole `step(q, lam)`: state update (FK +
+Jacobians), tasks, every limit (joint position, joint and lambda velocity, insertion
+range, Coal collision distances to the problem's obstacles) and the solve. PlaCo solves
+the equivalent RCM problem (hard position task on a frame carried by a virtual
+prismatic joint along the shaft) fed with the same references.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rcmctl.bench import report
+from rcmctl.controller import ControllerConfig, LaparoscopeController, Target
+from rcmctl.problem import Problem
+
+CAMERA_PERIOD = 33  # ticks between camera frames (~30 Hz at 1 kHz)
+
+
+def _targets(intr, n: int, rng: np.random.Generator) -> list[tuple[float, float]]:
+    """A slow random walk of target pixels within the central half of the image."""
+    c = np.array([intr.cx, intr.cy])
+    half = 0.25 * np.array([intr.width, intr.height])
+    out, p = [], c.copy()
+    for _ in range(n):
+        p = np.clip(p + rng.normal(scale=6.0, size=2), c - half, c + half)
+        out.append((float(p[0]), float(p[1])))
+    return out
+
+
+def bench_control(problem: Problem, ticks: int, with_placo: bool = True) -> list[str]:
+    """Run the comparison; returns the report lines."""
+    kin = problem.kinematics()
+    intr = problem.intrinsics()
+    variants = {
+        "pinv 2 levels": ("pinv", False),
+        "pinv 3 levels": ("pinv", True),
+        "hqp 2 levels": ("hqp", False),
+        "hqp 3 levels": ("hqp", True),
+    }
+    ctrls = {
+        name: LaparoscopeController.from_problem(
+            problem, hierarchy=h, config=ControllerConfig(track_posture=post), kinematics=kin
+        )
+        for name, (h, post) in variants.items()
+    }
+    q0 = problem.q0_configuration(kin.robot)
+    lam0 = kin.lambda_at(q0, np.asarray(problem.p_trocar)).lam
+    states = {name: (q0.copy(), lam0) for name in ctrls}
+    times = {name: np.empty(ticks) for name in ctrls}
+    peer = ref_ctrl = None
+    if with_placo:
+        from rcmctl.peers.placo_rcm import PlacoRcmSolver
+
+        peer = PlacoRcmSolver(
+            kin, problem.p_trocar, lambda_range=(problem.lambda_min, problem.lambda_max)
+        )
+        ref_ctrl = LaparoscopeController.from_problem(problem, hierarchy="hqp", kinematics=kin)
+        states["PlaCo (hard RCM task)"] = (q0.copy(), lam0)
+        states["_ref"] = (q0.copy(), lam0)
+        times["PlaCo (hard RCM task)"] = np.empty(ticks)
+    pixels = _targets(intr, ticks // CAMERA_PERIOD + 1, np.random.default_rng(0))
+    rcm_max = dict.fromkeys(times, 0.0)
+    for i in range(ticks):
+        if i % CAMERA_PERIOD == 0:
+            target = Target(pixel=pixels[i // CAMERA_PERIOD], stamp=i * 1e-3)
+            for name, ctrl in ctrls.items():
+                ctrl.track(target, *states[name])
+            if ref_ctrl is not None:
+                ref_ctrl.track(target, *states["_ref"])
+        for name, ctrl in ctrls.items():
+            cmd = ctrl.step(*states[name])
+            states[name] = (cmd.q_next, cmd.lam_next)
+            times[name][i] = cmd.diagnostics.solve_time
+            rcm_max[name] = max(rcm_max[name], cmd.diagnostics.rcm_error)
+        if peer is not None and ref_ctrl is not None:
+            cmd = ref_ctrl.step(*states["_ref"])
+            states["_ref"] = (cmd.q_next, cmd.lam_next)
+            name = "PlaCo (hard RCM task)"
+            pc = peer.step(*states[name], ref_ctrl.references)
+            states[name] = (pc.q_next, pc.lam_next)
+            times[name][i] = pc.diagnostics.solve_time
+            rcm_max[name] = max(rcm_max[name], pc.diagnostics.rcm_error)
+    warm = min(200, ticks // 10)
+    lines = []
+    base = np.median(times["PlaCo (hard RCM task)"][warm:]) if with_placo else None
+    for name, t in times.items():
+        t = t[warm:]
+        line = report(name, t)
+        if base is not None:
+            line += f"   x{np.median(t) / base:5.2f} PlaCo"
+        line += f"   p99<1ms {'yes' if np.percentile(t, 99) < 1e-3 else 'NO'}"
+        line += f"   max RCM {rcm_max[name] * 1e3:.4f} mm"
+        lines.append(line)
+    if base is not None:
+        goals = {"pinv": 2.0, "hqp": 3.0}
+        for name in ctrls:
+            kind = name.split()[0]
+            ratio = np.median(times[name][warm:]) / base
+            verdict = "met" if ratio <= goals[kind] else "missed"
+            lines.append(
+                f"goal {name:<14s} median <= {goals[kind]:.0f}x PlaCo: {ratio:.2f}x ({verdict})"
+            )
+    return lines

@@ -1,0 +1,206 @@
+"""PlaCo solving the controller's RCM problem, with the same step(q, lam) -> Command contract.
+
+PlaCo has no virtual-axis RCM; it expresses the RCM as a hard position task on a frame
+carried by a virtual prismatic joint along the shaft. `placo_urdf` writes such a URDF:
+the robot's URDF (visual and collision geometry stripped: PlaCo only needs kinematics),
+locked joints made fixed, and
+
+    <mount link> --fixed (mount offset)--> scope_base --prismatic z, s--> rcm_point
+                                           scope_base --fixed (0, 0, L), R_x(angle)--> scope_camera
+
+so rcm_point = p_ee + s u, i.e. s = lambda L. Tasks (PlaCo's priorities are "hard" or
+weighted "soft", no strict levels): rcm_point -> p_trocar hard; camera orientation ->
+R_ref soft (weight 1); s -> lambda_ref L soft; posture soft (small weight). Joint and
+velocity limits are PlaCo's (`enable_joint_limits`, `enable_velocity_limits`).
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import placo
+from numpy.typing import ArrayLike
+
+from rcmctl import _validate
+from rcmctl.controller import Command, Diagnostics, References
+from rcmctl.errors import InvalidValue
+from rcmctl.rcm import RcmKinematics
+
+SLIDE_JOINT = "rcm_slide"
+RCM_FRAME = "rcm_point"
+CAMERA_FRAME = "scope_camera"
+
+
+def _fmt(v) -> str:
+    return " ".join(f"{float(x):.17g}" for x in v)
+
+
+def placo_urdf(kin: RcmKinematics, lambda_range: tuple[float, float], out_dir: Path) -> Path:
+    """Write the robot's URDF with the scope and the virtual prismatic joint; returns its path."""
+    robot = kin.robot
+    scope = kin.scope
+    tree = ET.parse(robot.urdf_path)
+    root = tree.getroot()
+    for link in root.findall("link"):
+        for tag in ("visual", "collision"):
+            for el in link.findall(tag):
+                link.remove(el)
+    links = {link.get("name") for link in root.findall("link")}
+    if scope.mount_frame not in links:
+        raise InvalidValue(
+            f"PlaCo adapter: the scope's mount frame {scope.mount_frame!r} must be a URDF link; "
+            f"links: {sorted(links)}"
+        )
+    active = set(robot.joint_names)
+    for joint in root.findall("joint"):
+        if (
+            joint.get("type") in ("revolute", "prismatic", "continuous")
+            and joint.get("name") not in active
+        ):
+            # locked joint (e.g. gripper fingers, locked at their lower limit)
+            limit = joint.find("limit")
+            lower = float(limit.get("lower", 0.0)) if limit is not None else 0.0
+            if abs(lower) > 1e-12:
+                raise InvalidValue(
+                    f"PlaCo adapter: locked joint {joint.get('name')!r} has lower limit {lower}; "
+                    "only joints locked at 0 are supported"
+                )
+            joint.set("type", "fixed")
+    rpy = np.array(_rpy(scope.mount_offset.rotation))
+    xyz = scope.mount_offset.translation
+    L = scope.length
+    lo, hi = lambda_range
+    ET.SubElement(root, "link", name="scope_base")
+    ET.SubElement(root, "link", name=RCM_FRAME)
+    ET.SubElement(root, "link", name=CAMERA_FRAME)
+    j = ET.SubElement(root, "joint", name="scope_mount", type="fixed")
+    ET.SubElement(j, "parent", link=scope.mount_frame)
+    ET.SubElement(j, "child", link="scope_base")
+    ET.SubElement(j, "origin", xyz=_fmt(xyz), rpy=_fmt(rpy))
+    j = ET.SubElement(root, "joint", name=SLIDE_JOINT, type="prismatic")
+    ET.SubElement(j, "parent", link="scope_base")
+    ET.SubElement(j, "child", link=RCM_FRAME)
+    ET.SubElement(j, "origin", xyz="0 0 0", rpy="0 0 0")
+    ET.SubElement(j, "axis", xyz="0 0 1")
+    ET.SubElement(j, "limit", lower=repr(lo * L), upper=repr(hi * L), effort="1", velocity="1")
+    j = ET.SubElement(root, "joint", name="scope_optics", type="fixed")
+    ET.SubElement(j, "parent", link="scope_base")
+    ET.SubElement(j, "child", link=CAMERA_FRAME)
+    ET.SubElement(j, "origin", xyz=_fmt([0.0, 0.0, L]), rpy=_fmt([scope.angle, 0.0, 0.0]))
+    path = Path(out_dir) / f"{robot.name}_rcm_slide.urdf"
+    tree.write(path)
+    return path
+
+
+def _rpy(R: np.ndarray) -> tuple[float, float, float]:
+    import pinocchio as pin
+
+    r = pin.rpy.matrixToRpy(R)
+    return float(r[0]), float(r[1]), float(r[2])
+
+
+class PlacoRcmSolver:
+    """PlaCo KinematicsSolver on the robot + virtual prismatic joint (see module doc).
+
+    Args:
+        kin: the controller's kinematics (robot + scope).
+        p_trocar: (3,) [m].
+        dt: control period [s].
+        lambda_range: insertion range.
+        velocity_scale, lambda_rate: as `ControllerConfig` (velocity limits given to PlaCo).
+        posture_weight, insertion_weight: soft-task weights.
+    """
+
+    name = "placo"
+
+    def __init__(
+        self,
+        kin: RcmKinematics,
+        p_trocar: ArrayLike,
+        dt: float = 1e-3,
+        lambda_range: tuple[float, float] = (0.3, 0.95),
+        velocity_scale: float = 0.5,
+        lambda_rate: float = 0.3,
+        posture_weight: float = 1e-3,
+        insertion_weight: float = 0.1,
+    ):
+        self.kin = kin
+        self.robot = kin.robot
+        self.p_trocar = _validate.vector("p_trocar", p_trocar, 3)
+        self.dt = _validate.scalar("dt", dt)
+        self.length = kin.scope.length
+        self._tmp = tempfile.TemporaryDirectory(prefix="rcmctl_placo_")
+        urdf = placo_urdf(kin, lambda_range, Path(self._tmp.name))
+        self.placo_robot = placo.RobotWrapper(str(urdf), placo.Flags.ignore_collisions)
+        names = list(self.placo_robot.joint_names())
+        missing = [n for n in self.robot.joint_names if n not in names]
+        if missing:
+            raise InvalidValue(f"PlaCo model lacks joints {missing}; it has {names}")
+        for n, vmax in zip(self.robot.joint_names, self.robot.velocity_limit, strict=True):
+            self.placo_robot.set_velocity_limit(n, float(velocity_scale * vmax))
+        self.placo_robot.set_velocity_limit(SLIDE_JOINT, float(lambda_rate * self.length))
+        solver = placo.KinematicsSolver(self.placo_robot)
+        solver.mask_fbase(True)
+        solver.enable_joint_limits(True)
+        solver.enable_velocity_limits(True)
+        solver.dt = self.dt
+        self.rcm_task = solver.add_position_task(RCM_FRAME, self.p_trocar)
+        self.rcm_task.configure("rcm", "hard", 1.0)
+        self.orientation_task = solver.add_orientation_task(CAMERA_FRAME, np.eye(3))
+        self.orientation_task.configure("orientation", "soft", 1.0)
+        self.insertion_task = solver.add_joints_task()
+        self.insertion_task.configure("insertion", "soft", float(insertion_weight))
+        self.posture_task = solver.add_joints_task()
+        self.posture_task.configure("posture", "soft", float(posture_weight))
+        self.solver = solver
+
+    def step(self, q: ArrayLike, lam: float, references: References) -> Command:
+        """One tick: set the state, update the targets, solve, read the next state."""
+        t0 = time.perf_counter()
+        robot = self.robot
+        theta = robot.angles(q)
+        lam = _validate.scalar("lam", lam)
+        pr = self.placo_robot
+        for n, x in zip(robot.joint_names, theta, strict=True):
+            pr.set_joint(n, float(x))
+        pr.set_joint(SLIDE_JOINT, lam * self.length)
+        pr.update_kinematics()
+        self.orientation_task.R_world_frame = references.R_ref
+        self.insertion_task.set_joint(SLIDE_JOINT, references.lambda_ref * self.length)
+        q_ref = robot.angles(references.q_ref)
+        self.posture_task.set_joints(
+            {n: float(x) for n, x in zip(robot.joint_names, q_ref, strict=True)}
+        )
+        self.solver.solve(True)
+        theta_next = np.array([pr.get_joint(n) for n in robot.joint_names])
+        lam_next = pr.get_joint(SLIDE_JOINT) / self.length
+        q_next = robot.configuration(theta_next)
+        qdot = (theta_next - theta) / self.dt
+        lam_dot = (lam_next - lam) / self.dt
+        ok = bool(np.all(np.isfinite(q_next)) and np.isfinite(lam_next))
+        state = self.kin.state(q)
+        rcm = float(np.linalg.norm(self.p_trocar - state.p_rcm(lam)))
+        diag = Diagnostics(
+            mode=references.mode,
+            rcm_error=rcm,
+            orientation_error=float(
+                np.arccos(
+                    np.clip((np.trace(references.R_ref.T @ state.R_cam_world) - 1) / 2, -1, 1)
+                )
+            ),
+            active_limits=(),
+            residuals=(),
+            level_status=("solved" if ok else "failed",),
+            solve_time=time.perf_counter() - t0,
+            stopped=not ok,
+            reason="" if ok else "PlaCo returned a non-finite configuration",
+            lambda_target=references.lambda_ref,
+            min_distance=float("inf"),
+        )
+        if not ok:
+            return Command(np.asarray(q, float).copy(), np.zeros(robot.nv), lam, 0.0, diag)
+        return Command(q_next, qdot, float(lam_next), float(lam_dot), diag)

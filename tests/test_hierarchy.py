@@ -1,0 +1,169 @@
+"""Hierarchical solvers: the paper's formula, strict priorities, hard limits, infeasibility."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rcmctl.errors import InvalidValue
+from rcmctl.hierarchy import HierarchyProblem, HqpSolver, PinvSolver, build, make_solver
+from rcmctl.limits import LimitRows, VelocityLimit
+from rcmctl.state import ControlState
+from rcmctl.tasks import InsertionTask, OrientationTask, PostureTask, RcmTask
+
+from .conftest import make_kinematics
+
+
+def _problem(rng, sizes=(3, 2, 4), n=8, limits=None):
+    Js = tuple(rng.normal(size=(m, n)) for m in sizes)
+    vs = tuple(rng.normal(size=m) for m in sizes)
+    rows = limits if limits is not None else LimitRows(np.zeros((0, n)), np.zeros(0), ())
+    return HierarchyProblem(Js, vs, rows, n)
+
+
+def _box(n, bound):
+    G = np.vstack([np.eye(n), -np.eye(n)])
+    labels = tuple(f"velocity:x{i}:upper" for i in range(n)) + tuple(
+        f"velocity:x{i}:lower" for i in range(n)
+    )
+    return LimitRows(G, np.full(2 * n, bound), labels)
+
+
+def test_pinv_two_levels_is_the_paper_formula():
+    rng = np.random.default_rng(0)
+    p = _problem(rng, sizes=(3, 4))
+    J1, J2 = p.jacobians
+    v1, v2 = p.velocities
+    J1p = np.linalg.pinv(J1)
+    N1 = np.eye(8) - J1p @ J1
+    expected = J1p @ v1 + N1 @ np.linalg.pinv(J2 @ N1) @ (v2 - J2 @ J1p @ v1)
+    sol = PinvSolver(damping=0.0).solve_problem(p)
+    np.testing.assert_allclose(sol.xi_dot, expected, atol=1e-10)
+
+
+@pytest.mark.parametrize("solver", [PinvSolver(damping=0.0), HqpSolver(regularization=1e-10)])
+def test_strict_priorities_without_limits(solver):
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        p = _problem(rng, sizes=(3, 3, 4))  # 10 rows on 8 variables: level 3 is not met
+        sol = solver.solve_problem(p)
+        assert sol.residuals[0] < 1e-6
+        assert sol.residuals[1] < 1e-6
+        assert sol.residuals[2] > 1e-3
+        # level 3 is the best least-squares fit within the null space of levels 1-2
+        J12 = np.vstack(p.jacobians[:2])
+        Z = np.linalg.svd(J12)[2][6:].T
+        J3, v3 = p.jacobians[2], p.velocities[2]
+        best = np.linalg.lstsq(J3 @ Z, v3 - J3 @ sol.xi_dot, rcond=None)[0]
+        assert np.linalg.norm(best) < 1e-5
+
+
+def test_pinv_and_hqp_agree_when_no_limit_is_active():
+    rng = np.random.default_rng(2)
+    p = _problem(rng, sizes=(3, 1, 4), limits=_box(8, 1e3))
+    a = PinvSolver(damping=0.0).solve_problem(p)
+    b = HqpSolver(regularization=1e-10).solve_problem(p)
+    np.testing.assert_allclose(a.xi_dot, b.xi_dot, atol=1e-5)
+    assert b.active_limits == ()
+
+
+def test_hqp_keeps_limits_hard_and_priorities_lexicographic():
+    rng = np.random.default_rng(3)
+    solver = HqpSolver()
+    for _ in range(10):
+        p = _problem(rng, sizes=(3, 2, 4), limits=_box(8, 0.3))
+        sol = solver.solve_problem(p)
+        x = sol.xi_dot
+        assert np.all(p.limits.G @ x <= p.limits.h + 1e-7)
+        assert all(np.isfinite(sol.residuals))
+        # level 1 is optimal among all limit-feasible points: no feasible point does better
+        sol1 = HqpSolver().solve_problem(
+            HierarchyProblem(p.jacobians[:1], p.velocities[:1], p.limits, 8)
+        )
+        assert sol.residuals[0] <= sol1.residuals[0] + 1e-6
+        assert sol.active_limits  # tight bounds: some are active
+
+
+def test_pinv_scales_the_levels_top_down_to_the_velocity_limits():
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        p = _problem(rng, sizes=(3, 2), limits=_box(8, 0.5))
+        free = PinvSolver(limit_mode="none").solve_problem(p)
+        sol = PinvSolver().solve_problem(p)
+        assert np.all(np.abs(sol.xi_dot) <= 0.5 + 1e-12)
+        if np.max(np.abs(free.xi_dot)) <= 0.5:
+            np.testing.assert_allclose(sol.xi_dot, free.xi_dot)
+            assert sol.scales == (1.0, 1.0)
+        else:
+            assert min(sol.scales) < 1.0
+    tiny = _problem(rng, sizes=(3, 2), limits=_box(8, 1e-3))
+    sol = PinvSolver().solve_problem(tiny)
+    assert sol.scales[0] < 1.0 and sol.scales[1] == 0.0
+
+
+def test_infeasible_level_reports_its_residual_and_stays_finite():
+    rng = np.random.default_rng(5)
+    n = 8
+    J1 = rng.normal(size=(3, n))
+    v1 = 100.0 * rng.normal(size=3)  # far beyond what |x| <= 0.05 allows
+    p = HierarchyProblem((J1, np.eye(n)), (v1, np.zeros(n)), _box(n, 0.05), n)
+    for solver in (HqpSolver(), PinvSolver()):
+        sol = solver.solve_problem(p)
+        assert np.all(np.isfinite(sol.xi_dot))
+        assert sol.residuals[0] > 1.0
+        assert np.all(np.abs(sol.xi_dot) <= 0.05 + 1e-7)
+
+
+def test_conflicting_limits_give_a_finite_closest_feasible_point():
+    n = 3
+    G = np.array([[1.0, 0, 0], [-1.0, 0, 0]])
+    rows = LimitRows(G, np.array([-1.0, -1.0]), ("a", "b"))  # x0 <= -1 and x0 >= 1
+    p = HierarchyProblem((np.eye(n),), (np.ones(n),), rows, n)
+    sol = HqpSolver().solve_problem(p)
+    assert np.all(np.isfinite(sol.xi_dot))
+    assert sol.status[0] in ("closest_feasible", "primal_infeasible", "max_iter", "solved")
+
+
+def test_hqp_warm_starts_with_the_same_qp_objects():
+    rng = np.random.default_rng(6)
+    solver = HqpSolver()
+    p = _problem(rng, sizes=(3, 2), limits=_box(8, 0.3))
+    solver.solve_problem(p)
+    qps = list(solver._qps)
+    sol = solver.solve_problem(p)
+    assert [id(q) for q in solver._qps] == [id(q) for q in qps]
+    assert np.all(p.limits.G @ sol.xi_dot <= p.limits.h + 1e-7)
+    solver.reset()
+    assert solver._qps == []
+
+
+def test_damped_pinv_is_finite_at_a_singularity():
+    J = np.array([[1.0, 0.0], [1.0, 1e-12]])
+    p = HierarchyProblem(
+        (J,), (np.array([1.0, -1.0]),), LimitRows(np.zeros((0, 2)), np.zeros(0), ()), 2
+    )
+    sol = PinvSolver(damping=1e-2).solve_problem(p)
+    assert np.all(np.isfinite(sol.xi_dot)) and np.linalg.norm(sol.xi_dot) < 10
+
+
+def test_build_on_a_robot_state():
+    kin = make_kinematics("panda")
+    q = kin.robot.neutral()
+    state = ControlState(kin, q, 0.7)
+    p_t = state.p_rcm + np.array([2e-4, 0.0, -1e-4])
+    levels = [
+        [RcmTask(p_t), OrientationTask(state.kinematics.R_cam_world)],
+        [InsertionTask(0.68)],
+        [PostureTask(kin.robot.model, q)],
+    ]
+    prob = build(levels, [VelocityLimit(kin.robot)], state)
+    assert [J.shape for J in prob.jacobians] == [(6, 8), (1, 8), (7, 8)]
+    for name in ("pinv", "hqp"):
+        sol = make_solver(name).solve(levels, [VelocityLimit(kin.robot)], state)
+        assert sol.residuals[0] < 1e-6
+    with pytest.raises(InvalidValue, match="hierarchy"):
+        make_solver("lqr")
+    with pytest.raises(InvalidValue, match="at least one level"):
+        build([], [], state)
+    with pytest.raises(InvalidValue, match="limit_mode"):
+        PinvSolver(limit_mode="clip")
