@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from collections.abc import Callable
@@ -203,7 +204,7 @@ def run_compare(
         "oracle": vars(settings.oracle),
         "scenarios": list(settings.scenarios),
         "methods": list(settings.methods),
-        "machine": f"{platform.machine()} {platform.processor()}, python "
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, python "
         f"{platform.python_version()}",
         "results": results,
         "trajectories": files,
@@ -248,8 +249,8 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         "the image) of the ground-truth target at camera frames. Smoothness: mean "
         "||p_{t+1} - 2 p_t + p_{t-1}|| of the camera position at camera frames. Limit "
         "violations: control ticks with a joint beyond its position limits. Min dist: "
-        "robot links (scope excluded) to the obstacles. Tick: wall time of one controller "
-        "step.",
+        "robot links (scope excluded) to the obstacles. Tick: the method's own time for one "
+        "control step (diagnostics.solve_time: state update + tasks + limits + solve).",
         "",
         summary_table(summary),
         "Plots: " + ", ".join(f"[{p}]({p})" for p in summary["plots"]),
