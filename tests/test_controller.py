@@ -1,0 +1,290 @@
+"""LaparoscopeController in kinematic closed loop (dt = 1 ms, q integrated, no MuJoCo)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from rcmctl import Problem
+from rcmctl.camera import project
+from rcmctl.collision import CollisionChecker
+from rcmctl.controller import ControllerConfig, LaparoscopeController, Target
+from rcmctl.errors import InvalidShape, InvalidValue, NonFiniteInput
+from rcmctl.problem import Obstacle
+from rcmctl.rcm import RcmKinematics
+from rcmctl.robot import load_robot
+from rcmctl.state import ControlState
+from rcmctl.tasks import InsertionTask, OrientationTask, RcmTask
+
+ROBOTS = ["panda", "xarm7"]
+
+
+@pytest.fixture(scope="module", params=ROBOTS)
+def problem(request):
+    return Problem.load(request.param)
+
+
+def _start(problem, kin):
+    q = problem.q0_configuration(kin.robot)
+    lam = kin.lambda_at(q, np.asarray(problem.p_trocar)).lam
+    return q, lam
+
+
+def self_motion(kin, p_trocar, q0, lam0, direction, steps, h=0.01):
+    """Walk the self-motion manifold that keeps the RCM, the optical axis and lambda."""
+    state = ControlState(kin, q0, lam0)
+    tasks = [
+        RcmTask(p_trocar),
+        OrientationTask(state.kinematics.R_cam_world, axis_only=True, max_speed=None),
+        InsertionTask(lam0),
+    ]
+    q, lam = q0.copy(), lam0
+    for _ in range(steps):
+        s = ControlState(kin, q, lam)
+        J = np.vstack([t.jacobian(s) for t in tasks])
+        e = np.concatenate([t.error(s) for t in tasks])
+        Jp = np.linalg.pinv(J)
+        N = np.eye(J.shape[1]) - Jp @ J
+        n = N @ direction
+        n /= np.linalg.norm(n)
+        xi = h * n + Jp @ e
+        q = kin.robot.integrate(q, xi[:-1])
+        lam = lam + xi[-1]
+    for _ in range(20):  # polish onto the manifold
+        s = ControlState(kin, q, lam)
+        J = np.vstack([t.jacobian(s) for t in tasks])
+        e = np.concatenate([t.error(s) for t in tasks])
+        xi = np.linalg.pinv(J) @ e
+        q = kin.robot.integrate(q, xi[:-1])
+        lam = lam + xi[-1]
+    return q, lam
+
+
+def run(ctrl, q, lam, ticks, track=None, every=33):
+    """Closed loop; returns final (q, lam), the per-tick diagnostics and configurations."""
+    diags, qs = [], []
+    for i in range(ticks):
+        if track is not None and i % every == 0:
+            tgt = track(i)
+            if tgt is not None:
+                ctrl.track(tgt, q, lam)
+        cmd = ctrl.step(q, lam)
+        assert np.all(np.isfinite(cmd.q_next)) and np.isfinite(cmd.lam_next)
+        q, lam = cmd.q_next, cmd.lam_next
+        diags.append(cmd.diagnostics)
+        qs.append(q)
+    return q, lam, diags, qs
+
+
+@pytest.mark.parametrize("hierarchy", ["hqp", "pinv"])
+def test_tracking_a_target_sequence_keeps_the_rcm_and_centres_each_target(problem, hierarchy):
+    kin = problem.kinematics()
+    ctrl = LaparoscopeController.from_problem(problem, hierarchy=hierarchy, kinematics=kin)
+    intr = problem.intrinsics()
+    q, lam = _start(problem, kin)
+    rcm_max = 0.0
+    for pixel, depth in [((430.0, 300.0), 0.1), ((220.0, 170.0), None), ((360.0, 150.0), 0.12)]:
+        r_w = None
+        for i in range(1800):
+            if i % 33 == 0:
+                if r_w is None:
+                    target = Target(pixel=pixel, depth=depth, stamp=0.0)
+                else:  # camera-rate re-detection of the same world point, where it is now
+                    px, z = project(r_w, kin.state(q).T_cam_world, intr)
+                    target = Target(pixel=px, depth=z, stamp=i * 1e-3)
+                res = ctrl.track(target, q, lam)
+                if r_w is None:
+                    r_w = res.r_world
+            cmd = ctrl.step(q, lam)
+            q, lam = cmd.q_next, cmd.lam_next
+            assert not cmd.diagnostics.stopped, cmd.diagnostics.reason
+            rcm_max = max(rcm_max, cmd.diagnostics.rcm_error)
+        d = cmd.diagnostics
+        assert d.orientation_error < np.deg2rad(0.5)
+        px, _ = project(r_w, kin.state(q).T_cam_world, intr)
+        assert np.linalg.norm(px - intr.center) < 1.0
+        assert kin.robot.limit_violations(q) == []
+    assert rcm_max <= 1e-4
+
+
+def test_initialize_reaches_q_star_with_the_scope_held(problem):
+    kin = problem.kinematics()
+    q0, lam0 = _start(problem, kin)
+    p_t = np.asarray(problem.p_trocar)
+    direction = np.zeros(kin.nv + 1)
+    direction[0] = 1.0
+    q_star, _ = self_motion(kin, p_t, q0, lam0, direction, steps=40)
+    assert kin.robot.limit_violations(q_star) == []
+    assert np.linalg.norm(kin.robot.difference(q0, q_star)) > 0.2
+    axis0 = kin.state(q0).optical_axis.copy()
+    for hierarchy in ("hqp", "pinv"):
+        ctrl = LaparoscopeController.from_problem(problem, hierarchy=hierarchy, kinematics=kin)
+        ctrl.initialize(q_star)
+        q, lam, diags, qs = run(ctrl, q0, lam0, 2500)
+        assert max(d.rcm_error for d in diags) <= 1e-4
+        axis_change = max(
+            np.arccos(np.clip(kin.state(x).optical_axis @ axis0, -1, 1)) for x in qs[::25]
+        )
+        assert axis_change <= np.deg2rad(0.1)
+        assert np.linalg.norm(kin.robot.difference(q, q_star)) < 1e-3
+        assert abs(lam - lam0) < 1e-6
+
+
+def _limited_kinematics(problem, joint, bound):
+    lo_hi = dict(problem.robot_spec["position_limits"])
+    base = load_robot(problem.robot_spec["name"])
+    i = base.joint_index(joint)
+    lo, hi = base.lower[i], base.upper[i]
+    lo_hi[joint] = (max(lo, bound[0]), min(hi, bound[1]))
+    robot = load_robot(problem.robot_spec["name"], position_limits=lo_hi)
+    return RcmKinematics(robot, problem.scope(robot))
+
+
+def test_hqp_keeps_joint_limits_where_pinv_violates_them(problem):
+    kin = problem.kinematics()
+    q0, lam0 = _start(problem, kin)
+    p_t = np.asarray(problem.p_trocar)
+    direction = np.zeros(kin.nv + 1)
+    direction[0] = 1.0
+    q_star, _ = self_motion(kin, p_t, q0, lam0, direction, steps=40)
+    delta = kin.robot.angles(q_star) - kin.robot.angles(q0)
+    j = int(np.argmax(np.abs(delta)))
+    name = kin.robot.joint_names[j]
+    mid = kin.robot.angles(q0)[j] + 0.5 * delta[j]
+    bound = (-np.inf, mid) if delta[j] > 0 else (mid, np.inf)
+    kin_lim = _limited_kinematics(problem, name, bound)
+    robot = kin_lim.robot
+    worst = {}
+    for hierarchy in ("hqp", "pinv"):
+        ctrl = LaparoscopeController.from_problem(problem, hierarchy=hierarchy, kinematics=kin_lim)
+        ctrl.initialize(q_star)
+        _, _, diags, qs = run(ctrl, q0, lam0, 1500)
+        worst[hierarchy] = max(
+            max((robot.angles(x)[j] - robot.upper[j], robot.lower[j] - robot.angles(x)[j]))
+            for x in qs
+        )
+        assert max(d.rcm_error for d in diags) <= 1e-4
+    assert worst["hqp"] <= 1e-9  # never beyond the limit
+    assert worst["pinv"] > 0.05  # the projection drives straight through it
+
+
+def test_hqp_keeps_the_collision_distance_where_pinv_does_not(problem):
+    kin = problem.kinematics()
+    q0, lam0 = _start(problem, kin)
+    p_t = np.asarray(problem.p_trocar)
+    direction = np.zeros(kin.nv + 1)
+    direction[0] = 1.0
+    q_star, _ = self_motion(kin, p_t, q0, lam0, direction, steps=80)
+    # a ball just beyond where the elbow ends up at q*: the self-motion runs into it
+    robot = kin.robot
+    data = robot.model.createData()
+    elbow = robot.model.getJointId(robot.joint_names[3])
+    pin.forwardKinematics(robot.model, data, q0)
+    p_start = data.oMi[elbow].translation.copy()
+    pin.forwardKinematics(robot.model, data, q_star)
+    p_end = data.oMi[elbow].translation.copy()
+    ball = Obstacle("ball", "sphere", (0.02,), tuple(p_end + 0.3 * (p_end - p_start)))
+    obstacles = (*problem.obstacles, ball)
+    checker = CollisionChecker(robot, obstacles)
+    d_safe = problem.limits["d_safe"]
+    assert checker.min_distance(ControlState(kin, q0, lam0)) > d_safe + 0.02
+    assert checker.min_distance(ControlState(kin, q_star, lam0)) < 0.0
+    d_min = {}
+    for hierarchy in ("hqp", "pinv"):
+        ctrl = LaparoscopeController(
+            kin,
+            p_t,
+            hierarchy=hierarchy,
+            intrinsics=problem.intrinsics(),
+            config=ControllerConfig(d_safe=d_safe),
+            obstacles=obstacles,
+            lambda_range=(problem.lambda_min, problem.lambda_max),
+        )
+        ctrl.initialize(q_star)
+        _, _, diags, qs = run(ctrl, q0, lam0, 2000)
+        d_min[hierarchy] = min(checker.min_distance(ControlState(kin, x, lam0)) for x in qs[::10])
+        assert max(d.rcm_error for d in diags) <= 1e-4
+    assert d_min["hqp"] >= d_safe - 1e-4
+    assert d_min["pinv"] < d_safe  # the projection has no collision rows
+
+
+def test_axial_regulation_moves_the_camera_toward_a_too_far_target():
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    ctrl = LaparoscopeController.from_problem(problem, kinematics=kin)
+    intr = problem.intrinsics()
+    q, lam = _start(problem, kin)
+    T = kin.state(q).T_cam_world
+    target_w = T.act(np.array([0.0, 0.0, 0.12]))  # on the optical axis, 12 cm ahead
+    dist0 = np.linalg.norm(target_w - kin.state(q).p_cam)
+
+    def camera(i):
+        px, z = project(target_w, kin.state(q_now[0]).T_cam_world, intr)
+        return Target(pixel=px, depth=z, depth_error=0.5, stamp=i * 1e-3)  # "too far"
+
+    q_now = [q]
+    lam_start = lam
+    for i in range(1500):
+        if i % 33 == 0:
+            ctrl.track(camera(i), q, lam)
+        cmd = ctrl.step(q, lam)
+        q, lam = cmd.q_next, cmd.lam_next
+        q_now[0] = q
+        assert cmd.diagnostics.rcm_error <= 1e-4
+    dist1 = np.linalg.norm(target_w - kin.state(q).p_cam)
+    assert lam < lam_start - 0.05  # deeper (smaller lambda)
+    assert dist1 < dist0 - 0.01  # the camera came closer to the target
+
+
+def test_bad_inputs_give_typed_errors_or_flagged_stops():
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    ctrl = LaparoscopeController.from_problem(problem, kinematics=kin)
+    q, lam = _start(problem, kin)
+    with pytest.raises(NonFiniteInput):
+        ctrl.step(np.full(kin.robot.nq, np.nan), lam)  # nothing finite seen yet
+    with pytest.raises(InvalidShape, match="q"):
+        ctrl.step(q[:-1], lam)
+    with pytest.raises(InvalidShape, match="lam"):
+        ctrl.step(q, np.array([lam, lam]))
+    cmd = ctrl.step(q, lam)
+    assert not cmd.diagnostics.stopped
+    with pytest.raises(NonFiniteInput, match="target.pixel"):
+        ctrl.track(Target(pixel=(np.nan, 10.0)), q, lam)
+    with pytest.raises(InvalidShape, match="target.pixel"):
+        ctrl.track(Target(pixel=(1.0, 2.0, 3.0)), q, lam)
+    with pytest.raises(InvalidValue, match="target.depth"):
+        ctrl.track(Target(pixel=(1.0, 2.0), depth=-1.0), q, lam)
+    bad = q.copy()
+    bad[2] = np.nan
+    cmd = ctrl.step(bad, lam)
+    assert cmd.diagnostics.stopped and "non-finite" in cmd.diagnostics.reason
+    assert np.all(np.isfinite(cmd.q_next)) and np.all(cmd.qdot == 0.0)
+    assert np.isfinite(cmd.diagnostics.rcm_error)
+    cmd = ctrl.step(q, lam)  # latched
+    assert cmd.diagnostics.stopped
+    ctrl.reset()
+    assert not ctrl.step(q, lam).diagnostics.stopped
+    # trocar far from the shaft
+    far = LaparoscopeController(kin, np.asarray(problem.p_trocar) + np.array([0.0, 0.05, 0.0]))
+    cmd = far.step(q, lam)
+    assert cmd.diagnostics.stopped and "RCM error" in cmd.diagnostics.reason
+    assert np.all(np.isfinite(cmd.q_next)) and np.all(cmd.qdot == 0.0) and cmd.lam_dot == 0.0
+    with pytest.raises(InvalidValue, match="hierarchy"):
+        LaparoscopeController(kin, problem.p_trocar, hierarchy="ik")
+    with pytest.raises(InvalidValue, match="intrinsics"):
+        LaparoscopeController(kin, problem.p_trocar).track(Target(pixel=(1.0, 1.0)), q, lam)
+    with pytest.raises(InvalidValue, match="lambda_range"):
+        LaparoscopeController(kin, problem.p_trocar, lambda_range=(0.9, 0.2))
+
+
+def test_hold_mode_stays_put():
+    problem = Problem.load("xarm7")
+    kin = problem.kinematics()
+    ctrl = LaparoscopeController.from_problem(problem, hierarchy="hqp", kinematics=kin)
+    q0, lam0 = _start(problem, kin)
+    q, _, diags, _ = run(ctrl, q0, lam0, 300)
+    assert np.linalg.norm(kin.robot.difference(q0, q)) < 1e-5  # only the 0.4 um RCM offset of q0
+    assert diags[-1].mode == "hold" and diags[-1].residuals[0] < 1e-6
+    assert ctrl.references is not None and ctrl.references.mode == "hold"
