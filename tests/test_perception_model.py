@@ -111,7 +111,7 @@ def test_state_to_token_attention_equals_multihead_attention():
 
 def test_gamma_initialised_and_learnable():
     heads = SurgLATHeads(tiny_config(gamma_init=0.1))
-    assert heads.memory.gamma.requires_grad and float(heads.memory.gamma) == pytest.approx(0.1)
+    assert heads.memory.gamma.requires_grad and float(heads.memory.gamma.detach()) == pytest.approx(0.1)
 
 
 def _model(**kw) -> SurgLAT:
@@ -204,3 +204,14 @@ def test_bad_config_and_shapes():
     heads = SurgLATHeads(tiny_config())
     with pytest.raises(InvalidShape, match=r"\(B, 64, 12\)"):
         heads.step(torch.randn(1, 10, D), heads.init_state(1))
+
+
+def test_few_query_cross_attention_equals_cross_attention():
+    from perception.model.attention import CrossAttention, FewQueryCrossAttention
+
+    torch.manual_seed(2)
+    ref = CrossAttention(C, 4)
+    fast = FewQueryCrossAttention(C, 4)
+    fast.load_state_dict(ref.state_dict())
+    q, x = torch.randn(2, 5, C), torch.randn(2, 50, C)
+    torch.testing.assert_close(fast(q, x), ref(q, x), atol=1e-5, rtol=1e-5)

@@ -105,3 +105,32 @@ class StateToTokenAttention(nn.Module):
         w_o = self.o.weight.view(c, nh, hd)
         values_out = torch.einsum("bkhd,chd->bhkc", values, w_o)  # (B, nh, K, C): W_o^h v_j^h
         return torch.einsum("bhnk,bhkc->bnc", attn, values_out) + self.o.bias
+
+
+class FewQueryCrossAttention(CrossAttention):
+    """CrossAttention for few queries over many keys (evidence tokens reading h*w tokens).
+
+    Same parameters and result as `CrossAttention`, evaluated in the cheap order: the key
+    projection is folded into the queries (q_i^T W_k x_j = (W_k^T q_i)^T x_j) and the value
+    projection is applied after pooling (sum_j a_ij W_v x_j = W_v sum_j a_ij x_j), so no
+    (N, C) key or value tensor is built. query: (B, M, C), context: (B, N, C) -> (B, M, C).
+    """
+
+    def forward(self, query: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        attn = self.attn
+        if self.training and attn.dropout > 0:
+            return super().forward(query, context)
+        b, m, c = query.shape
+        nh = attn.num_heads
+        hd = c // nh
+        w_q, w_k, w_v = attn.in_proj_weight.chunk(3)
+        b_q, b_k, b_v = attn.in_proj_bias.chunk(3)
+        x = self.norm_kv(context)  # (B, N, C)
+        q = F.linear(self.norm_q(query), w_q, b_q).view(b, m, nh, hd)
+        q_in = torch.einsum("bmhd,hdc->bhmc", q, w_k.view(nh, hd, c))  # (B, nh, M, C)
+        bias = torch.einsum("bmhd,hd->bhm", q, b_k.view(nh, hd))  # q . b_k
+        logits = (torch.einsum("bhmc,bnc->bhmn", q_in, x) + bias.unsqueeze(-1)) / hd**0.5
+        a = torch.softmax(logits, dim=-1)  # (B, nh, M, N)
+        pooled = torch.einsum("bhmn,bnc->bhmc", a, x)  # (B, nh, M, C)
+        v = torch.einsum("bhmc,hdc->bmhd", pooled, w_v.view(nh, hd, c)) + b_v.view(nh, hd)
+        return attn.out_proj(v.reshape(b, m, c))

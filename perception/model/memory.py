@@ -11,7 +11,7 @@ from dataclasses import dataclass, replace
 import torch
 from torch import nn
 
-from perception.model.attention import CrossAttention, FeedForward
+from perception.model.attention import CrossAttention, FeedForward, FewQueryCrossAttention
 
 
 @dataclass(frozen=True)
@@ -50,7 +50,7 @@ class LMPool(nn.Module):
     def __init__(self, hidden_dim: int, num_heads: int, num_prototypes: int, dropout: float):
         super().__init__()
         self.queries = nn.Parameter(torch.randn(num_prototypes, hidden_dim) * 0.02)
-        self.attn = CrossAttention(hidden_dim, num_heads, dropout)
+        self.attn = FewQueryCrossAttention(hidden_dim, num_heads, dropout)
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         q = self.queries.unsqueeze(0).expand(tokens.shape[0], -1, -1)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from perception.model.attention import CrossAttention, SelfAttentionLayer
+from perception.model.attention import FewQueryCrossAttention, SelfAttentionLayer
 
 
 class SpatialTransformer(nn.Module):
@@ -32,7 +32,7 @@ class SpatialTransformer(nn.Module):
         )
         self.dense_norm = nn.LayerNorm(hidden_dim)
         self.queries = nn.Parameter(torch.randn(num_evidence, hidden_dim) * 0.02)  # Q_s
-        self.read = CrossAttention(hidden_dim, num_heads, dropout)
+        self.read = FewQueryCrossAttention(hidden_dim, num_heads, dropout)
         self.refine = SelfAttentionLayer(hidden_dim, num_heads, 4, dropout)
 
     def forward(self, f_prior: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
