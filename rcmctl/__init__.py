@@ -5,6 +5,14 @@ The control core never imports torch or OpenCV; perception lives in the separate
 """
 
 from rcmctl.camera import Intrinsics, backproject, project
+from rcmctl.controller import (
+    Command,
+    ControllerConfig,
+    Diagnostics,
+    LaparoscopeController,
+    References,
+    Target,
+)
 from rcmctl.errors import RcmctlError
 from rcmctl.problem import Problem
 from rcmctl.rcm import KinematicState, LambdaAt, RcmKinematics
@@ -15,14 +23,20 @@ __version__ = "0.1.0"
 
 __all__ = [
     "BUNDLED",
+    "Command",
+    "ControllerConfig",
+    "Diagnostics",
     "Intrinsics",
     "KinematicState",
     "LambdaAt",
     "Laparoscope",
+    "LaparoscopeController",
     "Problem",
     "RcmKinematics",
     "RcmctlError",
+    "References",
     "Robot",
+    "Target",
     "__version__",
     "backproject",
     "load_robot",

@@ -113,4 +113,9 @@ def main(args: argparse.Namespace) -> int:
     elif args.what == "solve-init":
         for line in bench_solve_init(args.problem, args.repeat or 5):
             print(line)
+    elif args.what == "control":
+        from rcmctl.bench_control import bench_control
+
+        for line in bench_control(problem, args.repeat or 5000):
+            print(line)
     return 0

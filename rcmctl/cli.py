@@ -111,13 +111,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_solve_init)
 
     p = sub.add_parser("bench", help="benchmarks printing median and worst times")
-    p.add_argument("what", choices=["kinematics", "solve-init"], help="what to benchmark")
+    p.add_argument(
+        "what", choices=["kinematics", "solve-init", "control"], help="what to benchmark"
+    )
     p.add_argument("--problem", default="panda", help="problem TOML file or bundled name")
     p.add_argument(
         "--repeat",
         type=int,
         default=None,
-        help="timed runs (default 20000 kinematics, 5 solve-init)",
+        help="timed runs (default 20000 kinematics, 5 solve-init, 5000 control ticks)",
     )
     p.set_defaults(func=_cmd_bench)
 
@@ -133,6 +135,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=10.0, help="seconds per scenario")
     p.add_argument("--camera-rate", type=float, default=30.0, help="camera frames per second")
     p.add_argument("--out", required=True, help="output directory")
+    p.add_argument(
+        "--position-limit",
+        action="append",
+        default=[],
+        metavar="JOINT=LO,HI",
+        help="override a joint's position limits [rad] (repeatable)",
+    )
     p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser(
@@ -150,6 +159,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=320, help="video width [px]")
     p.add_argument("--height", type=int, default=240, help="video height [px]")
     p.add_argument("--log", default=None, help="also save the episode log (.npz)")
+    p.add_argument(
+        "--position-limit",
+        action="append",
+        default=[],
+        metavar="JOINT=LO,HI",
+        help="override a joint's position limits [rad] (repeatable)",
+    )
     p.set_defaults(func=_cmd_track)
     return parser
 

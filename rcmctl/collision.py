@@ -86,8 +86,10 @@ class CollisionChecker:
     Args:
         robot: the robot (its URDF collision geometry is used).
         obstacles: environment objects (e.g. `Problem.obstacles`).
-        d_influence: [m] pairs whose bounding-sphere distance exceeds this are skipped.
+        d_influence: [m] pairs farther than this are not reported.
         exclude: names of robot geometries to ignore (e.g. parts that always touch).
+        broad_margin: [m] the broad phase keeps pairs within d_influence + broad_margin,
+            so its result stays valid until the robot may have moved that far.
     """
 
     def __init__(
@@ -96,11 +98,15 @@ class CollisionChecker:
         obstacles: Sequence[Obstacle],
         d_influence: float = 0.05,
         exclude: Sequence[str] = (),
+        broad_margin: float = 0.02,
     ):
         if not (np.isfinite(d_influence) and d_influence > 0):
             raise InvalidValue(f"d_influence must be > 0 [m], got {d_influence}")
+        if not (np.isfinite(broad_margin) and broad_margin >= 0):
+            raise InvalidValue(f"broad_margin must be >= 0 [m], got {broad_margin}")
         self.robot = robot
         self.d_influence = float(d_influence)
+        self.broad_margin = float(broad_margin)
         gm = robot.collision_model
         names = [g.name for g in gm.geometryObjects]
         for e in exclude:
@@ -186,8 +192,8 @@ class CollisionChecker:
 
         Recomputed only when the robot may have moved enough since the last broad phase
         to bring a skipped pair within d_influence: with the smallest skipped margin
-        m = min(lower bound - d_influence) and ||q (-) q_broad||_1 reach < m, every
-        skipped pair is still farther than d_influence (conservative, no false skip).
+        m = min(lower bound - d_influence) >= broad_margin and ||q (-) q_broad||_1 reach < m,
+        every skipped pair is still farther than d_influence (conservative, no false skip).
         """
         data = self.robot.data
         if self._q_broad is not None:
@@ -199,7 +205,7 @@ class CollisionChecker:
             M = data.oMi[j]
             centers[ids] = c @ M.rotation.T + M.translation
         lb = self._lower_bounds(centers, self._geom_radii)
-        self._near = lb <= self.d_influence
+        self._near = lb <= self.d_influence + self.broad_margin
         skipped = lb[~self._near]
         self._slack = float(skipped.min() - self.d_influence) if skipped.size else np.inf
         self._q_broad = state.q.copy()
@@ -240,6 +246,8 @@ class CollisionChecker:
                 if not np.isfinite(nn) or nn < 1e-12:
                     continue
                 normal /= nn
+                if not all_pairs and d > self.d_influence:
+                    continue
                 Jj = joint_jac.get(g.joint)
                 if Jj is None:
                     Jj = joint_jac[g.joint] = pin.getJointJacobian(model, data, g.joint, _LWA)

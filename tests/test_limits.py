@@ -66,6 +66,31 @@ def test_broad_phase_keeps_every_pair_within_influence(panda):
                 assert d.pair in near
 
 
+def test_cached_broad_phase_never_skips_a_pair_within_influence(panda):
+    """Small consecutive motions reuse the broad phase; no pair within d_influence is lost."""
+    problem, kin = panda
+    rng = np.random.default_rng(7)
+    ball = Obstacle("ball", "sphere", (0.05,), (0.45, 0.15, 0.45))
+    checker = CollisionChecker(kin.robot, (*problem.obstacles, ball), d_influence=0.05)
+    q = problem.q0_configuration(kin.robot)
+    v = rng.normal(size=kin.nv)
+    reused = within = 0
+    for i in range(400):
+        if i % 50 == 0:
+            v = 0.3 * rng.normal(size=kin.nv)  # [rad/s], 1 ms ticks
+        q = kin.robot.integrate(q, v, 1e-3)
+        state = ControlState(kin, q, 0.7)
+        q_before = checker._q_broad
+        near = {d.pair for d in checker.distances(state)}
+        reused += checker._q_broad is q_before
+        for d in checker.distances(state, all_pairs=True):
+            if d.distance <= 0.05:
+                assert d.pair in near
+                within += 1
+    assert reused > 100  # the cache is actually used
+    assert within > 50  # and pairs within influence were there to be lost
+
+
 def test_collision_limit_row_is_the_velocity_damper(panda):
     _, kin = panda
     q = problem_q0(panda)
