@@ -24,10 +24,12 @@ import json
 import os
 import platform
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from rcmctl.errors import SimError
 from rcmctl.problem import Problem
@@ -49,6 +51,7 @@ COLUMNS = (
     ("iou_mean", "IoU", "{:.3f}"),
     ("smoothness_mm", "smooth. [mm]", "{:.4f}"),
     ("limit_violations", "limit viol. [ticks]", "{:d}"),
+    ("limit_excess_mrad", "limit excess [mrad]", "{:.2f}"),
     ("min_distance_mm", "min dist [mm]", "{:.1f}"),
     ("tick_median_us", "tick median [us]", "{:.0f}"),
     ("tick_p99_us", "tick p99 [us]", "{:.0f}"),
@@ -132,6 +135,33 @@ def parse_methods(spec: str) -> tuple[str, ...]:
     if bad or not names:
         raise SimError(f"unknown methods {bad or spec!r}; expected some of {list(METHODS)}")
     return names
+
+
+def with_position_limits(problem: Problem, overrides: Sequence[str]) -> Problem:
+    """`problem` with joint position limits overridden by "JOINT=LOWER,UPPER" strings [rad].
+
+    Lets a lab see how each method treats a limit it would hit (e.g. a joint restricted
+    around q0); the overrides reach the controllers through `Problem.robot()`.
+    """
+    if not overrides:
+        return problem
+    limits = dict(problem.robot_spec.get("position_limits", {}))
+    for item in overrides:
+        joint, sep, values = item.partition("=")
+        parts = values.split(",")
+        try:
+            lo, hi = (float(x) for x in parts) if len(parts) == 2 else (np.nan, np.nan)
+        except ValueError:
+            lo, hi = np.nan, np.nan
+        if not sep or not joint or not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+            raise SimError(
+                f"--position-limit {item!r}: expected JOINT=LOWER,UPPER with finite "
+                "LOWER < UPPER [rad], e.g. panda_joint7=-2.9,1.25"
+            )
+        limits[joint.strip()] = [lo, hi]
+    out = replace(problem, robot_spec={**problem.robot_spec, "position_limits": limits})
+    out.robot()  # unknown joints raise JointNotFound (listing the joints) here
+    return out
 
 
 def run_compare(
@@ -248,7 +278,8 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         "controller's lambda. Centering error and center-reference IoU (ROI box of 1/3 of "
         "the image) of the ground-truth target at camera frames. Smoothness: mean "
         "||p_{t+1} - 2 p_t + p_{t-1}|| of the camera position at camera frames. Limit "
-        "violations: control ticks with a joint beyond its position limits. Min dist: "
+        "violations: control ticks with a measured joint more than 0.1 mrad beyond its "
+        "position limits; limit excess: the largest such excursion. Min dist: "
         "robot links (scope excluded) to the obstacles. Tick: the method's own time for one "
         "control step (diagnostics.solve_time: state update + tasks + limits + solve).",
         "",
@@ -261,7 +292,7 @@ def summary_markdown(summary: dict[str, Any]) -> str:
 
 def main(args: argparse.Namespace) -> int:
     """Entry point of `rcmctl compare` (arguments from rcmctl.cli)."""
-    problem = Problem.load(args.problem)
+    problem = with_position_limits(Problem.load(args.problem), args.position_limit)
     if not (args.duration > 0):
         raise SimError(f"--duration must be > 0 [s], got {args.duration}")
     settings = CompareSettings(
@@ -279,6 +310,7 @@ def main(args: argparse.Namespace) -> int:
             f"--methods {args.methods}",
             f"--seed {args.seed}",
             f"--duration {args.duration:g}",
+            *(f"--position-limit {x}" for x in args.position_limit),
             f"--out {args.out}",
         ]
     )
@@ -292,7 +324,7 @@ def track_main(args: argparse.Namespace) -> int:
     """Entry point of `rcmctl track`: one closed-loop run recorded as a video."""
     from rcmctl.sim.video import VideoRecorder
 
-    problem = Problem.load(args.problem)
+    problem = with_position_limits(Problem.load(args.problem), args.position_limit)
     if args.scenario not in SCENARIOS:
         raise SimError(f"unknown scenario {args.scenario!r}; expected one of {list(SCENARIOS)}")
     if not (args.duration > 0):

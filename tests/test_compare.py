@@ -10,7 +10,14 @@ import numpy as np
 import pytest
 
 from rcmctl.cli import EXIT_BAD_INPUT, main
-from rcmctl.compare import METHODS, CompareSettings, run_compare, summary_table
+from rcmctl.compare import (
+    METHODS,
+    CompareSettings,
+    run_compare,
+    summary_table,
+    with_position_limits,
+)
+from rcmctl.errors import JointNotFound, SimError
 from rcmctl.problem import Problem
 from rcmctl.sim.log import EpisodeLog
 
@@ -124,3 +131,28 @@ def test_every_scenario_on_xarm7_keeps_the_trocar_and_recenters(tmp_path: Path) 
                 assert r["limit_violations"] == 0, scenario
         if scenario == "target_reaching":
             assert all(r["center_final_px"] < 20.0 for r in per.values())
+
+
+def test_hqp_keeps_a_joint_limit_under_dynamics_that_pinv_crosses(tmp_path: Path) -> None:
+    """panda_joint7 restricted to <= 1.25 rad (q0: 1.2); the figure eight needs ~1.33."""
+    problem = with_position_limits(Problem.load("panda"), ["panda_joint7=-2.8973,1.25"])
+    assert problem.robot().upper[6] == 1.25
+    settings = CompareSettings(
+        scenarios=("trajectory_following",), methods=("pinv", "hqp"), seed=0, duration=1.5
+    )
+    r = run_compare(problem, settings, tmp_path)["results"]["trajectory_following"]
+    assert r["pinv"]["limit_excess_mrad"] > 10.0 and r["pinv"]["limit_violations"] > 100
+    assert r["hqp"]["limit_excess_mrad"] < 1.0
+    # the measured joint (not just the command) stays on the limit
+    log = EpisodeLog.load(tmp_path / "trajectories" / "trajectory_following__hqp.npz")
+    assert log.q[:, 6].max() <= 1.25 + 1e-3
+    assert log.q[:, 6].max() >= 1.25 - 1e-3  # it did reach the limit
+
+
+def test_position_limit_overrides_are_validated() -> None:
+    panda = Problem.load("panda")
+    for bad in ("panda_joint7", "panda_joint7=1.0", "panda_joint7=2,1", "panda_joint7=a,b"):
+        with pytest.raises(SimError, match="position-limit"):
+            with_position_limits(panda, [bad])
+    with pytest.raises(JointNotFound, match="no_joint.*panda_joint1"):
+        with_position_limits(panda, ["no_joint=-1,1"])

@@ -26,6 +26,9 @@ from rcmctl.sim.log import EpisodeLog
 Vec = NDArray[np.float64]
 
 ROI_FRACTION = 1.0 / 3.0  # ROI box side as a fraction of the image width / height
+# [rad] a tick counts as a limit violation beyond this excess: a joint held exactly on its
+# limit by the servo reads a few 1e-7 rad beyond it
+LIMIT_TOLERANCE = 1e-4
 
 
 def _pixels(pixels: ArrayLike) -> Vec:
@@ -98,7 +101,8 @@ def episode_summary(log: EpisodeLog, kin: RcmKinematics) -> dict[str, float]:
     Keys (units in the name): rcm_mean_mm, rcm_max_mm (||p_trocar - p_rcm(q, lam)|| from
     the measured q and the controller's lambda), shaft_max_mm (trocar to shaft line),
     center_mean_px, center_final_px, iou_mean, smoothness_mm, limit_violations (ticks
-    with a joint beyond its limits), limit_excess_max, min_distance_mm, tick_median_us,
+    with a joint more than LIMIT_TOLERANCE beyond its limits), limit_excess_mrad (the
+    largest excursion beyond a limit), min_distance_mm, tick_median_us,
     tick_p99_us (the method's own step time, diagnostics.solve_time), loop_median_us
     (wall time of the step call in the loop), track_median_ms, valid_fraction,
     stopped_ticks, depth_error_mean_mm (|camera-frame target depth - working distance|).
@@ -125,8 +129,8 @@ def episode_summary(log: EpisodeLog, kin: RcmKinematics) -> dict[str, float]:
         "center_final_px": float(center[-1]),
         "iou_mean": float(iou.mean()),
         "smoothness_mm": smoothness(p_mm) if p_mm.shape[0] >= 3 else float("nan"),
-        "limit_violations": int(np.count_nonzero(excess > 0.0)),
-        "limit_excess_max": float(excess.max()) if excess.size else 0.0,
+        "limit_violations": int(np.count_nonzero(excess > LIMIT_TOLERANCE)),
+        "limit_excess_mrad": float(1e3 * excess.max()) if excess.size else 0.0,
         "min_distance_mm": float(1e3 * np.nanmin(log.min_distance))
         if np.isfinite(log.min_distance).any()
         else float("nan"),
