@@ -183,4 +183,9 @@ def format_table(results: dict[str, Any], root: str | Path, split: str) -> str:
             f"{r['map75']:8.3f} | {r['map50_95']:11.3f} | {r['nce']:6.3f} | "
             f"{r['instability']:8.4f} | {r['fps']:7.1f}"
         )
+    lines.append("")
+    lines.append("NCE over normalised video progress (10 bins, 0-10 % ... 90-100 %):")
+    for name, r in results.items():
+        if name != "_meta":
+            lines.append(f"{name:<34} | " + " ".join(f"{v:.3f}" for v in r["nce_curve"]))
     return "\n".join(lines)
