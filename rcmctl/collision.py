@@ -239,6 +239,8 @@ class CollisionChecker:
                 d = coal.distance(
                     g.shape, tf, self._obs_shapes[k], self._obs_tf[k], self._request, self._result
                 )
+                if not all_pairs and d > self.d_influence:
+                    continue
                 p1 = np.array(self._result.getNearestPoint1())
                 p2 = np.array(self._result.getNearestPoint2())
                 normal = -np.array(self._result.normal)  # coal: from o1 (robot) to o2
@@ -246,8 +248,6 @@ class CollisionChecker:
                 if not np.isfinite(nn) or nn < 1e-12:
                     continue
                 normal /= nn
-                if not all_pairs and d > self.d_influence:
-                    continue
                 Jj = joint_jac.get(g.joint)
                 if Jj is None:
                     Jj = joint_jac[g.joint] = pin.getJointJacobian(model, data, g.joint, _LWA)

@@ -121,7 +121,7 @@ class Diagnostics:
     stopped: bool
     reason: str
     lambda_target: float
-    min_distance: float  # [m] closest robot-obstacle pair within d_influence (inf if none)
+    min_distance: float | None  # [m] closest robot-obstacle pair within d_influence, or None
     smoothing_fallback: bool = False
 
 
@@ -450,7 +450,7 @@ class LaparoscopeController:
             stopped=True,
             reason=reason,
             lambda_target=float(self._x_target[-1]),
-            min_distance=float("inf"),
+            min_distance=None,
         )
         return Command(q.copy(), np.zeros(nv), float(lam), 0.0, diag)
 
@@ -463,18 +463,16 @@ class LaparoscopeController:
         stop (q_next = the last finite q; `NonFiniteInput` if none was seen yet).
         """
         t0 = time.perf_counter()
-        q_arr = np.asarray(q, dtype=float).reshape(-1) if np.ndim(q) <= 2 else np.asarray(q)
-        if q_arr.shape != (self.robot.nq,):
-            raise InvalidShape("q", (self.robot.nq,), np.shape(q))
         if np.ndim(lam) != 0:
             raise InvalidShape("lam", (), np.shape(lam))
         lam_f = float(lam)
-        if not (np.all(np.isfinite(q_arr)) and np.isfinite(lam_f)):
+        try:
+            state = ControlState(self.kinematics, q, lam_f)  # validates shape and finiteness
+        except NonFiniteInput:
             if self._q_last is None or self._lam_last is None:
-                raise NonFiniteInput("q, lam", (q_arr, lam_f))
+                raise
             self._latched = "non-finite input (q or lam)"
             return self._stop(self._q_last, self._lam_last, self._latched, t0, self._rcm_last)
-        state = ControlState(self.kinematics, q_arr, lam_f)
         self._q_last, self._lam_last = state.q.copy(), lam_f
         rcm_error = float(np.linalg.norm(self.p_trocar - state.p_rcm))
         self._rcm_last = rcm_error
@@ -503,7 +501,7 @@ class LaparoscopeController:
             orient_err = _angle(state.kinematics.R_cam_world, self._R_des, refs.axis_only)
         else:
             orient_err = _angle(state.kinematics.R_cam_world, self._R_hold, axis_only=True)
-        min_d = float("inf")
+        min_d = None
         if self.collision is not None and self.collision.last_distances:
             min_d = float(self.collision.last_distances[0].distance)
         diag = Diagnostics(

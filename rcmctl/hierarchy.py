@@ -122,13 +122,12 @@ def damped_pinv(A: Vec, damping: float, threshold: float, rank_tol: float = 1e-7
         mu2 = damping**2 * (1.0 - (s_ / threshold) ** 2) if s_ < threshold else 0.0
         return (a / (s2 + mu2))[:, None], (a / s_)[:, None]
     s2, U = np.linalg.eigh(A @ A.T)
-    s2 = np.maximum(s2, 0.0)
-    s_ = np.sqrt(s2)
-    keep = s_ > rank_tol * max(1.0, float(s_[-1]))
-    mu2 = np.where(s_ < threshold, damping**2 * (1.0 - (s_ / threshold) ** 2), 0.0)
-    inv = np.where(keep, 1.0 / np.where(keep, s2 + mu2, 1.0), 0.0)
+    keep = s2 > rank_tol**2 * max(1.0, float(s2[-1]))
+    s2 = np.where(keep, s2, 0.0)
+    mu2 = damping**2 * np.maximum(1.0 - s2 / threshold**2, 0.0)  # 0 for s >= threshold
+    inv = keep / (s2 + mu2 + ~keep)
     AtU = A.T @ U
-    return (AtU * inv) @ U.T, AtU[:, keep] / s_[keep]
+    return (AtU * inv) @ U.T, AtU[:, keep] / np.sqrt(s2[keep])
 
 
 class PinvSolver(Solver):
@@ -172,6 +171,19 @@ class PinvSolver(Solver):
         self._mask_labels: tuple[str, ...] | None = None
         self._mask = np.zeros(0, dtype=bool)
 
+    @staticmethod
+    def _scale(G: Vec, h: Vec, parts: list[Vec], scales: list[float], n: int) -> Vec:
+        """Priority-ordered scaling of the level contributions (see the class docstring)."""
+        xi = np.zeros(n)
+        for k, part in enumerate(parts):
+            gd = G @ part
+            room = np.maximum(h - G @ xi, 0.0)
+            over = gd > room
+            if np.any(over):
+                scales[k] = float(np.clip(np.min(room[over] / gd[over]), 0.0, 1.0))
+            xi = xi + scales[k] * part
+        return xi
+
     def solve_problem(self, problem: HierarchyProblem) -> Solution:
         t0 = time.perf_counter()
         n = problem.n
@@ -198,15 +210,9 @@ class PinvSolver(Solver):
             else:
                 sel = rows.h >= 0.0
             G, h = rows.G[sel], rows.h[sel]
-            xi = np.zeros(n)
-            for k, part in enumerate(parts):
-                gd = G @ part
-                room = np.maximum(h - G @ xi, 0.0)
-                over = gd > room
-                if np.any(over):
-                    scales[k] = float(np.clip(np.min(room[over] / gd[over]), 0.0, 1.0))
-                xi = xi + scales[k] * part
-        if not np.all(np.isfinite(xi)):
+            if np.any(G @ xi > h):  # only then scale (the unscaled result is the common case)
+                xi = self._scale(G, h, parts, scales, n)
+        if not np.isfinite(xi.sum()):
             xi = np.zeros(n)
             status = ["failed"] * len(status)
         return Solution(

@@ -223,6 +223,7 @@ class LimitSet:
         self._h = np.zeros(0)
         self._slices: list[slice] = []
         self._part_labels: list[tuple[str, ...]] = []
+        self._part_G: list[Vec | None] = []
         self._labels: tuple[str, ...] = ()
 
     def __len__(self) -> int:
@@ -239,9 +240,12 @@ class LimitSet:
                 self._slices.append(slice(start, start + p.size))
                 start += p.size
             self._part_labels = [()] * len(parts)
+            self._part_G = [None] * len(parts)
         changed = False
         for i, (p, sl) in enumerate(zip(parts, self._slices, strict=True)):
-            self._G[sl] = p.G
+            if p.G is not self._part_G[i]:  # constant rows (joint, velocity) are copied once
+                self._G[sl] = p.G
+                self._part_G[i] = p.G
             self._h[sl] = p.h
             if p.labels is not self._part_labels[i] and p.labels != self._part_labels[i]:
                 self._part_labels[i] = p.labels

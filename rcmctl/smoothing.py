@@ -81,6 +81,7 @@ class RuckigSmoother:
         self._inp.max_velocity = self.max_velocity.tolist()
         self._inp.max_acceleration = self.max_acceleration.tolist()
         self._inp.max_jerk = self.max_jerk.tolist()
+        self._inp.target_acceleration = [0.0] * self.dofs
         self._inp.synchronization = ruckig.Synchronization.No  # independent coordinates
         self._position = np.zeros(self.dofs)
         self._velocity = np.zeros(self.dofs)
@@ -149,7 +150,6 @@ class RuckigSmoother:
         inp.current_acceleration = self._acceleration.tolist()
         inp.target_position = p_t.tolist()
         inp.target_velocity = v_t.tolist()
-        inp.target_acceleration = [0.0] * self.dofs
         try:
             result = self._otg.update(inp, self._out)
             ok = result in (ruckig.Result.Working, ruckig.Result.Finished)
@@ -160,7 +160,7 @@ class RuckigSmoother:
             p = np.array(self._out.new_position)
             v = np.array(self._out.new_velocity)
             a = np.array(self._out.new_acceleration)
-            ok = bool(np.all(np.isfinite(p)) and np.all(np.isfinite(v)) and np.all(np.isfinite(a)))
+            ok = bool(np.isfinite(p.sum() + v.sum() + a.sum()))
         if not ok:
             step = np.clip(
                 p_t - self._position, -self.max_velocity * self.dt, self.max_velocity * self.dt
@@ -170,4 +170,5 @@ class RuckigSmoother:
             a = np.zeros(self.dofs)
         self._position, self._velocity, self._acceleration = p, v, a
         self._finished = ok and name == "Finished" and not v_t.any()
-        return SmoothedState(p.copy(), v.copy(), a.copy(), not ok, name)
+        # p, v, a are fresh arrays, replaced (never modified) by the next step: no copies
+        return SmoothedState(p, v, a, not ok, name)

@@ -121,21 +121,30 @@ class OrientationTask(Task):
         super().__init__(gain, max_speed)
         self.axis_only = bool(axis_only)
         self.R_des = rotation_matrix("R_des", R_des)
+        self._cache: tuple | None = None
 
     def set_target(self, R_des: ArrayLike, validate: bool = True) -> None:
         """Set R_des; `validate=False` skips the checks (for a caller that built R_des itself)."""
         self.R_des = rotation_matrix("R_des", R_des) if validate else np.asarray(R_des)
+        self._cache = None
 
     @property
     def rows(self) -> int:
         return 2 if self.axis_only else 3
+
+    def _log(self, state: ControlState) -> tuple[Vec, Vec]:
+        """(E, log E) with E = R_des R_cam^T, computed once per (state, R_des)."""
+        if self._cache is None or self._cache[0] is not state:
+            E = self.R_des @ state.kinematics.R_cam_world.T
+            self._cache = (state, E, np.asarray(pin.log3(E)))
+        return self._cache[1], self._cache[2]
 
     def error(self, state: ControlState) -> Vec:
         R = state.kinematics.R_cam_world
         if self.axis_only:
             a, a_des = R[:, 2], self.R_des[:, 2]
             return self.R_des[:, :2].T @ np.cross(a, a_des)
-        return np.asarray(pin.log3(self.R_des @ R.T))
+        return self._log(state)[1].copy()
 
     def jacobian(self, state: ControlState) -> Vec:
         R = state.kinematics.R_cam_world
@@ -143,7 +152,7 @@ class OrientationTask(Task):
         if self.axis_only:
             a, a_des = R[:, 2], self.R_des[:, 2]
             return -self.R_des[:, :2].T @ skew(a_des) @ skew(a) @ J_w
-        return np.asarray(pin.Jlog3(self.R_des @ R.T)) @ J_w
+        return np.asarray(pin.Jlog3(self._log(state)[0])) @ J_w
 
     def angle(self, state: ControlState) -> float:
         """Rotation angle [rad] from the camera orientation to R_des (axis angle if axis_only)."""
@@ -151,7 +160,7 @@ class OrientationTask(Task):
         if self.axis_only:
             c = float(np.clip(R[:, 2] @ self.R_des[:, 2], -1.0, 1.0))
             return float(np.arccos(c))
-        return float(np.linalg.norm(pin.log3(self.R_des @ R.T)))
+        return float(np.linalg.norm(self._log(state)[1]))
 
 
 class InsertionTask(Task):

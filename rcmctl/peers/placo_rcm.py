@@ -199,7 +199,7 @@ class PlacoRcmSolver:
             stopped=not ok,
             reason="" if ok else "PlaCo returned a non-finite configuration",
             lambda_target=references.lambda_ref,
-            min_distance=float("inf"),
+            min_distance=None,
         )
         if not ok:
             return Command(np.asarray(q, float).copy(), np.zeros(robot.nv), lam, 0.0, diag)
