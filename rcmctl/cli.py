@@ -142,6 +142,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="JOINT=LO,HI",
         help="override a joint's position limits [rad] (repeatable)",
     )
+    p.add_argument("--pixel-std", type=float, default=1.5, help="oracle pixel noise std [px]")
+    p.add_argument(
+        "--dropout-rate", type=float, default=0.02, help="oracle: P(a dropout burst starts)"
+    )
+    p.add_argument(
+        "--dropout-length", type=float, default=3.0, help="oracle: mean burst length [frames]"
+    )
+    p.add_argument("--latency-frames", type=int, default=0, help="oracle latency [frames]")
     p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser(

@@ -263,6 +263,14 @@ def summary_table(summary: dict[str, Any]) -> str:
     return "\n".join(rows) + "\n"
 
 
+def _oracle_text(o: dict[str, Any]) -> str:
+    return (
+        f"pixel noise {o['pixel_std']:g} px, dropout bursts starting with probability "
+        f"{o['dropout_rate']:g} per frame and lasting {o['dropout_length']:g} frames on "
+        f"average, latency {o['latency_frames']} frames, relative depth noise {o['depth_std']:g}"
+    )
+
+
 def summary_markdown(summary: dict[str, Any]) -> str:
     lines = [
         f"# rcmctl compare: {summary['problem_name']}",
@@ -272,7 +280,7 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         f"Problem `{summary['problem']}`, seed {summary['seed']}, "
         f"{summary['duration_s']:g} s per scenario, physics and control at "
         f"{1.0 / summary['dt_s']:.0f} Hz, camera {summary['camera_rate_hz']:g} Hz; "
-        f"{summary['machine']}.",
+        f"oracle perception {_oracle_text(summary['oracle'])}; {summary['machine']}.",
         "",
         "RCM error: ||p_trocar - p_rcm(q, lambda)|| from the measured joints and the "
         "controller's lambda. Centering error and center-reference IoU (ROI box of 1/3 of "
@@ -301,6 +309,12 @@ def main(args: argparse.Namespace) -> int:
         seed=int(args.seed),
         duration=float(args.duration),
         camera_rate=float(args.camera_rate),
+        oracle=OracleConfig(
+            pixel_std=args.pixel_std,
+            dropout_rate=args.dropout_rate,
+            dropout_length=args.dropout_length,
+            latency_frames=args.latency_frames,
+        ),
     )
     command = " ".join(
         [
@@ -311,6 +325,10 @@ def main(args: argparse.Namespace) -> int:
             f"--seed {args.seed}",
             f"--duration {args.duration:g}",
             *(f"--position-limit {x}" for x in args.position_limit),
+            f"--pixel-std {args.pixel_std:g}",
+            f"--dropout-rate {args.dropout_rate:g}",
+            f"--dropout-length {args.dropout_length:g}",
+            f"--latency-frames {args.latency_frames}",
             f"--out {args.out}",
         ]
     )

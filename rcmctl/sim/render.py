@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import os
 
-import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
 from rcmctl.camera import Intrinsics
 from rcmctl.errors import RenderUnavailable, SimError
+from rcmctl.sim._mujoco import mujoco
 from rcmctl.sim.scene import Scene
 
 

@@ -112,6 +112,7 @@ def run_episode(
         "p_trocar": p_trocar.tolist(),
         "working_distance": oracle.working_distance,
         "intrinsics": [K.fx, K.fy, K.cx, K.cy, K.width, K.height],
+        "position_limits": dict(scene.problem.robot_spec.get("position_limits", {})),
         "lower": robot.lower.tolist(),
         "upper": robot.upper.tolist(),
     }

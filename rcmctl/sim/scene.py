@@ -26,7 +26,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import mujoco
 import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
@@ -36,6 +35,7 @@ from rcmctl.camera import Intrinsics
 from rcmctl.errors import SimError
 from rcmctl.problem import Problem
 from rcmctl.rcm import RcmKinematics
+from rcmctl.sim._mujoco import mujoco
 from rcmctl.sim.texture import tissue_texture
 from rcmctl.sim.urdf import mujoco_urdf
 
