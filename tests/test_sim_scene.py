@@ -5,11 +5,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import pytest
 
 from rcmctl.errors import SimError, UrdfError
+from rcmctl.sim._mujoco import mujoco
 from rcmctl.sim.scene import Scene, SceneConfig, ServoConfig
 from rcmctl.sim.urdf import mujoco_urdf
 
@@ -27,9 +27,9 @@ def test_scene_has_the_arm_joints_servos_scope_and_world(scene: Scene) -> None:
     assert m.njnt == scene.robot.nv
     assert m.nu == 2 * scene.robot.nv
     assert m.opt.timestep == pytest.approx(1e-3)
-    for name in ("laparoscope", "trocar"):
-        assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "laparoscope") >= 0
-        assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, name) >= 0 or name == "laparoscope"
+    assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, "laparoscope") >= 0
+    for site in ("trocar", "scope_base", "scope_camera"):
+        assert mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, site) >= 0
     assert set(scene.obstacle_names) == {"table", "patient"}
     assert scene.robot_geoms.size > 0
     # the trocar marker sits at the problem's trocar
