@@ -11,7 +11,8 @@ locked joints made fixed, and
 so rcm_point = p_ee + s u, i.e. s = lambda L. Tasks (PlaCo's priorities are "hard" or
 weighted "soft", no strict levels): rcm_point -> p_trocar hard; camera orientation ->
 R_ref soft (weight 1); s -> lambda_ref L soft; posture soft (small weight). Joint and
-velocity limits are PlaCo's (`enable_joint_limits`, `enable_velocity_limits`).
+velocity limits are PlaCo's (`enable_joint_limits`, `enable_velocity_limits`), set from
+the `Robot` (its position-limit overrides included) and the controller's velocity scale.
 """
 
 from __future__ import annotations
@@ -140,8 +141,14 @@ class PlacoRcmSolver:
         missing = [n for n in self.robot.joint_names if n not in names]
         if missing:
             raise InvalidValue(f"PlaCo model lacks joints {missing}; it has {names}")
-        for n, vmax in zip(self.robot.joint_names, self.robot.velocity_limit, strict=True):
-            self.placo_robot.set_velocity_limit(n, float(velocity_scale * vmax))
+        for i, n in enumerate(self.robot.joint_names):
+            self.placo_robot.set_velocity_limit(
+                n, float(velocity_scale * self.robot.velocity_limit[i])
+            )
+            if not self.robot.continuous[i]:  # the Robot's limits, overrides included
+                self.placo_robot.set_joint_limits(
+                    n, float(self.robot.lower[i]), float(self.robot.upper[i])
+                )
         self.placo_robot.set_velocity_limit(SLIDE_JOINT, float(lambda_rate * self.length))
         solver = placo.KinematicsSolver(self.placo_robot)
         solver.mask_fbase(True)
