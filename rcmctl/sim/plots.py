@@ -100,10 +100,10 @@ def plot_joints(logs: Mapping[str, EpisodeLog], kin: RcmKinematics, path: Path, 
 
 
 def plot_tick_times(logs: Mapping[str, list[EpisodeLog]], path: Path, title: str) -> Path:
-    """Histogram of the controller's tick time per method (all scenarios pooled)."""
+    """Histogram of each method's own tick time (diagnostics.solve_time), scenarios pooled."""
     fig = Figure(figsize=(8, 4.5), layout="constrained")
     ax = fig.subplots()
-    pooled = {m: 1e6 * np.concatenate([lg.tick_time for lg in v]) for m, v in logs.items()}
+    pooled = {m: 1e6 * np.concatenate([lg.solve_time for lg in v]) for m, v in logs.items()}
     hi = max(float(np.percentile(t, 99.9)) for t in pooled.values())
     lo = max(min(float(t.min()) for t in pooled.values()), 1.0)
     bins = np.geomspace(lo, max(hi, lo * 1.01), 80)
@@ -117,7 +117,7 @@ def plot_tick_times(logs: Mapping[str, list[EpisodeLog]], path: Path, title: str
             label=f"{method}: median {np.median(us):.0f} us, p99 {np.percentile(us, 99):.0f} us",
         )
     ax.set_xscale("log")
-    ax.set_xlabel("tick time: controller step, wall clock [us]")
+    ax.set_xlabel("tick time: the method's step (state update + tasks + limits + solve) [us]")
     ax.set_ylabel("ticks")
     ax.axvline(1000.0, color="k", ls=":", lw=0.8)
     ax.legend()

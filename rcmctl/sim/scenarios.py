@@ -77,7 +77,7 @@ class Scenario(ABC):
     @property
     def eye(self) -> Vec:
         """The camera position at q0 (used to place occluders between camera and target)."""
-        return self.anatomy.view_center - 0.08 * self.anatomy.view_axis
+        return self.anatomy.camera0
 
     # -- subclass interface --------------------------------------------------------------
     def _setup(self, rng: np.random.Generator) -> None:  # noqa: B027 (optional hook)

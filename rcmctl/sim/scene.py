@@ -121,6 +121,7 @@ class Anatomy:
     """Where things are, computed from the problem at q0 (world frame)."""
 
     p_trocar: Vec  # laparoscope trocar
+    camera0: Vec  # optical centre at q0
     view_center: Vec  # c0: the optical axis at q0 meets the tissue here
     view_axis: Vec  # optical axis at q0 (unit, pointing into the patient)
     image_x: Vec  # unit tangent of the tissue plane along image +x at q0
@@ -183,7 +184,9 @@ class Scene:
                 for dx, dy in self.config.instrument_ports[: self.config.n_instruments]
             ]
         )
-        return Anatomy(p_t, center, axis, image_x, image_y, float(center[2]), ports)
+        return Anatomy(
+            p_t, state.p_cam.copy(), center, axis, image_x, image_y, float(center[2]), ports
+        )
 
     def _build_spec(self) -> mujoco.MjSpec:
         cfg = self.config
