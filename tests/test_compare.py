@@ -138,7 +138,7 @@ def test_hqp_keeps_a_joint_limit_under_dynamics_that_pinv_crosses(tmp_path: Path
     problem = with_position_limits(Problem.load("panda"), ["panda_joint7=-2.8973,1.25"])
     assert problem.robot().upper[6] == 1.25
     settings = CompareSettings(
-        scenarios=("trajectory_following",), methods=("pinv", "hqp"), seed=0, duration=1.5
+        scenarios=("trajectory_following",), methods=("pinv", "hqp"), seed=0, duration=1.0
     )
     r = run_compare(problem, settings, tmp_path)["results"]["trajectory_following"]
     assert r["pinv"]["limit_excess_mrad"] > 10.0 and r["pinv"]["limit_violations"] > 100

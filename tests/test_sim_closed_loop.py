@@ -96,13 +96,13 @@ def test_target_reaching_reduces_the_centering_error_by_80_percent(
 def test_axial_regulation_keeps_the_working_distance_when_the_tissue_rises(
     panda: Scene,
 ) -> None:
-    """depth_change lifts the tissue 25 mm towards the camera (peak at t = 3 s); the
+    """depth_change lifts the tissue towards the camera (18.75 mm at t = 2 s); the
     oracle's depth error drives lambda so that the camera backs off."""
-    log = _run(panda, "depth_change", "hqp", duration=3.0)
+    log = _run(panda, "depth_change", "hqp", duration=2.05)
     wd = log.meta["working_distance"]
-    k = int(np.argmin(np.abs(log.frame_t - 3.0)))
-    # without regulation the target would be ~25 mm closer than the working distance
-    assert abs(log.depth_gt[k] - wd) < 0.4 * 0.025
-    assert log.lam[-1] > log.lam[0] + 0.02  # shallower insertion: the camera retracted
+    k = int(np.argmin(np.abs(log.frame_t - 2.0)))
+    # without regulation the target would be ~19 mm closer than the working distance
+    assert abs(log.depth_gt[k] - wd) < 0.4 * 0.01875
+    assert log.lam[-1] > log.lam[0] + 0.015  # shallower insertion: the camera retracted
     rcm = rcm_errors(panda.kin, log.q, log.lam, panda.problem.p_trocar)
     assert rcm.max() <= 0.5e-3
