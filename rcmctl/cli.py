@@ -150,6 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--dropout-length", type=float, default=3.0, help="oracle: mean burst length [frames]"
     )
     p.add_argument("--latency-frames", type=int, default=0, help="oracle latency [frames]")
+    p.add_argument("--servo-bandwidth", type=float, default=20.0, help="joint servo bandwidth [Hz]")
     p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser(
@@ -167,6 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=320, help="video width [px]")
     p.add_argument("--height", type=int, default=240, help="video height [px]")
     p.add_argument("--log", default=None, help="also save the episode log (.npz)")
+    p.add_argument("--servo-bandwidth", type=float, default=20.0, help="joint servo bandwidth [Hz]")
     p.add_argument(
         "--position-limit",
         action="append",

@@ -38,7 +38,7 @@ from rcmctl.sim.metrics import episode_summary
 from rcmctl.sim.oracle import OracleConfig, OraclePerception
 from rcmctl.sim.runner import ClosedLoopMethod, run_episode
 from rcmctl.sim.scenarios import SCENARIOS, make_scenario
-from rcmctl.sim.scene import Scene, SceneConfig
+from rcmctl.sim.scene import Scene, SceneConfig, ServoConfig
 
 METHODS = ("pinv", "hqp", "placo")
 
@@ -232,6 +232,7 @@ def run_compare(
         "camera_rate_hz": settings.camera_rate,
         "dt_s": dt,
         "oracle": vars(settings.oracle),
+        "servo": vars(settings.scene.servo),
         "scenarios": list(settings.scenarios),
         "methods": list(settings.methods),
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, python "
@@ -280,7 +281,9 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         f"Problem `{summary['problem']}`, seed {summary['seed']}, "
         f"{summary['duration_s']:g} s per scenario, physics and control at "
         f"{1.0 / summary['dt_s']:.0f} Hz, camera {summary['camera_rate_hz']:g} Hz; "
-        f"oracle perception {_oracle_text(summary['oracle'])}; {summary['machine']}.",
+        f"oracle perception {_oracle_text(summary['oracle'])}; joint servos "
+        f"{summary['servo']['bandwidth_hz']:g} Hz, damping ratio "
+        f"{summary['servo']['damping_ratio']:g}; {summary['machine']}.",
         "",
         "RCM error: ||p_trocar - p_rcm(q, lambda)|| from the measured joints and the "
         "controller's lambda. Centering error and center-reference IoU (ROI box of 1/3 of "
@@ -315,6 +318,7 @@ def main(args: argparse.Namespace) -> int:
             dropout_length=args.dropout_length,
             latency_frames=args.latency_frames,
         ),
+        scene=SceneConfig(servo=ServoConfig(bandwidth_hz=args.servo_bandwidth)),
     )
     command = " ".join(
         [
@@ -329,6 +333,7 @@ def main(args: argparse.Namespace) -> int:
             f"--dropout-rate {args.dropout_rate:g}",
             f"--dropout-length {args.dropout_length:g}",
             f"--latency-frames {args.latency_frames}",
+            f"--servo-bandwidth {args.servo_bandwidth:g}",
             f"--out {args.out}",
         ]
     )
@@ -347,7 +352,7 @@ def track_main(args: argparse.Namespace) -> int:
         raise SimError(f"unknown scenario {args.scenario!r}; expected one of {list(SCENARIOS)}")
     if not (args.duration > 0):
         raise SimError(f"--duration must be > 0 [s], got {args.duration}")
-    scene = Scene(problem)
+    scene = Scene(problem, SceneConfig(servo=ServoConfig(bandwidth_hz=args.servo_bandwidth)))
     dt = float(scene.model.opt.timestep)
     scenario = make_scenario(
         args.scenario, scene.anatomy, seed=int(args.seed), duration=float(args.duration)
