@@ -23,6 +23,7 @@ import argparse
 import json
 import os
 import platform
+import subprocess
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -137,6 +138,24 @@ def parse_methods(spec: str) -> tuple[str, ...]:
     return names
 
 
+def _code_version() -> str:
+    """rcmctl's version and, in a git checkout, the commit (provenance of the numbers)."""
+    from rcmctl import __version__
+
+    try:
+        out = subprocess.run(
+            ["git", "describe", "--always", "--dirty"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return __version__
+    return f"{__version__} ({out.stdout.strip()})"
+
+
 def with_position_limits(problem: Problem, overrides: Sequence[str]) -> Problem:
     """`problem` with joint position limits overridden by "JOINT=LOWER,UPPER" strings [rad].
 
@@ -235,6 +254,7 @@ def run_compare(
         "servo": vars(settings.scene.servo),
         "scenarios": list(settings.scenarios),
         "methods": list(settings.methods),
+        "code": _code_version(),
         "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, python "
         f"{platform.python_version()}",
         "results": results,
@@ -283,7 +303,8 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         f"{1.0 / summary['dt_s']:.0f} Hz, camera {summary['camera_rate_hz']:g} Hz; "
         f"oracle perception {_oracle_text(summary['oracle'])}; joint servos "
         f"{summary['servo']['bandwidth_hz']:g} Hz, damping ratio "
-        f"{summary['servo']['damping_ratio']:g}; {summary['machine']}.",
+        f"{summary['servo']['damping_ratio']:g}; rcmctl {summary['code']}; "
+        f"{summary['machine']}.",
         "",
         "RCM error: ||p_trocar - p_rcm(q, lambda)|| from the measured joints and the "
         "controller's lambda. Centering error and center-reference IoU (ROI box of 1/3 of "
