@@ -532,8 +532,7 @@ class Scene:
         q = self.q0 if q is None else q
         self.set_q(q)
         self.command(q, np.zeros(self.nv))
-        self.data.mocap_pos[self.tissue_mocap] = [*self.anatomy.view_center[:2], 0.0]
-        self.data.mocap_pos[self.tissue_mocap, 2] = self.anatomy.tissue_z
+        self.set_tissue_offset(np.zeros(3))
         for i in range(self.config.n_instruments):
             port = self.anatomy.instrument_trocars[i]
             self.set_instrument(i, port + 0.06 * (self.anatomy.view_center - port))
