@@ -60,6 +60,27 @@ COLUMNS = (
 )
 
 
+@dataclass(frozen=True)
+class StopDiagnostics:
+    """What the loop records of a tick on which a peer solver failed."""
+
+    rcm_error: float  # [m] at the measured state
+    solve_time: float  # [s]
+    reason: str
+    stopped: bool = True
+
+
+@dataclass(frozen=True)
+class StopCommand:
+    """Zero-velocity command holding the measured state (the controller's stop semantics)."""
+
+    q_next: np.ndarray
+    qdot: np.ndarray
+    lam_next: float
+    lam_dot: float
+    diagnostics: StopDiagnostics
+
+
 class PeerMethod:
     """A peer solver driven through the controller's references.
 
@@ -69,18 +90,33 @@ class PeerMethod:
     for the same tick. The peer's own `diagnostics.solve_time` is its tick time
     (the summary's tick columns); the loop's wall time (`loop_median_us`) also
     contains the reference controller's step.
+
+    If the peer raises (e.g. PlaCo reporting an infeasible QP), the tick and every later
+    one is a stop holding the measured state, with the peer's message as the reason, so
+    that a comparison records the failure instead of aborting.
     """
 
     def __init__(self, controller: Any, peer: Any):
         self.controller = controller
         self.peer = peer
+        self.failure: str | None = None
 
     def track(self, target: Any, q: Any, lam: float) -> object:
         return self.controller.track(target, q, lam)
 
     def step(self, q: Any, lam: float) -> Any:
-        self.controller.step(q, lam)
-        return self.peer.step(q, lam, self.controller.references)
+        t0 = time.perf_counter()
+        if self.failure is None:
+            self.controller.step(q, lam)
+            try:
+                return self.peer.step(q, lam, self.controller.references)
+            except (RuntimeError, ValueError) as exc:
+                self.failure = f"peer {type(self.peer).__name__} failed: {exc}"
+        kin = self.controller.kinematics
+        q_arr = kin.robot.check_q(q)
+        rcm = float(np.linalg.norm(kin.rcm_error(q_arr, lam, self.controller.p_trocar)))
+        diag = StopDiagnostics(rcm, time.perf_counter() - t0, self.failure)
+        return StopCommand(q_arr, np.zeros(kin.robot.nv), float(lam), 0.0, diag)
 
 
 def make_method(name: str, problem: Problem, dt: float) -> ClosedLoopMethod:

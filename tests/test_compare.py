@@ -156,3 +156,35 @@ def test_position_limit_overrides_are_validated() -> None:
             with_position_limits(panda, [bad])
     with pytest.raises(JointNotFound, match="no_joint.*panda_joint1"):
         with_position_limits(panda, ["no_joint=-1,1"])
+
+
+def test_a_failing_peer_becomes_a_recorded_stop_not_a_crash() -> None:
+    from rcmctl.compare import PeerMethod, make_method
+    from rcmctl.sim.oracle import OraclePerception
+    from rcmctl.sim.runner import run_episode
+    from rcmctl.sim.scenarios import make_scenario
+    from rcmctl.sim.scene import Scene
+
+    class Failing:
+        def __init__(self, after: int):
+            self.calls, self.after = 0, after
+
+        def step(self, q: np.ndarray, lam: float, references: object) -> object:
+            self.calls += 1
+            if self.calls > self.after:
+                raise RuntimeError("QPError: infeasible")
+            return reference.step(q, lam)
+
+    scene = Scene.from_problem("panda")
+    reference = make_method("pinv", scene.problem, 1e-3)
+    ctrl = make_method("pinv", scene.problem, 1e-3)
+    peer = Failing(after=50)
+    method = PeerMethod(ctrl, peer)
+    sc = make_scenario("target_reaching", scene.anatomy, duration=0.2)
+    log = run_episode(scene, sc, method, OraclePerception(scene.intrinsics), method_name="x")
+    assert peer.calls == 51  # latched after the failure: the peer is not called again
+    assert not log.stopped[:50].any() and log.stopped[50:].all()
+    assert log.stop_reasons == ["t=0.050s: peer Failing failed: QPError: infeasible"]
+    # a stop holds the measured state with zero velocity
+    np.testing.assert_array_equal(log.q_cmd[60], log.q[60])
+    assert np.all(log.qdot_cmd[50:] == 0.0)
