@@ -1,9 +1,9 @@
 """Robot-environment distances through Coal (robot collision geometry vs problem obstacles).
 
-The robot's collision geometry comes from its URDF (`Robot.collision_model`); meshes are
-replaced by their convex hulls (a superset of the mesh, so distances are conservative,
-and GJK on convex shapes is ~2 us a pair). Geometry fixed to the world (the robot base)
-is skipped: no joint can move it, so no velocity constraint exists for it.
+The robot's collision geometry comes from its URDF (`Robot.collision_model`): triangle
+meshes (BVH, exact mesh-primitive distance, ~25 us a pair) and primitives. Geometry fixed
+to the world (the robot base) is skipped: no joint can move it, so no velocity
+constraint exists for it.
 
 For each (robot geometry, obstacle) pair, `distances(state)` returns the signed distance
 d [m], the witness points and the unit normal n pointing from the obstacle to the robot,
@@ -68,7 +68,9 @@ class _Geom:
         self.joint = joint
         self.placement = placement
         self.shape = shape
-        if isinstance(shape, coal.ConvexBase):
+        if isinstance(shape, coal.BVHModelBase):
+            pts = np.asarray(shape.vertices(), dtype=float).reshape(-1, 3)
+        elif isinstance(shape, coal.ConvexBase):
             pts = np.asarray(shape.points(), dtype=float).reshape(-1, 3)
         else:
             shape.computeLocalAABB()
@@ -116,11 +118,11 @@ class CollisionChecker:
         for g in gm.geometryObjects:
             if g.parentJoint == 0 or g.name in exclude:
                 continue
-            shape = g.geometry
-            if isinstance(shape, coal.BVHModelBase):
-                shape.buildConvexRepresentation(False)
-                shape = shape.convex
-            self.geoms.append(_Geom(g.name, int(g.parentJoint), g.placement.copy(), shape))
+            # Meshes stay triangle BVHs: the exact mesh distance is continuous in q.
+            # (coal's `buildConvexRepresentation` keeps the mesh triangles as a polytope
+            # without taking a hull; GJK's support search on that non-convex polytope gave
+            # distances 20 mm too large on xarm7's link3, with jumps between ticks.)
+            self.geoms.append(_Geom(g.name, int(g.parentJoint), g.placement.copy(), g.geometry))
         self.obstacles = tuple(obstacles)
         self._obs_shapes = [obstacle_shape(o) for o in self.obstacles]
         self._obs_tf: list[coal.Transform3s] = []
@@ -243,7 +245,9 @@ class CollisionChecker:
                     continue
                 p1 = np.array(self._result.getNearestPoint1())
                 p2 = np.array(self._result.getNearestPoint2())
-                normal = -np.array(self._result.normal)  # coal: from o1 (robot) to o2
+                # unit normal from the obstacle's witness point to the robot's; in contact,
+                # coal's normal (from o1 = robot to o2) reversed
+                normal = p1 - p2 if d > 1e-9 else -np.array(self._result.normal)
                 nn = float(np.linalg.norm(normal))
                 if not np.isfinite(nn) or nn < 1e-12:
                     continue

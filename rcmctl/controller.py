@@ -60,6 +60,9 @@ class ControllerConfig:
 
     # task gains K [1/s], v = K e (paper Sec. IV-C: v_pr = K_pr e_pr, v_s = K_s e_s)
     k_rcm: float = 100.0  # RCM error decays by 10 % per 1 ms tick
+    # weight of the RCM rows in its level: if the limits make [RCM, orientation] infeasible,
+    # the least-squares trade-off costs the RCM 1e4 times more than the orientation
+    rcm_weight: float = 100.0
     k_orientation: float = 5.0
     k_insertion: float = 5.0
     k_posture: float = 2.0  # toward q* (initialize) and the posture reference (track)
@@ -71,7 +74,7 @@ class ControllerConfig:
     damping_threshold: float = 1e-2
     pinv_limit_mode: str = "velocity"  # "velocity" | "all" | "none" (see PinvSolver)
     # hqp
-    regularization: float = 1e-6  # reg ||xi_dot||^2 in every level
+    regularization: float = 1e-9  # reg ||xi_dot||^2 in every (scaled) level
     # limits
     velocity_scale: float = 0.5  # fraction of the URDF velocity limits
     lambda_rate: float = 0.3  # [1/s] |lambda_dot| (0.1 m/s on a 0.35 m scope)
@@ -222,7 +225,7 @@ class LaparoscopeController:
             self.limits.append(self.collision)
         self._limit_set = LimitSet(self.limits)
         # tasks (targets are set per mode)
-        self._rcm = RcmTask(self.p_trocar, cfg.k_rcm)
+        self._rcm = RcmTask(self.p_trocar, cfg.k_rcm, cfg.rcm_weight)
         self._orient = OrientationTask(
             np.eye(3), cfg.k_orientation, max_speed=cfg.max_angular_speed
         )

@@ -240,7 +240,7 @@ class HqpSolver(Solver):
 
     Level k solves
 
-        min_x  ||J_k x - v_k||^2 + reg ||x||^2
+        min_x  c_k ||J_k x - v_k||^2 + reg ||x||^2,   c_k = 1 / max(1, max_i ||J_k,i||^2)
         s.t.   J_i x = J_i x*_{k-1}   for every level i < k      (previous optima kept)
                G x <= h                                         (all limits, hard)
 
@@ -254,7 +254,11 @@ class HqpSolver(Solver):
     residual (that is the least-squares objective: the residual is the slack) and
     reports it; if the limits themselves conflict, ProxQP returns the closest feasible
     point (`primal_infeasibility_solving`) and the level's status says so. A level whose
-    result is not finite keeps the previous level's solution ("failed").
+    result is not finite keeps the previous level's solution ("failed"), and so does a
+    level that did not report "solved" (max_iter, numerically infeasible equalities)
+    whose point breaks a limit more than the previous level's point
+    ("<status>:previous_level_kept"): what leaves the solver is within the limits
+    whenever a higher level's point was.
 
     Rows of G with a single non-zero entry (joint position dampers, velocity limits,
     the insertion range) are passed to ProxQP as box constraints l_box <= x <= u_box
@@ -264,7 +268,7 @@ class HqpSolver(Solver):
 
     name = "hqp"
 
-    def __init__(self, regularization: float = 1e-6, eps_abs: float = 1e-9, max_iter: int = 200):
+    def __init__(self, regularization: float = 1e-9, eps_abs: float = 1e-9, max_iter: int = 1000):
         if not (np.isfinite(regularization) and regularization > 0):
             raise InvalidValue(f"regularization must be > 0, got {regularization}")
         self.regularization = float(regularization)
@@ -278,6 +282,14 @@ class HqpSolver(Solver):
     def reset(self) -> None:
         self._qps, self._dims = [], []
         self._split_labels = None
+
+    @staticmethod
+    def _violation(rows: LimitRows, x: Vec, tol: float = 1e-6) -> float:
+        """Largest violation of a limit row at x beyond tol (1 + |h|) (0 when within)."""
+        if rows.size == 0:
+            return 0.0
+        excess = rows.G @ x - rows.h - tol * (1.0 + np.abs(rows.h))
+        return float(max(np.max(excess), 0.0))
 
     def _split(self, rows: LimitRows, n: int) -> tuple[Vec, Vec, Vec, Vec]:
         """(C, u, l_box, u_box): general rows C x <= u and box bounds from single-entry rows."""
@@ -328,8 +340,11 @@ class HqpSolver(Solver):
         eq_rows: list[Vec] = []
         status: list[str] = []
         for k, (J, v) in enumerate(zip(problem.jacobians, problem.velocities, strict=True)):
-            H = J.T @ J + reg
-            g = -J.T @ v
+            # objective scaled by c = 1 / max(1, largest squared row norm): same minimiser,
+            # but ProxQP's absolute dual tolerance then means the same for every level
+            c = 1.0 / max(1.0, float(np.max(np.einsum("ij,ij->i", J, J))))
+            H = c * (J.T @ J) + reg
+            g = -c * (J.T @ v)
             A = np.vstack(eq_rows) if eq_rows else np.zeros((0, n))
             b = A @ x_prev
             qp, warm = self._qp(k, n, A.shape[0], n_in)
@@ -355,9 +370,14 @@ class HqpSolver(Solver):
             qp.settings.initial_guess = _PQP.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
             x = np.asarray(qp.results.x, dtype=float)
             st = _STATUS.get(qp.results.info.status, str(qp.results.info.status))
-            if x.shape != (n,) or not np.all(np.isfinite(x)):
+            if x.shape != (n,) or not np.isfinite(x.sum()):
                 x = x_prev
                 st = "failed"
+            elif st != "solved" and self._violation(rows, x) > self._violation(rows, x_prev):
+                # an unconverged or numerically infeasible level whose point breaks a limit
+                # more than the previous level's point: keep the previous level's point
+                x = x_prev
+                st = f"{st}:previous_level_kept"
             status.append(st)
             x_prev = x.copy()
             eq_rows.append(J)

@@ -49,14 +49,19 @@ class Task:
     """Base class: gain K [1/s], an optional feedforward v_ff (m,) and saturation of ||v||.
 
     velocity(state) = sat(K e + v_ff, max_speed); v_ff is the reference's own rate (e.g.
-    from a Ruckig-shaped reference), None for a constant target.
+    from a Ruckig-shaped reference), None for a constant target. `weight` w scales the
+    task's rows when it shares a level with other tasks (`stack`): it does not change a
+    solution that meets the level exactly, and decides the trade-off when the limits
+    make the level infeasible (the RCM task is weighted up so that the orientation
+    yields first).
     """
 
     name = "task"
 
-    def __init__(self, gain: float, max_speed: float | None = None):
+    def __init__(self, gain: float, max_speed: float | None = None, weight: float = 1.0):
         self.gain = _positive(f"{self.name} gain", gain)
         self.max_speed = None if max_speed is None else _positive("max_speed", max_speed)
+        self.weight = _positive(f"{self.name} weight", weight)
         self.feedforward: Vec | None = None
 
     def error(self, state: ControlState) -> Vec:
@@ -86,8 +91,8 @@ class RcmTask(Task):
 
     name = "rcm"
 
-    def __init__(self, p_trocar: ArrayLike, gain: float = 100.0):
-        super().__init__(gain)
+    def __init__(self, p_trocar: ArrayLike, gain: float = 100.0, weight: float = 1.0):
+        super().__init__(gain, weight=weight)
         self.p_trocar = _validate.vector("p_trocar", p_trocar, 3)
 
     def error(self, state: ControlState) -> Vec:
@@ -217,12 +222,16 @@ Level = Sequence[Task]
 
 
 def stack(level: Level, state: ControlState) -> tuple[Vec, Vec]:
-    """(J, v) of one priority level: the tasks' rows stacked, J (m, nv + 1), v (m,)."""
+    """(J, v) of one priority level: the tasks' rows stacked, each scaled by its weight.
+
+    J (m, nv + 1), v (m,); a single task is returned unweighted (a weight only matters
+    relative to the other tasks of its level).
+    """
     if len(level) == 0:
         raise InvalidValue("a priority level needs at least one task, got an empty level")
     if len(level) == 1:
         return level[0].jacobian(state), level[0].velocity(state)
     return (
-        np.vstack([t.jacobian(state) for t in level]),
-        np.concatenate([t.velocity(state) for t in level]),
+        np.vstack([t.weight * t.jacobian(state) for t in level]),
+        np.concatenate([t.weight * t.velocity(state) for t in level]),
     )

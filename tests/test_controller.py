@@ -184,11 +184,11 @@ def test_hqp_keeps_the_collision_distance_where_pinv_does_not(problem):
     p_start = data.oMi[elbow].translation.copy()
     pin.forwardKinematics(robot.model, data, q_star)
     p_end = data.oMi[elbow].translation.copy()
-    ball = Obstacle("ball", "sphere", (0.02,), tuple(p_end + 0.3 * (p_end - p_start)))
+    ball = Obstacle("ball", "sphere", (0.04,), tuple(p_end + 0.3 * (p_end - p_start)))
     obstacles = (*problem.obstacles, ball)
     checker = CollisionChecker(robot, obstacles)
     d_safe = problem.limits["d_safe"]
-    assert checker.min_distance(ControlState(kin, q0, lam0)) > d_safe + 0.02
+    assert checker.min_distance(ControlState(kin, q0, lam0)) > d_safe + 0.005
     assert checker.min_distance(ControlState(kin, q_star, lam0)) < 0.0
     d_min = {}
     for hierarchy in ("hqp", "pinv"):

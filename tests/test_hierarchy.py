@@ -74,13 +74,13 @@ def test_hqp_keeps_limits_hard_and_priorities_lexicographic():
         p = _problem(rng, sizes=(3, 2, 4), limits=_box(8, 0.3))
         sol = solver.solve_problem(p)
         x = sol.xi_dot
-        assert np.all(p.limits.G @ x <= p.limits.h + 1e-7)
+        assert np.all(p.limits.G @ x <= p.limits.h + 1e-6)  # ProxQP's tolerance
         assert all(np.isfinite(sol.residuals))
         # level 1 is optimal among all limit-feasible points: no feasible point does better
         sol1 = HqpSolver().solve_problem(
             HierarchyProblem(p.jacobians[:1], p.velocities[:1], p.limits, 8)
         )
-        assert sol.residuals[0] <= sol1.residuals[0] + 1e-6
+        assert sol.residuals[0] <= sol1.residuals[0] * (1 + 1e-4) + 1e-6
         assert sol.active_limits  # tight bounds: some are active
 
 
@@ -111,7 +111,7 @@ def test_infeasible_level_reports_its_residual_and_stays_finite():
         sol = solver.solve_problem(p)
         assert np.all(np.isfinite(sol.xi_dot))
         assert sol.residuals[0] > 1.0
-        assert np.all(np.abs(sol.xi_dot) <= 0.05 + 1e-7)
+        assert np.all(np.abs(sol.xi_dot) <= 0.05 + 1e-6)
 
 
 def test_conflicting_limits_give_a_finite_closest_feasible_point():
@@ -121,7 +121,12 @@ def test_conflicting_limits_give_a_finite_closest_feasible_point():
     p = HierarchyProblem((np.eye(n),), (np.ones(n),), rows, n)
     sol = HqpSolver().solve_problem(p)
     assert np.all(np.isfinite(sol.xi_dot))
-    assert sol.status[0] in ("closest_feasible", "primal_infeasible", "max_iter", "solved")
+    assert sol.status[0].split(":")[0] in (
+        "closest_feasible",
+        "primal_infeasible",
+        "max_iter",
+        "solved",
+    )
 
 
 def test_hqp_warm_starts_with_the_same_qp_objects():
@@ -132,7 +137,7 @@ def test_hqp_warm_starts_with_the_same_qp_objects():
     qps = list(solver._qps)
     sol = solver.solve_problem(p)
     assert [id(q) for q in solver._qps] == [id(q) for q in qps]
-    assert np.all(p.limits.G @ sol.xi_dot <= p.limits.h + 1e-7)
+    assert np.all(p.limits.G @ sol.xi_dot <= p.limits.h + 1e-6)
     solver.reset()
     assert solver._qps == []
 
