@@ -5,9 +5,11 @@ one to three instruments whose shafts enter from the image border with two jaws 
 tip, and an attention box around the active instrument's tip-tissue interaction point.
 Over time: switches of the active instrument, smooth camera motion (pan + zoom), cautery
 smoke, specular highlights, bleeding near the active tip and occluders (gauze / a passing
-shaft / lens fog). The active instrument is visible from its opening-closing jaws and
-the tissue reaction (indentation shadow, cautery glow) at its tip; occlusion and smoke hide
-those cues for a while, which is where temporal memory matters.
+shaft / lens fog). The active instrument is recognisable over time from its
+opening-closing jaws (idle ones rest half open, so a single frame is often ambiguous) and,
+only during activation episodes (about a third of the frames), from the tissue reaction
+(indentation shadow, cautery glow) at its tip; occlusion, smoke and fog hide the tip for a
+while. Which instrument is active is thus a temporal latent variable, as in surgery.
 
 Everything is vectorised numpy / cv2; a 320 x 256 frame takes about 5 ms on one CPU core.
 """
@@ -173,7 +175,9 @@ def render_video(seed: int, cfg: SyntheticConfig = SyntheticConfig()) -> Video:
     jaw_phase = rng.uniform(0, 2 * np.pi, n_tools)
     smoke = _episodes(rng, n, 0.6, (20, 60))
     bleed = _episodes(rng, n, 0.4, (30, 90))
-    occl = _episodes(rng, n, 0.5, (8, 25))
+    occl = _episodes(rng, n, 0.8, (10, 35))
+    # energy / grasp activation of the active instrument: the tissue reacts only then
+    activation = _episodes(rng, n, 1.2, (10, 40))
     fog = _episodes(rng, n, 0.2, (10, 30))
     occl_kind = rng.integers(0, 2, size=n)  # per-episode kind is read at its first frame below
     smoke_tex = _smooth_noise(rng, h, w, (12.0, 4.0))
@@ -215,12 +219,16 @@ def render_video(seed: int, cfg: SyntheticConfig = SyntheticConfig()) -> Video:
         d_a = tip_a - entries[a]
         d_a = d_a / max(np.linalg.norm(d_a), 1e-6)
         focus = tip_a + 10.0 * d_a  # tip-tissue interaction point, just ahead of the jaws
-        # tissue reaction at the active tip: indentation shadow and cautery glow
-        glow = 0.5 + 0.5 * np.sin(0.5 * t + jaw_phase[a])
-        cv2.circle(img, (int(focus[0]), int(focus[1])), 13, (0.1, 0.1, 0.25), -1, cv2.LINE_AA)
-        cv2.circle(
-            img, (int(focus[0]), int(focus[1])), 6, (0.6 + 0.4 * glow, 0.85, 1.0), -1, cv2.LINE_AA
-        )
+        # tissue reaction at the active tip (indentation shadow, cautery glow), only while the
+        # instrument is activated; otherwise only its moving jaws tell which one is active
+        if activation[t] > 0:
+            glow = activation[t] * (0.5 + 0.5 * np.sin(0.5 * t + jaw_phase[a]))
+            ctr = (int(focus[0]), int(focus[1]))
+            layer = np.zeros((h, w), np.float32)
+            cv2.circle(layer, ctr, 13, 1.0, -1, cv2.LINE_AA)
+            layer = (layer * activation[t])[..., None]
+            img = img * (1 - layer) + np.array([0.1, 0.1, 0.25], np.float32) * layer
+            cv2.circle(img, ctr, 6, (0.6 + 0.4 * glow, 0.85, 1.0), -1, cv2.LINE_AA)
         if bleed[t] > 0:
             r = int(8 + 18 * bleed[t])
             cv2.ellipse(
