@@ -256,9 +256,16 @@ class HqpSolver(Solver):
     point (`primal_infeasibility_solving`) and the level's status says so. A level whose
     result is not finite keeps the previous level's solution ("failed"), and so does a
     level that did not report "solved" (max_iter, numerically infeasible equalities)
-    whose point breaks a limit more than the previous level's point
-    ("<status>:previous_level_kept"): what leaves the solver is within the limits
-    whenever a higher level's point was.
+    whose point breaks a limit or a higher level's equality more than the previous
+    level's point ("<status>:previous_level_kept"): what leaves the solver is within the
+    limits and keeps the higher levels whenever a higher level's point did. `max_iter`
+    (outer and inner iterations, 30) bounds the time of a tick: a level below a saturated
+    one has a degenerate feasible set (the higher optimum sits on active limits, so the
+    kept equalities and the active limits are linearly dependent) on which the proximal
+    method converges slowly or reports numerical infeasibility; it then keeps the
+    higher level's point, which is feasible, and says so in its status. Each level's
+    objective is scaled by c_k so that ProxQP's absolute tolerance means the same at
+    every level (the weighted RCM rows would otherwise make the dual residual stall).
 
     Rows of G with a single non-zero entry (joint position dampers, velocity limits,
     the insertion range) are passed to ProxQP as box constraints l_box <= x <= u_box
@@ -268,9 +275,16 @@ class HqpSolver(Solver):
 
     name = "hqp"
 
-    def __init__(self, regularization: float = 1e-9, eps_abs: float = 1e-9, max_iter: int = 1000):
+    def __init__(
+        self,
+        regularization: float = 1e-9,
+        eps_abs: float = 1e-8,
+        max_iter: int = 30,
+        primal_infeasibility_solving: bool = True,
+    ):
         if not (np.isfinite(regularization) and regularization > 0):
             raise InvalidValue(f"regularization must be > 0, got {regularization}")
+        self.primal_infeasibility_solving = bool(primal_infeasibility_solving)
         self.regularization = float(regularization)
         self.eps_abs = float(eps_abs)
         self.max_iter = int(max_iter)
@@ -284,12 +298,16 @@ class HqpSolver(Solver):
         self._split_labels = None
 
     @staticmethod
-    def _violation(rows: LimitRows, x: Vec, tol: float = 1e-6) -> float:
-        """Largest violation of a limit row at x beyond tol (1 + |h|) (0 when within)."""
-        if rows.size == 0:
-            return 0.0
-        excess = rows.G @ x - rows.h - tol * (1.0 + np.abs(rows.h))
-        return float(max(np.max(excess), 0.0))
+    def _violation(rows: LimitRows, x: Vec, A: Vec, b: Vec, tol: float = 1e-6) -> float:
+        """Largest violation at x of a limit row, beyond tol (1 + |h|), or of a higher
+        level's equality J_i x = J_i x*, beyond tol (1 + |b|); 0 when within."""
+        worst = 0.0
+        if rows.size:
+            excess = rows.G @ x - rows.h - tol * (1.0 + np.abs(rows.h))
+            worst = max(worst, float(np.max(excess)))
+        if A.shape[0]:
+            worst = max(worst, float(np.max(np.abs(A @ x - b) - tol * (1.0 + np.abs(b)))))
+        return worst
 
     def _split(self, rows: LimitRows, n: int) -> tuple[Vec, Vec, Vec, Vec]:
         """(C, u, l_box, u_box): general rows C x <= u and box bounds from single-entry rows."""
@@ -319,7 +337,8 @@ class HqpSolver(Solver):
         s.eps_abs = self.eps_abs
         s.eps_rel = 0.0
         s.max_iter = self.max_iter
-        s.primal_infeasibility_solving = True
+        s.max_iter_in = self.max_iter  # bounds the inner (semi-smooth Newton) iterations too
+        s.primal_infeasibility_solving = self.primal_infeasibility_solving
         s.initial_guess = _PQP.InitialGuess.NO_INITIAL_GUESS
         if k < len(self._qps):
             self._qps[k], self._dims[k] = qp, dims
@@ -373,7 +392,9 @@ class HqpSolver(Solver):
             if x.shape != (n,) or not np.isfinite(x.sum()):
                 x = x_prev
                 st = "failed"
-            elif st != "solved" and self._violation(rows, x) > self._violation(rows, x_prev):
+            elif st != "solved" and self._violation(rows, x, A, b) > self._violation(
+                rows, x_prev, A, b
+            ):
                 # an unconverged or numerically infeasible level whose point breaks a limit
                 # more than the previous level's point: keep the previous level's point
                 x = x_prev

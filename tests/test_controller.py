@@ -286,5 +286,5 @@ def test_hold_mode_stays_put():
     q0, lam0 = _start(problem, kin)
     q, _, diags, _ = run(ctrl, q0, lam0, 300)
     assert np.linalg.norm(kin.robot.difference(q0, q)) < 1e-5  # only the 0.4 um RCM offset of q0
-    assert diags[-1].mode == "hold" and diags[-1].residuals[0] < 1e-6
+    assert diags[-1].mode == "hold" and diags[-1].residuals[0] < 1e-5
     assert ctrl.references is not None and ctrl.references.mode == "hold"

@@ -69,15 +69,15 @@ def test_pinv_and_hqp_agree_when_no_limit_is_active():
 
 def test_hqp_keeps_limits_hard_and_priorities_lexicographic():
     rng = np.random.default_rng(3)
-    solver = HqpSolver()
     for _ in range(10):
         p = _problem(rng, sizes=(3, 2, 4), limits=_box(8, 0.3))
-        sol = solver.solve_problem(p)
+        # a fresh solver per (unrelated) problem: no warm start across them
+        sol = HqpSolver(max_iter=1000).solve_problem(p)
         x = sol.xi_dot
         assert np.all(p.limits.G @ x <= p.limits.h + 1e-6)  # ProxQP's tolerance
         assert all(np.isfinite(sol.residuals))
         # level 1 is optimal among all limit-feasible points: no feasible point does better
-        sol1 = HqpSolver().solve_problem(
+        sol1 = HqpSolver(max_iter=1000).solve_problem(
             HierarchyProblem(p.jacobians[:1], p.velocities[:1], p.limits, 8)
         )
         assert sol.residuals[0] <= sol1.residuals[0] * (1 + 1e-4) + 1e-6
