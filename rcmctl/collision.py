@@ -1,9 +1,11 @@
 """Robot-environment distances through Coal (robot collision geometry vs problem obstacles).
 
-The robot's collision geometry comes from its URDF (`Robot.collision_model`): triangle
-meshes (BVH, exact mesh-primitive distance, ~25 us a pair) and primitives. Geometry fixed
-to the world (the robot base) is skipped: no joint can move it, so no velocity
-constraint exists for it.
+The robot's collision geometry comes from its URDF (`Robot.collision_model`); meshes are
+replaced by their convex hulls (qhull through coal: a superset of the mesh, so distances
+are conservative; GJK on the hull takes 4-12 us a pair against 70-1000 us for the
+triangle mesh, checked to agree within 1e-6 m where the mesh is convex enough).
+Geometry fixed to the world (the robot base) is skipped: no joint can move it, so no
+velocity constraint exists for it.
 
 For each (robot geometry, obstacle) pair, `distances(state)` returns the signed distance
 d [m], the witness points and the unit normal n pointing from the obstacle to the robot,
@@ -23,7 +25,7 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from rcmctl.errors import InvalidValue
+from rcmctl.errors import InvalidValue, UrdfError
 from rcmctl.problem import Obstacle
 from rcmctl.rcm import skew
 from rcmctl.robot import Robot
@@ -118,11 +120,18 @@ class CollisionChecker:
         for g in gm.geometryObjects:
             if g.parentJoint == 0 or g.name in exclude:
                 continue
-            # Meshes stay triangle BVHs: the exact mesh distance is continuous in q.
-            # (coal's `buildConvexRepresentation` keeps the mesh triangles as a polytope
-            # without taking a hull; GJK's support search on that non-convex polytope gave
-            # distances 20 mm too large on xarm7's link3, with jumps between ticks.)
-            self.geoms.append(_Geom(g.name, int(g.parentJoint), g.placement.copy(), g.geometry))
+            shape = g.geometry
+            if isinstance(shape, coal.BVHModelBase):
+                # The convex hull (qhull) of the mesh: a superset, so distances are
+                # conservative, and GJK on it is 10-100x faster than the triangle BVH.
+                # (Not `buildConvexRepresentation`: it keeps the mesh triangles as a
+                # polytope without taking a hull, and GJK's support search on that
+                # non-convex polytope gave distances 20 mm too large on xarm7's link3.)
+                shape.buildConvexHull(True, "Qt")  # returns whether the mesh was convex
+                if shape.convex is None:
+                    raise UrdfError(f"cannot build the convex hull of collision mesh {g.name!r}")
+                shape = shape.convex
+            self.geoms.append(_Geom(g.name, int(g.parentJoint), g.placement.copy(), shape))
         self.obstacles = tuple(obstacles)
         self._obs_shapes = [obstacle_shape(o) for o in self.obstacles]
         self._obs_tf: list[coal.Transform3s] = []
@@ -229,6 +238,16 @@ class CollisionChecker:
         else:
             near = self._broad_phase(state)
         rows = np.flatnonzero(near.any(axis=1))
+        if not all_pairs and rows.size:
+            # the broad phase keeps a margin for its cache; the narrow phase only needs the
+            # pairs whose current bounding sphere is within d_influence
+            centers = np.array(
+                [data.oMi[self.geoms[gi].joint].act(self.geoms[gi].center_joint) for gi in rows]
+            )
+            now = self._lower_bounds(centers, self._geom_radii[rows]) <= self.d_influence
+            near = np.zeros_like(near)
+            near[rows] = now
+            rows = rows[now.any(axis=1)]
         joint_jac: dict[int, Vec] = {}
         for gi in rows:
             g = self.geoms[gi]

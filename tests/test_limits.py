@@ -55,6 +55,39 @@ def test_collision_rows_match_distance_finite_differences(panda):
     assert checked > 50
 
 
+@pytest.mark.parametrize("name", ["panda", "xarm7"])
+def test_hull_distances_are_conservative_against_the_meshes(name):
+    """The checker's convex hulls never report more distance than the URDF meshes."""
+    import coal
+    import pinocchio as pin
+
+    problem = Problem.load(name)
+    kin = problem.kinematics()
+    checker = CollisionChecker(kin.robot, problem.obstacles)
+    meshes = {g.name: g for g in kin.robot.collision_model.geometryObjects}
+    checked = 0
+    for q in random_configurations(kin, 8, seed=3):
+        state = ControlState(kin, q, 0.7)
+        for d in checker.distances(state, all_pairs=True):
+            geom_name, obs_name = d.pair.split("|")
+            g = meshes[geom_name]
+            if not isinstance(g.geometry, coal.BVHModelBase) or d.distance <= 0:
+                continue
+            o = next(o for o in problem.obstacles if o.name == obs_name)
+            M = kin.robot.data.oMi[g.parentJoint] * g.placement
+            mesh_d = coal.distance(
+                g.geometry,
+                coal.Transform3s(M.rotation, M.translation),
+                checker._obs_shapes[problem.obstacles.index(o)],
+                coal.Transform3s(pin.rpy.rpyToMatrix(*o.rpy), np.asarray(o.position)),
+                coal.DistanceRequest(),
+                coal.DistanceResult(),
+            )
+            assert d.distance <= mesh_d + 1e-5  # GJK's tolerance
+            checked += 1
+    assert checked > 20
+
+
 def test_broad_phase_keeps_every_pair_within_influence(panda):
     problem, kin = panda
     checker = CollisionChecker(kin.robot, problem.obstacles, d_influence=0.1)
