@@ -222,8 +222,13 @@ class CollisionChecker:
         self._q_broad = state.q.copy()
         return self._near
 
-    def distances(self, state: ControlState, all_pairs: bool = False) -> list[Distance]:
+    def distances(
+        self, state: ControlState, all_pairs: bool = False, max_candidates: int | None = None
+    ) -> list[Distance]:
         """Pairs within `d_influence` (every pair with `all_pairs`), sorted by distance.
+
+        `max_candidates` caps the narrow phase to the pairs with the smallest bounding-
+        sphere lower bounds (for a caller that keeps only the closest few pairs).
 
         Reads joint placements and Jacobians from the state's pinocchio data (computed by
         `ControlState`), so it costs no extra forward kinematics.
@@ -244,7 +249,11 @@ class CollisionChecker:
             centers = np.array(
                 [data.oMi[self.geoms[gi].joint].act(self.geoms[gi].center_joint) for gi in rows]
             )
-            now = self._lower_bounds(centers, self._geom_radii[rows]) <= self.d_influence
+            lb = self._lower_bounds(centers, self._geom_radii[rows])
+            now = lb <= self.d_influence
+            if max_candidates is not None and int(now.sum()) > max_candidates:
+                cut = np.partition(lb[now], max_candidates - 1)[max_candidates - 1]
+                now &= lb <= cut
             near = np.zeros_like(near)
             near[rows] = now
             rows = rows[now.any(axis=1)]

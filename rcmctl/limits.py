@@ -184,7 +184,8 @@ class CollisionLimit(Limit):
         self.last_distances: list = []
 
     def rows(self, state: ControlState) -> LimitRows:
-        ds = self.checker.distances(state)[: self.max_pairs]
+        # narrow phase on the 2 max_pairs pairs with the smallest sphere bounds, keep max_pairs
+        ds = self.checker.distances(state, max_candidates=2 * self.max_pairs)[: self.max_pairs]
         self.last_distances = ds
         G = np.zeros((self.max_pairs, state.n))
         h = np.full(self.max_pairs, INACTIVE)
