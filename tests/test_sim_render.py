@@ -5,6 +5,8 @@ Skipped, with the reason, only when no OpenGL context can be made.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 import pytest
 
@@ -20,7 +22,7 @@ def scene() -> Scene:
 
 
 @pytest.fixture(scope="module")
-def renderer(scene: Scene) -> LaparoscopeRenderer:
+def renderer(scene: Scene) -> Iterator[LaparoscopeRenderer]:
     try:
         r = LaparoscopeRenderer(scene, 320, 240)
     except RenderUnavailable as exc:
