@@ -7,9 +7,17 @@ Jacobians), tasks, every limit (joint position, joint and lambda velocity, inser
 range, Coal collision distances to the problem's obstacles) and the solve. PlaCo solves
 the equivalent RCM problem (hard position task on a frame carried by a virtual
 prismatic joint along the shaft) fed with the same references.
+
+Wall time is what a real-time loop sees; on a shared machine its p99 is dominated by
+the scheduler (another process running for a few ms), so each line also gives the p99
+of the thread's CPU time (`time.thread_time`), which excludes the time it was not
+scheduled.
 """
 
 from __future__ import annotations
+
+import gc
+import time
 
 import numpy as np
 
@@ -51,6 +59,7 @@ def bench_control(problem: Problem, ticks: int, with_placo: bool = True) -> list
     lam0 = kin.lambda_at(q0, np.asarray(problem.p_trocar)).lam
     states = {name: (q0.copy(), lam0) for name in ctrls}
     times = {name: np.empty(ticks) for name in ctrls}
+    cpu = {name: np.empty(ticks) for name in ctrls}
     peer = ref_ctrl = None
     if with_placo:
         from rcmctl.peers.placo_rcm import PlacoRcmSolver
@@ -62,9 +71,24 @@ def bench_control(problem: Problem, ticks: int, with_placo: bool = True) -> list
         states["PlaCo (hard RCM task)"] = (q0.copy(), lam0)
         states["_ref"] = (q0.copy(), lam0)
         times["PlaCo (hard RCM task)"] = np.empty(ticks)
+        cpu["PlaCo (hard RCM task)"] = np.empty(ticks)
     pixels = _targets(intr, ticks // CAMERA_PERIOD + 1, np.random.default_rng(0))
     rcm_max = dict.fromkeys(times, 0.0)
+    gc_was_enabled = gc.isenabled()
+    gc.disable()  # like timeit: a collection pause is not the solver's (run one per frame)
+    try:
+        _loop(ticks, ctrls, ref_ctrl, peer, states, times, cpu, rcm_max, pixels)
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+    return _lines(ctrls, times, cpu, rcm_max, ticks, with_placo)
+
+
+def _loop(ticks, ctrls, ref_ctrl, peer, states, times, cpu, rcm_max, pixels) -> None:
+    """The timed closed loop (every solver steps once per tick, round-robin)."""
     for i in range(ticks):
+        if i % CAMERA_PERIOD == CAMERA_PERIOD - 1:
+            gc.collect(0)  # young generation only, outside the timed region
         if i % CAMERA_PERIOD == 0:
             target = Target(pixel=pixels[i // CAMERA_PERIOD], stamp=i * 1e-3)
             for name, ctrl in ctrls.items():
@@ -72,7 +96,9 @@ def bench_control(problem: Problem, ticks: int, with_placo: bool = True) -> list
             if ref_ctrl is not None:
                 ref_ctrl.track(target, *states["_ref"])
         for name, ctrl in ctrls.items():
+            c0 = time.thread_time()
             cmd = ctrl.step(*states[name])
+            cpu[name][i] = time.thread_time() - c0
             states[name] = (cmd.q_next, cmd.lam_next)
             times[name][i] = cmd.diagnostics.solve_time
             rcm_max[name] = max(rcm_max[name], cmd.diagnostics.rcm_error)
@@ -80,10 +106,15 @@ def bench_control(problem: Problem, ticks: int, with_placo: bool = True) -> list
             cmd = ref_ctrl.step(*states["_ref"])
             states["_ref"] = (cmd.q_next, cmd.lam_next)
             name = "PlaCo (hard RCM task)"
+            c0 = time.thread_time()
             pc = peer.step(*states[name], ref_ctrl.references)
+            cpu[name][i] = time.thread_time() - c0
             states[name] = (pc.q_next, pc.lam_next)
             times[name][i] = pc.diagnostics.solve_time
             rcm_max[name] = max(rcm_max[name], pc.diagnostics.rcm_error)
+
+
+def _lines(ctrls, times, cpu, rcm_max, ticks: int, with_placo: bool) -> list[str]:
     warm = min(200, ticks // 10)
     lines = []
     base = np.median(times["PlaCo (hard RCM task)"][warm:]) if with_placo else None
@@ -92,7 +123,9 @@ def bench_control(problem: Problem, ticks: int, with_placo: bool = True) -> list
         line = report(name, t)
         if base is not None:
             line += f"   x{np.median(t) / base:5.2f} PlaCo"
+        c_p99 = np.percentile(cpu[name][warm:], 99)
         line += f"   p99<1ms {'yes' if np.percentile(t, 99) < 1e-3 else 'NO'}"
+        line += f"   cpu p99 {c_p99 * 1e6:7.1f} us"
         line += f"   max RCM {rcm_max[name] * 1e3:.4f} mm"
         lines.append(line)
     if base is not None:

@@ -153,6 +153,23 @@ class CollisionChecker:
         ]
         self._geom_radii = np.array([g.radius for g in self.geoms])
         self._half = [0.5 * np.asarray(o.size, dtype=float) for o in self.obstacles]
+        boxes = [k for k, o in enumerate(self.obstacles) if o.shape == "box"]
+        self._box_idx = np.array(boxes, dtype=int)
+        self._box_R = np.array([self._obs_R[k] for k in boxes]).reshape(-1, 3, 3)
+        # p_k in each box frame, so local = einsum(c, R) - R^T p
+        self._box_p = np.array([self._obs_R[k].T @ self._obs_p[k] for k in boxes]).reshape(-1, 3)
+        self._box_half = np.array([self._half[k] for k in boxes]).reshape(-1, 3)
+        self._round_idx = [k for k, o in enumerate(self.obstacles) if o.shape != "box"]
+        self._round_r = {}
+        for k in self._round_idx:  # bounding-sphere radius of a sphere, capsule, cylinder
+            o = self.obstacles[k]
+            r, length = o.size[0], (o.size[1] if len(o.size) > 1 else 0.0)
+            if o.shape == "sphere":
+                self._round_r[k] = r
+            elif o.shape == "capsule":
+                self._round_r[k] = r + 0.5 * length
+            else:
+                self._round_r[k] = float(np.hypot(r, 0.5 * length))
         # Upper bound of how far any robot point moves per unit of ||dq||_1 (a point at
         # distance r from a joint axis moves r |dq_i|): the sum of the joint offsets plus
         # the farthest geometry from its joint, at least 1 (prismatic joints).
@@ -179,23 +196,18 @@ class CollisionChecker:
     def _lower_bounds(self, centers: Vec, radii: Vec) -> Vec:
         """(n, n_obstacles) lower bounds of the sphere-obstacle distances.
 
-        Exact signed distance of a box for box obstacles, bounding spheres otherwise.
+        Exact distance to a box for box obstacles (all boxes in one vectorised pass),
+        bounding spheres otherwise.
         """
         out = np.empty((centers.shape[0], len(self.obstacles)))
-        for k, o in enumerate(self.obstacles):
+        if self._box_idx.size:
+            # local[g, k] = R_k^T (c_g - p_k)
+            local = np.einsum("gi,kij->gkj", centers, self._box_R) - self._box_p
+            outside = np.maximum(np.abs(local) - self._box_half, 0.0)
+            out[:, self._box_idx] = np.sqrt(np.einsum("gkj,gkj->gk", outside, outside))
+        for k in self._round_idx:
             local = (centers - self._obs_p[k]) @ self._obs_R[k]
-            if o.shape == "box":
-                outside = np.maximum(np.abs(local) - self._half[k], 0.0)
-                out[:, k] = np.sqrt(np.einsum("ij,ij->i", outside, outside))
-            else:
-                s = o.size
-                if o.shape == "sphere":
-                    r_obs = s[0]
-                elif o.shape == "capsule":
-                    r_obs = s[0] + 0.5 * s[1]
-                else:  # cylinder
-                    r_obs = float(np.hypot(s[0], 0.5 * s[1]))
-                out[:, k] = np.linalg.norm(local, axis=1) - r_obs
+            out[:, k] = np.linalg.norm(local, axis=1) - self._round_r[k]
         return out - radii[:, None]
 
     def _broad_phase(self, state: ControlState) -> Vec:

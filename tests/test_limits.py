@@ -90,13 +90,18 @@ def test_hull_distances_are_conservative_against_the_meshes(name):
 
 def test_broad_phase_keeps_every_pair_within_influence(panda):
     problem, kin = panda
-    checker = CollisionChecker(kin.robot, problem.obstacles, d_influence=0.1)
-    for q in random_configurations(kin, 10, seed=5):
+    tilted = Obstacle("tilted", "box", (0.3, 0.2, 0.1), (0.4, -0.1, 0.45), (0.3, -0.2, 0.5))
+    rod = Obstacle("rod", "cylinder", (0.03, 0.4), (0.3, 0.2, 0.6), (1.0, 0.0, 0.0))
+    checker = CollisionChecker(kin.robot, (*problem.obstacles, tilted, rod), d_influence=0.1)
+    within = 0
+    for q in random_configurations(kin, 20, seed=5):
         state = ControlState(kin, q, 0.7)
         near = {d.pair for d in checker.distances(state)}
         for d in checker.distances(state, all_pairs=True):
             if d.distance <= 0.1:
                 assert d.pair in near
+                within += 1
+    assert within > 10
 
 
 def test_cached_broad_phase_never_skips_a_pair_within_influence(panda):
