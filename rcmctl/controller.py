@@ -52,6 +52,7 @@ from rcmctl.state import ControlState
 from rcmctl.tasks import InsertionTask, OrientationTask, PostureTask, RcmTask, Task
 
 Vec = NDArray[np.float64]
+_REANCHOR_ANGLE = 2.0  # [rad] |r| beyond which the orientation reference is re-anchored
 
 
 @dataclass(frozen=True)
@@ -345,6 +346,9 @@ class LaparoscopeController:
         if result.success:
             self._R_des = result.R_des
             r_new = np.asarray(pin.log3(result.R_des @ self._R_anchor.T))
+            if np.linalg.norm(r_new) > _REANCHOR_ANGLE:
+                self._reanchor_orientation()
+                r_new = np.asarray(pin.log3(result.R_des @ self._R_anchor.T))
             self._r_target_vel = (
                 np.zeros(3) if dt_cam is None else (r_new - self._r_target) / dt_cam
             )
@@ -389,6 +393,26 @@ class LaparoscopeController:
         self._x_target[:nv] = pin.difference(self.robot.model, self._q_anchor, q_post)
         self._smoother.reset(np.concatenate([np.zeros(nv), [state.lam], np.zeros(3)]))
         self._axis.set_target(self._R_hold)
+
+    def _reanchor_orientation(self) -> None:
+        """Move the orientation reference's anchor to the current reference.
+
+        The orientation reference is R_ref = exp(r) R_anchor with r shaped by Ruckig; the
+        rotation vector wraps at pi, so before |r| gets there the anchor becomes the
+        current R_ref, r restarts at 0 and the previous target is re-expressed about the
+        new anchor. Velocity and acceleration of r are kept (exact at r = 0 up to the
+        right Jacobian, which is the identity there).
+        """
+        nv = self.robot.nv
+        st = self._smoother.state
+        r = st.position[nv + 1 :]
+        R_ref = np.asarray(pin.exp3(r)) @ self._R_anchor
+        R_prev_target = np.asarray(pin.exp3(self._r_target)) @ self._R_anchor
+        self._R_anchor = R_ref
+        self._r_target = np.asarray(pin.log3(R_prev_target @ R_ref.T))
+        pos = st.position.copy()
+        pos[nv + 1 :] = 0.0
+        self._smoother.reset(pos, st.velocity, st.acceleration)
 
     def _advance_references(self) -> tuple[References, bool]:
         nv = self.robot.nv

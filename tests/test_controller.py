@@ -288,3 +288,32 @@ def test_hold_mode_stays_put():
     assert np.linalg.norm(kin.robot.difference(q0, q)) < 1e-5  # only the 0.4 um RCM offset of q0
     assert diags[-1].mode == "hold" and diags[-1].residuals[0] < 1e-5
     assert ctrl.references is not None and ctrl.references.mode == "hold"
+
+
+def test_reanchoring_the_orientation_reference_keeps_it_continuous():
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    ctrl = LaparoscopeController.from_problem(problem, kinematics=kin)
+    q, lam = _start(problem, kin)
+    ctrl.track(Target(pixel=(420.0, 300.0), depth=0.1, stamp=0.0), q, lam)
+    for _ in range(150):  # the reference is moving
+        cmd = ctrl.step(q, lam)
+        q, lam = cmd.q_next, cmd.lam_next
+    R_before = ctrl._R_anchor.copy()
+    target_before = np.asarray(pin.exp3(ctrl._r_target)) @ ctrl._R_anchor
+    state = ctrl._smoother.state
+    ref_before = np.asarray(pin.exp3(state.position[-3:])) @ ctrl._R_anchor
+    ctrl._reanchor_orientation()
+    state_after = ctrl._smoother.state
+    np.testing.assert_allclose(state_after.position[-3:], 0.0)
+    np.testing.assert_allclose(state_after.velocity, state.velocity)
+    np.testing.assert_allclose(ctrl._R_anchor, ref_before, atol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(pin.exp3(ctrl._r_target)) @ ctrl._R_anchor, target_before, atol=1e-12
+    )
+    assert not np.allclose(ctrl._R_anchor, R_before)
+    for _ in range(600):  # and the loop goes on converging
+        cmd = ctrl.step(q, lam)
+        q, lam = cmd.q_next, cmd.lam_next
+        assert cmd.diagnostics.rcm_error <= 1e-4
+    assert cmd.diagnostics.orientation_error < np.deg2rad(0.5)
