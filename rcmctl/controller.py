@@ -319,18 +319,19 @@ class LaparoscopeController:
         if self.intrinsics is None:
             raise InvalidValue("track needs camera intrinsics: pass intrinsics= to the controller")
         state = ControlState(self.kinematics, q, lam)
+        if target.valid:  # validate before anything changes
+            pixel = _validate.vector("target.pixel", target.pixel, 2)
+            depth = None if target.depth is None else _validate.scalar("target.depth", target.depth)
+            if depth is not None and depth <= 0:
+                raise InvalidValue(f"target.depth must be > 0 [m], got {depth}")
+            e_d = None
+            if target.depth_error is not None:
+                e_d = _validate.scalar("target.depth_error", target.depth_error)
         if self.mode != "track":
             self.mode = "track"
             self._anchor(state)
         if not target.valid:
             return None
-        pixel = _validate.vector("target.pixel", target.pixel, 2)
-        depth = None if target.depth is None else _validate.scalar("target.depth", target.depth)
-        if depth is not None and depth <= 0:
-            raise InvalidValue(f"target.depth must be > 0 [m], got {depth}")
-        e_d = None
-        if target.depth_error is not None:
-            e_d = _validate.scalar("target.depth_error", target.depth_error)
         if self._aligner is None:
             cfg = self.config
             self._aligner = RotationAligner(

@@ -256,6 +256,7 @@ def test_bad_inputs_give_typed_errors_or_flagged_stops():
         ctrl.track(Target(pixel=(1.0, 2.0, 3.0)), q, lam)
     with pytest.raises(InvalidValue, match="target.depth"):
         ctrl.track(Target(pixel=(1.0, 2.0), depth=-1.0), q, lam)
+    assert ctrl.mode == "hold"  # a rejected target changes nothing
     bad = q.copy()
     bad[2] = np.nan
     cmd = ctrl.step(bad, lam)
