@@ -207,3 +207,27 @@ def test_bad_limit_settings_raise():
         CollisionChecker(kin.robot, [], d_influence=-1.0)
     with pytest.raises(InvalidValue, match="exclude"):
         CollisionChecker(kin.robot, [], exclude=["nope"])
+
+
+@pytest.mark.parametrize("name", ["panda", "mixed"])
+def test_bound_rows_are_the_jacobians_of_their_coordinates(name, mixed_urdf):
+    """Each row of the joint-position and insertion limits is d(bounded value)/d xi_dot:
+    +d theta_i (upper) or -d theta_i (lower), +-d lambda; checked by central differences."""
+    kin = make_kinematics(name, mixed_urdf)
+    robot = kin.robot
+    rng = np.random.default_rng(11)
+    jl = JointPositionLimit(robot, dt=1e-3)
+    il = InsertionLimit(0.3, 0.9, robot.nv, dt=1e-3)
+    eps = 1e-6
+    for q in random_configurations(kin, 3, seed=12):
+        lam = 0.6
+        d = rng.normal(size=robot.nv + 1)
+        th_p = robot.angles(robot.integrate(q, d[:-1], eps))
+        th_m = robot.angles(robot.integrate(q, d[:-1], -eps))
+        fd = (th_p - th_m) / (2 * eps)
+        rows = jl.rows(ControlState(kin, q, lam))
+        m = jl.v_idx.size
+        np.testing.assert_allclose(rows.G[:m] @ d, fd[jl.v_idx], atol=1e-6)
+        np.testing.assert_allclose(rows.G[m:] @ d, -fd[jl.v_idx], atol=1e-6)
+        ins = il.rows(ControlState(kin, q, lam))
+        np.testing.assert_allclose(ins.G @ d, [d[-1], -d[-1]])
