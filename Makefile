@@ -30,8 +30,8 @@ test-all: $(STAMP)
 	$(PY) -m pytest -q -m ""
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check .
-	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/ruff check rcmctl perception tests
+	$(VENV)/bin/ruff format --check rcmctl perception tests
 
 bench: $(STAMP)
 	$(VENV)/bin/rcmctl bench kinematics

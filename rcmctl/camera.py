@@ -45,7 +45,7 @@ class Intrinsics:
                 raise InvalidValue(f"Intrinsics.{name} must be finite, got {getattr(self, name)}")
         for name in ("width", "height"):
             value = getattr(self, name)
-            if int(value) != value or value <= 0:
+            if not np.isfinite(value) or int(value) != value or value <= 0:
                 raise InvalidValue(f"Intrinsics.{name} must be a positive integer, got {value}")
 
     @classmethod

@@ -9,8 +9,9 @@ maximise the rotation score
 
 where
     J_rot = [J_u 0] N_rcm  (3 x (nv - 2)), N_rcm an orthonormal basis of null(J_rcm(q, lambda0)),
-    sigma_min+ = smallest singular value of J_rot above `sigma_tol` (J_rot has rank <= 2
-                 because u is a unit vector),
+    sigma_min+ = smallest nonzero singular value of J_rot: J_rot has rank <= 2 because u
+                 is a unit vector, so it is the second singular value; when that is below
+                 `sigma_tol` the pose is singular: sigma_min+ = 0 and kappa = inf,
     kappa      = sigma_max / sigma_min+ (>= 1),
     m(q)       = min_i min(q_i - lo_i, hi_i - q_i) / ((hi_i - lo_i) / 2)  over joints with
                  finite limits: 1 at mid-range, 0 on a limit, negative outside.
@@ -18,7 +19,8 @@ where
 Pipeline: seeds q0 + alpha n1 + beta n2 on a grid (n1, n2 an orthonormal basis of
 null(J_ini(q0)); a 1-D grid when nv = 6), each projected back onto e_ini = 0 by
 q <- clip(q - J_ini^# e_ini, q_min, q_max); the best projected seed warm-starts an
-IPOPT solve with exact (CasADi AD) derivatives of a smooth formulation:
+IPOPT solve with exact (CasADi AD) derivatives of a smooth formulation (when IPOPT
+fails, q* is the best projected seed):
 
 - J_rot J_rot^T = J_u P J_u^T with P = I - J_rcm^T (J_rcm J_rcm^T)^-1 J_rcm (basis-free);
   with T(q) = [t1 t2] a tangent basis of u (u-dependent, via a fixed reference
@@ -63,12 +65,21 @@ class InitConfig:
     ipopt_tol: float = 1e-10
 
     def __post_init__(self) -> None:
-        if self.grid < 1:
-            raise InvalidValue(f"grid must be >= 1, got {self.grid}")
-        if not self.radius > 0:
+        for name in ("grid", "projection_iters", "ipopt_max_iter"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+                raise InvalidValue(f"{name} must be an integer >= 0, got {value!r}")
+        if self.grid < 1 or self.projection_iters < 1:
+            raise InvalidValue(
+                f"grid and projection_iters must be >= 1, got {self.grid}, {self.projection_iters}"
+            )
+        for name in ("w_kappa", "w_m"):
+            if not np.isfinite(getattr(self, name)):
+                raise InvalidValue(f"{name} must be finite, got {getattr(self, name)}")
+        if not (np.isfinite(self.radius) and self.radius > 0):
             raise InvalidValue(f"radius must be > 0 [rad], got {self.radius}")
         for name in ("sigma_tol", "projection_tol", "rcm_tol", "ipopt_tol"):
-            if not getattr(self, name) > 0:
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise InvalidValue(f"{name} must be > 0, got {getattr(self, name)}")
 
 
@@ -210,9 +221,13 @@ class InitConfProblem:
         theta = np.asarray(theta, dtype=float)
         s = self.state(theta)
         sv = np.linalg.svd(self.J_rot(theta, s), compute_uv=False)
-        positive = sv[sv > self.config.sigma_tol]
-        sigma_min = float(positive[-1]) if positive.size else 0.0
-        kappa = float(positive[0] / positive[-1]) if positive.size else float("inf")
+        # J_rot has rank <= 2 (u is a unit vector): sigma_min+ is its second singular
+        # value; below sigma_tol the pose has lost a rotation direction (0, kappa = inf),
+        # which is also the limit of the smooth IPOPT formulation.
+        if sv.size >= 2 and sv[1] > self.config.sigma_tol:
+            sigma_min, kappa = float(sv[1]), float(sv[0] / sv[1])
+        else:
+            sigma_min, kappa = 0.0, float("inf")
         m = self.margin(theta)
         c = self.config
         score = sigma_min - c.w_kappa * kappa + c.w_m * m
@@ -319,8 +334,9 @@ def solve_initial_configuration(
 
     Raises:
         InvalidValue: fewer than 6 joints, or a bad setting.
-        InfeasibleProblem: q0 does not pass the shaft through the trocar, or no seed
-            (q0 included) could be projected onto e_ini = 0 within the joint limits.
+        InfeasibleProblem: q0 does not pass the shaft through the trocar, no seed
+            (q0 included) could be projected onto e_ini = 0 within the joint limits, or
+            every candidate is singular (sigma_min+ = 0).
     """
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
@@ -402,7 +418,8 @@ def solve_initial_configuration(
     star = best
     status = str(stats.get("return_status", "unknown"))
     success = bool(stats.get("success", False))
-    if ok and not kin.robot.limit_violations(kin.robot.configuration(theta_ip)):
+    # The issue's rule: a failed IPOPT solve is not trusted, q* is then the best seed.
+    if success and ok and not kin.robot.limit_violations(kin.robot.configuration(theta_ip)):
         m = prob.metrics(theta_ip)
         if np.isfinite(m.score) and m.score >= best.metrics.score:
             a, b = prob.coordinates(theta_ip, basis)
@@ -410,6 +427,12 @@ def solve_initial_configuration(
             used = "ipopt"
     timings["polish"] = time.perf_counter() - t0
     timings["total"] = time.perf_counter() - t_start
+    if star.metrics.sigma_min == 0.0:
+        raise InfeasibleProblem(
+            "every candidate configuration is singular for scope rotation (sigma_min+ of J_rot "
+            f"below {cfg.sigma_tol:g}): the scope pose at q0 cannot be rotated about the trocar "
+            "in two directions; choose another q0"
+        )
 
     return InitResult(
         joint_names=list(kin.robot.joint_names),

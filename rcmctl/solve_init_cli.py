@@ -15,8 +15,7 @@ from rcmctl.errors import InvalidValue, ProblemError
 from rcmctl.initconf import InitConfig, InitResult, solve_initial_configuration
 from rcmctl.problem import Problem, read_problem_file
 from rcmctl.rcm import RcmKinematics
-from rcmctl.robot import Robot, load_robot
-from rcmctl.tool import Laparoscope
+from rcmctl.robot import Robot
 
 DEFAULT_INSERTION = 0.10  # [m] trocar placed this far from the tip when --trocar is omitted
 
@@ -124,19 +123,17 @@ def problem_from_args(args: argparse.Namespace) -> Problem:
 
 
 def _fill_defaults(data: dict[str, Any]) -> None:
-    """q0 = middle of the joint ranges, trocar on the shaft near the tip (--urdf only)."""
-    spec = data["robot"]
-    robot = load_robot(
-        spec.get("name") or spec["urdf"],
-        package_dirs=spec.get("package_dirs"),
-        locked_joints=spec.get("locked_joints"),
-    )
-    scope_spec = data["scope"]
-    mount = scope_spec.get("mount_frame") or robot.default_mount_frame
-    if mount is None:
-        raise ProblemError("--mount-frame is required for a robot loaded from a URDF")
-    scope = Laparoscope.from_xyz_rpy(mount, scope_spec["length"], scope_spec.get("angle_deg", 0.0))
-    kin = RcmKinematics(robot, scope)
+    """q0 = middle of the joint ranges, trocar on the shaft near the tip (--urdf only).
+
+    The robot and scope are built by `Problem` itself (offsets and limit overrides
+    included), from the data with provisional q0 and trocar values.
+    """
+    provisional = copy.deepcopy(data)
+    provisional.setdefault("initial", {}).setdefault("q0", [0.0])
+    provisional.setdefault("trocar", {}).setdefault("position", [0.0, 0.0, 0.0])
+    problem = Problem.from_dict(provisional)
+    robot = problem.robot()
+    kin = RcmKinematics(robot, problem.scope(robot))
     initial = data.setdefault("initial", {})
     initial.setdefault("q0", robot.angles(robot.neutral()).tolist())
     if len(initial["q0"]) != robot.nv:
@@ -145,7 +142,7 @@ def _fill_defaults(data: dict[str, Any]) -> None:
             f"{robot.joint_names}"
         )
     if "position" not in data.setdefault("trocar", {}):
-        lam = 1.0 - DEFAULT_INSERTION / scope.length
+        lam = 1.0 - DEFAULT_INSERTION / kin.scope.length
         data["trocar"]["position"] = kin.p_rcm(robot.configuration(initial["q0"]), lam).tolist()
 
 

@@ -106,7 +106,62 @@ def test_six_dof_robot_runs_a_one_dimensional_search() -> None:
     r = solve_initial_configuration(kin, q0, trocar, InitConfig(grid=7))
     assert r.seeds_total == 7 and len(r.grid_beta) == 1
     assert r.q_star.metrics.e_ini <= 1e-8
-    assert r.q_star.metrics.score >= r.q0.metrics.score - 1e-12
+    assert kin.robot.limit_violations(kin.robot.configuration(r.q_star.angles)) == []
+    assert r.q_star.metrics.score >= r.best_seed.metrics.score >= r.q0.metrics.score - 1e-12
+
+
+def test_e_ini_jacobian_matches_finite_differences() -> None:
+    for name in ("panda", "kinova"):
+        kin = make_kinematics(name)
+        rng = np.random.default_rng(17)
+        q0 = kin.robot.random_configuration(rng)
+        prob = InitConfProblem(kin, q0, kin.p_rcm(q0, 0.6))
+        for _ in range(5):
+            theta = kin.robot.angles(kin.robot.random_configuration(rng))
+            h = 1e-6
+            fd = np.stack(
+                [
+                    (prob.e_ini(theta + h * e) - prob.e_ini(theta - h * e)) / (2 * h)
+                    for e in np.eye(kin.nv)
+                ],
+                axis=1,
+            )
+            np.testing.assert_allclose(prob.J_ini(theta), fd, atol=1e-7)
+
+
+def test_failed_ipopt_returns_the_best_seed_and_says_so() -> None:
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    q0 = problem.q0_configuration(kin.robot)
+    r = solve_initial_configuration(kin, q0, problem.p_trocar, InitConfig(ipopt_max_iter=1))
+    assert r.solver_success is False and r.solver_status == "Maximum_Iterations_Exceeded"
+    assert r.used == "best_seed"
+    assert r.q_star == r.best_seed
+
+
+def test_singular_candidates_are_infeasible() -> None:
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    q0 = problem.q0_configuration(kin.robot)
+    # a tolerance above every singular value makes every candidate count as singular
+    with pytest.raises(InfeasibleProblem, match="singular for scope rotation"):
+        solve_initial_configuration(kin, q0, problem.p_trocar, InitConfig(sigma_tol=10.0))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"grid": 2.5}, "grid must be an integer"),
+        ({"grid": 0}, "grid and projection_iters must be >= 1"),
+        ({"projection_iters": 0}, "grid and projection_iters must be >= 1"),
+        ({"w_kappa": float("nan")}, "w_kappa must be finite"),
+        ({"radius": -1.0}, "radius must be > 0"),
+        ({"ipopt_max_iter": -1}, "ipopt_max_iter must be an integer >= 0"),
+    ],
+)
+def test_bad_settings_are_named(kwargs: dict, message: str) -> None:
+    with pytest.raises(InvalidValue, match=message):
+        InitConfig(**kwargs)
 
 
 def test_continuous_joint_robot_runs() -> None:

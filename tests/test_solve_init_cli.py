@@ -82,6 +82,21 @@ def test_urdf_path_with_flags(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     assert data["insertion_depth"] == pytest.approx(0.10, abs=1e-9)
 
 
+def test_failed_ipopt_is_reported(monkeypatch, capsys: pytest.CaptureFixture[str]) -> None:
+    from rcmctl import solve_init_cli
+    from rcmctl.initconf import InitConfig
+
+    original = solve_init_cli.config_from_problem
+
+    def capped(problem):
+        c = original(problem)
+        return InitConfig(**{**c.__dict__, "ipopt_max_iter": 1})
+
+    monkeypatch.setattr(solve_init_cli, "config_from_problem", capped)
+    assert main(["solve-init", "--problem", "panda"]) == 0
+    assert "q* is the best projected seed (IPOPT failed)" in capsys.readouterr().out
+
+
 def test_flags_override_the_problem_file(tmp_path: Path) -> None:
     assert (
         main(
