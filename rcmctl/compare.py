@@ -20,7 +20,6 @@ recompute them from the .npz files (RCM error from the joint logs through
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import subprocess
@@ -32,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from rcmctl._json import dumps
 from rcmctl.errors import SimError
 from rcmctl.problem import Problem
 from rcmctl.sim.log import EpisodeLog
@@ -297,7 +297,7 @@ def run_compare(
         "trajectories": files,
         "plots": plots,
     }
-    (out / "summary.json").write_text(json.dumps(summary_all, indent=2, allow_nan=True) + "\n")
+    (out / "summary.json").write_text(dumps(summary_all) + "\n")
     (out / "summary.md").write_text(summary_markdown(summary_all))
     return summary_all
 
@@ -385,6 +385,7 @@ def main(args: argparse.Namespace) -> int:
             f"--methods {args.methods}",
             f"--seed {args.seed}",
             f"--duration {args.duration:g}",
+            f"--camera-rate {args.camera_rate:g}",
             *(f"--position-limit {x}" for x in args.position_limit),
             f"--pixel-std {args.pixel_std:g}",
             f"--dropout-rate {args.dropout_rate:g}",

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
-import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from rcmctl._json import dumps, finite
 from rcmctl.errors import InvalidValue, ProblemError
 from rcmctl.initconf import InitConfig, InitResult, solve_initial_configuration
 from rcmctl.problem import Problem, read_problem_file
@@ -202,19 +201,8 @@ def format_result(problem: Problem, result: InitResult, robot: Robot) -> str:
     return "\n".join(lines)
 
 
-def _finite(obj: Any) -> Any:
-    """JSON-safe copy: non-finite floats become None (strict JSON has no inf/NaN)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    return obj
-
-
 def result_json(problem: Problem, result: InitResult) -> dict[str, Any]:
-    return _finite(
+    return finite(
         {
             "problem": problem.name,
             "source": str(problem.source) if problem.source else None,
@@ -287,7 +275,7 @@ def run(args: argparse.Namespace) -> int:
     print(format_result(problem, result, kin.robot))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result_json(problem, result), indent=2, allow_nan=False))
+        args.json.write_text(dumps(result_json(problem, result)))
         print(f"wrote {args.json}")
     if args.plot is not None:
         plot_landscape(result, args.plot)

@@ -76,6 +76,32 @@ def test_rcm_error_recomputed_from_the_joint_logs_matches_the_summary(compare_di
         center = np.hypot(pixel[:, 0] - cx, pixel[:, 1] - cy)
         assert center.mean() == pytest.approx(r["center_mean_px"], rel=1e-9)
         assert center[-1] == pytest.approx(r["center_final_px"], rel=1e-9)
+        # center-reference IoU (W/3 x H/3 boxes) and smoothness, from the logs alone
+        W, H = meta["intrinsics"][4:6]
+        w, h = W / 3.0, H / 3.0
+        dx, dy = np.abs(pixel[:, 0] - cx), np.abs(pixel[:, 1] - cy)
+        inter = np.maximum(0.0, w - dx) * np.maximum(0.0, h - dy)
+        iou = np.nan_to_num(inter / (2 * w * h - inter), nan=0.0)
+        assert iou.mean() == pytest.approx(r["iou_mean"], rel=1e-9)
+        with np.load(compare_dir / rel) as z:
+            p = z["p_cam"]
+        a_t = p[2:] - 2 * p[1:-1] + p[:-2]
+        assert 1e3 * np.linalg.norm(a_t, axis=1).mean() == pytest.approx(
+            r["smoothness_mm"], rel=1e-9
+        )
+
+
+def test_summary_is_strict_json_and_a_too_short_run_is_refused(tmp_path: Path) -> None:
+    out = tmp_path / "short"
+    argv = ["compare", "--problem", "panda", "--scenario", "target_reaching", "--methods", "hqp"]
+    assert main([*argv, "--duration", "0.04", "--out", str(out)]) == 0  # < 3 camera frames
+
+    def refuse(name: str) -> None:
+        raise AssertionError(f"non-standard JSON constant {name}")
+
+    summary = json.loads((out / "summary.json").read_text(), parse_constant=refuse)
+    assert summary["results"]["target_reaching"]["hqp"]["smoothness_mm"] is None
+    assert main([*argv, "--duration", "0.0001", "--out", str(out)]) == EXIT_BAD_INPUT
 
 
 def test_cli_compare_and_its_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -92,6 +92,10 @@ def run_episode(
     kin, robot = scene.kin, scene.robot
     p_trocar = np.asarray(scene.problem.p_trocar, dtype=float)
     n_ticks = round(scenario.duration / dt)
+    if n_ticks < 1:
+        raise SimError(
+            f"scenario duration {scenario.duration:g} s is shorter than one physics step ({dt:g} s)"
+        )
     # frame f is taken at the tick nearest to f / camera_rate
     frame_ticks = np.unique(np.round(np.arange(0.0, n_ticks * dt, 1.0 / camera_rate) / dt))
     frame_ticks = frame_ticks[frame_ticks < n_ticks].astype(int)
