@@ -17,6 +17,7 @@ and benchmarks can time each half.
 from __future__ import annotations
 
 import time
+from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -86,7 +87,7 @@ def _residuals(problem: HierarchyProblem, xi: Vec) -> tuple[float, ...]:
     )
 
 
-class Solver:
+class Solver(ABC):
     """Common interface of the hierarchical solvers."""
 
     name = "solver"
@@ -96,11 +97,11 @@ class Solver:
     ) -> Solution:
         return self.solve_problem(build(levels, limits, state))
 
-    def solve_problem(self, problem: HierarchyProblem) -> Solution:
-        raise NotImplementedError
+    @abstractmethod
+    def solve_problem(self, problem: HierarchyProblem) -> Solution: ...
 
     def reset(self) -> None:
-        """Forget warm-start data (no-op for stateless solvers)."""
+        """Forget warm-start data (no-op for stateless solvers)."""  # noqa: B027
 
 
 def damped_pinv(A: Vec, damping: float, threshold: float, rank_tol: float = 1e-7):

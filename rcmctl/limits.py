@@ -21,6 +21,7 @@ h >= -escape_speed for collisions: "move away at most this fast").
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -57,13 +58,13 @@ class LimitRows:
         return int(self.h.shape[0])
 
 
-class Limit:
+class Limit(ABC):
     """Base class: a fixed number of rows per instance (so QPs can be warm-started)."""
 
     name = "limit"
 
-    def rows(self, state: ControlState) -> LimitRows:
-        raise NotImplementedError
+    @abstractmethod
+    def rows(self, state: ControlState) -> LimitRows: ...
 
 
 class JointPositionLimit(Limit):

@@ -12,6 +12,7 @@ Tasks never see the solver; solvers see only (J, v) (`stack`).
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Sequence
 
 import numpy as np
@@ -45,7 +46,7 @@ def rotation_matrix(name: str, R: ArrayLike) -> Vec:
     return M
 
 
-class Task:
+class Task(ABC):
     """Base class: gain K [1/s], an optional feedforward v_ff (m,) and saturation of ||v||.
 
     velocity(state) = sat(K e + v_ff, max_speed); v_ff is the reference's own rate (e.g.
@@ -64,11 +65,11 @@ class Task:
         self.weight = _positive(f"{self.name} weight", weight)
         self.feedforward: Vec | None = None
 
-    def error(self, state: ControlState) -> Vec:
-        raise NotImplementedError
+    @abstractmethod
+    def error(self, state: ControlState) -> Vec: ...
 
-    def jacobian(self, state: ControlState) -> Vec:
-        raise NotImplementedError
+    @abstractmethod
+    def jacobian(self, state: ControlState) -> Vec: ...
 
     def velocity(self, state: ControlState) -> Vec:
         """v = K e + v_ff, scaled down to ||v|| <= max_speed when a saturation is set."""
