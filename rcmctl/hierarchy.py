@@ -100,8 +100,8 @@ class Solver(ABC):
     @abstractmethod
     def solve_problem(self, problem: HierarchyProblem) -> Solution: ...
 
-    def reset(self) -> None:
-        """Forget warm-start data (no-op for stateless solvers)."""  # noqa: B027
+    def reset(self) -> None:  # noqa: B027 (optional hook, not abstract)
+        """Forget warm-start data (no-op for stateless solvers)."""
 
 
 def damped_pinv(A: Vec, damping: float, threshold: float, rank_tol: float = 1e-7):
