@@ -67,6 +67,12 @@ def _cmd_solve_init(args: argparse.Namespace) -> int:
     return solve_init_cli.run(args)
 
 
+def _cmd_perceive(args: argparse.Namespace) -> int:
+    from rcmctl import perceive_cli
+
+    return perceive_cli.run(args)
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from rcmctl import bench
 
@@ -109,6 +115,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_arguments(p)
     p.set_defaults(func=_cmd_solve_init)
+
+    p = sub.add_parser(
+        "perceive",
+        help="run the SurgLAT perception adapter on a video and write (x, y, D) targets",
+        description="Stream a video through the SurgLAT tracker (and depth branch) and "
+        "write one target per frame as JSON lines.",
+    )
+    from rcmctl.perceive_cli import add_arguments as add_perceive_arguments
+
+    add_perceive_arguments(p)
+    p.set_defaults(func=_cmd_perceive)
 
     p = sub.add_parser("bench", help="benchmarks printing median and worst times")
     p.add_argument(

@@ -110,6 +110,30 @@ class Target:
     valid: bool = True
     stamp: float | None = None  # [s]
 
+    @classmethod
+    def from_perception(cls, target: object) -> Target:
+        """From a perception target (attributes or keys x, y, D, valid, stamp), e.g.
+        `perception.depth.Target` or a line of `rcmctl perceive`'s output. D (the depth
+        error d_op - d_set) becomes `depth_error`; a missing or null D gives None (no axial
+        update). Duck-typed, so the control core never imports perception."""
+
+        def get(name: str, default: object = None) -> object:
+            if isinstance(target, dict):
+                return target.get(name, default)
+            return getattr(target, name, default)
+
+        x, y = get("x"), get("y")
+        if x is None or y is None:
+            raise InvalidValue(f"perception target needs x and y [px], got {target!r}")
+        D = get("D")
+        stamp = get("stamp")
+        return cls(
+            pixel=(float(x), float(y)),
+            depth_error=None if D is None else float(D),
+            valid=bool(get("valid", True)),
+            stamp=None if stamp is None else float(stamp),
+        )
+
 
 @dataclass(frozen=True)
 class Diagnostics:
