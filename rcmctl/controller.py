@@ -230,7 +230,7 @@ class LaparoscopeController:
         else:
             raise InvalidValue(f"hierarchy must be 'hqp' or 'pinv', got {hierarchy!r}")
         self.hierarchy = hierarchy
-        if cfg.rcm_stop <= 0:
+        if not (np.isfinite(cfg.rcm_stop) and cfg.rcm_stop > 0):
             raise InvalidValue(f"rcm_stop must be > 0 [m], got {cfg.rcm_stop}")
         self.intrinsics = intrinsics
         self.obstacles = tuple(obstacles)
@@ -324,7 +324,8 @@ class LaparoscopeController:
         """Mode "initialize": RCM with the scope held (axis, insertion), then move to q*.
 
         q* should lie on the self-motion manifold of the current scope pose (e.g. from
-        `rcmctl.initconf`); clears the safety latch.
+        `rcmctl.initconf`); clears the safety latch. A q* beyond the joint limits is
+        accepted as a target: hqp stops at the limit, pinv (no inequalities) does not.
         """
         self._q_star = self.robot.check_q(q_star, "q_star")
         self.mode = "initialize"
@@ -517,7 +518,10 @@ class LaparoscopeController:
         t0 = time.perf_counter()
         if np.ndim(lam) != 0:
             raise InvalidShape("lam", (), np.shape(lam))
-        lam_f = float(lam)
+        try:
+            lam_f = float(lam)  # type: ignore[arg-type]
+        except (TypeError, ValueError):
+            raise InvalidValue(f"lam must be a number, got {lam!r}") from None
         try:
             state = ControlState(self.kinematics, q, lam_f)  # validates shape and finiteness
         except NonFiniteInput:

@@ -8,7 +8,7 @@ and solving are separate (`build`, `solve_problem`) so tests can inspect the mat
 and benchmarks can time each half.
 
 - `PinvSolver`: the paper's damped pseudo-inverse null-space projection (Sec. IV-C),
-  recursive for N levels; limits only by uniform scaling of the result.
+  recursive for N levels; limits only by scaling each level's contribution, top-down.
 - `HqpSolver`: a strict lexicographic cascade of ProxQP dense QPs; every limit is a hard
   inequality at every level; the optimal task velocities of the higher levels are kept
   as equalities J_i xi_dot = J_i xi_dot*_{k-1}.
@@ -311,18 +311,27 @@ class HqpSolver(Solver):
         return worst
 
     def _split(self, rows: LimitRows, n: int) -> tuple[Vec, Vec, Vec, Vec]:
-        """(C, u, l_box, u_box): general rows C x <= u and box bounds from single-entry rows."""
+        """(C, u, l_box, u_box): general rows C x <= u and box bounds from single-entry rows.
+
+        Only coordinate limits (constant G rows: joint position, velocity, insertion) become
+        box bounds; collision rows n^T J change with q, so they stay general rows even when
+        they happen to have one nonzero entry (geometry on the first joint)."""
         if rows.labels is not self._split_labels or rows.size != self._general.size:
             G = rows.G
             nnz = np.count_nonzero(G, axis=1)
-            single = np.flatnonzero(nnz == 1)
+            coordinate = np.array(
+                [not lab.startswith("collision:") for lab in rows.labels], dtype=bool
+            )
+            box = (nnz == 1) & coordinate
+            single = np.flatnonzero(box)
             cols = np.argmax(G[single] != 0.0, axis=1)
             self._single, self._cols = single, cols
-            self._coef = G[single, cols]
-            self._pos = self._coef > 0
-            self._general = nnz != 1
+            self._general = ~box
             self._split_labels = rows.labels
-        bound = rows.h[self._single] / self._coef
+        coef = rows.G[self._single, self._cols]
+        pos = coef > 0
+        self._pos = pos
+        bound = rows.h[self._single] / coef
         u_box = np.full(n, np.inf)
         l_box = np.full(n, -np.inf)
         np.minimum.at(u_box, self._cols[self._pos], bound[self._pos])

@@ -100,6 +100,8 @@ def test_tracking_a_target_sequence_keeps_the_rcm_and_centres_each_target(proble
             q, lam = cmd.q_next, cmd.lam_next
             assert not cmd.diagnostics.stopped, cmd.diagnostics.reason
             rcm_max = max(rcm_max, cmd.diagnostics.rcm_error)
+            if hierarchy == "hqp":  # the QP keeps the joint limits at every tick
+                assert kin.robot.limit_violations(q, tol=1e-9) == []
         d = cmd.diagnostics
         assert d.orientation_error < np.deg2rad(0.5)
         px, _ = project(r_w, kin.state(q).T_cam_world, intr)
@@ -203,9 +205,9 @@ def test_hqp_keeps_the_collision_distance_where_pinv_does_not(problem):
         )
         ctrl.initialize(q_star)
         _, _, diags, qs = run(ctrl, q0, lam0, 2000)
-        d_min[hierarchy] = min(checker.min_distance(ControlState(kin, x, lam0)) for x in qs[::10])
+        d_min[hierarchy] = min(checker.min_distance(ControlState(kin, x, lam0)) for x in qs)
         assert max(d.rcm_error for d in diags) <= 1e-4
-    assert d_min["hqp"] >= d_safe - 1e-4
+    assert d_min["hqp"] >= d_safe - 1e-6  # every tick
     assert d_min["pinv"] < d_safe  # the projection has no collision rows
 
 
@@ -278,6 +280,13 @@ def test_bad_inputs_give_typed_errors_or_flagged_stops():
         LaparoscopeController(kin, problem.p_trocar).track(Target(pixel=(1.0, 1.0)), q, lam)
     with pytest.raises(InvalidValue, match="lambda_range"):
         LaparoscopeController(kin, problem.p_trocar, lambda_range=(0.9, 0.2))
+    with pytest.raises(InvalidValue, match="lam must be a number.*'abc'"):
+        ctrl.step(q, "abc")
+    with pytest.raises(InvalidValue, match="lam must be a number, got None"):
+        ctrl.step(q, None)
+    for stop in (np.nan, np.inf, 0.0):
+        with pytest.raises(InvalidValue, match="rcm_stop"):
+            LaparoscopeController(kin, problem.p_trocar, config=ControllerConfig(rcm_stop=stop))
 
 
 def test_hold_mode_stays_put():

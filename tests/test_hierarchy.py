@@ -172,3 +172,18 @@ def test_build_on_a_robot_state():
         build([], [], state)
     with pytest.raises(InvalidValue, match="limit_mode"):
         PinvSolver(limit_mode="clip")
+
+
+def test_hqp_uses_each_ticks_collision_row_even_with_one_nonzero_entry():
+    """A collision row of geometry on the first joint has a single nonzero entry whose
+    coefficient (n^T J) changes with q: it must not be frozen into a box bound."""
+    n = 4
+    labels = ("collision:link1_0-table",)  # the same tuple object on both ticks
+    J = np.eye(n)
+    solver = HqpSolver(max_iter=1000)
+    first = LimitRows(np.array([[1.0, 0.0, 0.0, 0.0]]), np.array([0.1]), labels)
+    sol = solver.solve_problem(HierarchyProblem((J,), (np.array([1.0, 0, 0, 0]),), first, n))
+    assert sol.xi_dot[0] == pytest.approx(0.1, abs=1e-6)
+    second = LimitRows(np.array([[-1.0, 0.0, 0.0, 0.0]]), np.array([0.1]), labels)
+    sol = solver.solve_problem(HierarchyProblem((J,), (np.array([-1.0, 0, 0, 0]),), second, n))
+    assert sol.xi_dot[0] == pytest.approx(-0.1, abs=1e-6)  # -x0 <= 0.1 holds on this tick

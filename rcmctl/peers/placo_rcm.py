@@ -189,6 +189,9 @@ class PlacoRcmSolver:
         qdot = (theta_next - theta) / self.dt
         lam_dot = (lam_next - lam) / self.dt
         ok = bool(np.all(np.isfinite(q_next)) and np.isfinite(lam_next))
+        # the clock stops here: what follows (rcmctl's own FK for the diagnostics) is not
+        # part of PlaCo's tick and must not weigh on the comparison
+        solve_time = time.perf_counter() - t0
         state = self.kin.state(q)
         rcm = float(np.linalg.norm(self.p_trocar - state.p_rcm(lam)))
         diag = Diagnostics(
@@ -202,7 +205,7 @@ class PlacoRcmSolver:
             active_limits=(),
             residuals=(),
             level_status=("solved" if ok else "failed",),
-            solve_time=time.perf_counter() - t0,
+            solve_time=solve_time,
             stopped=not ok,
             reason="" if ok else "PlaCo returned a non-finite configuration",
             lambda_target=references.lambda_ref,
