@@ -37,6 +37,16 @@ class LaparoscopeRenderer:
         # near plane a few millimetres in front of the lens: the tissue is centimetres away
         scene.model.vis.map.znear = 0.002 / scene.model.stat.extent
         scene.model.vis.map.zfar = 2.0 / scene.model.stat.extent
+        backend = os.environ.get("MUJOCO_GL", "glfw").lower()
+        if backend == "glfw" and not (
+            os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+        ):
+            # GLFW without a display can abort the whole process instead of raising
+            raise RenderUnavailable(
+                "cannot create an OpenGL context for offscreen rendering: MuJoCo's default "
+                "GLFW backend needs a display and none is set (DISPLAY); "
+                "set MUJOCO_GL=egl (or osmesa) to render offscreen"
+            )
         try:
             self._renderer = mujoco.Renderer(scene.model, height=height, width=width)
         except Exception as exc:  # mujoco raises RuntimeError or a GL-specific error
