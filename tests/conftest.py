@@ -79,3 +79,33 @@ def kin(request: pytest.FixtureRequest, mixed_urdf: Path) -> RcmKinematics:
 def random_configurations(kin: RcmKinematics, n: int, seed: int) -> list[np.ndarray]:
     rng = np.random.default_rng(seed)
     return [kin.robot.random_configuration(rng) for _ in range(n)]
+
+
+@pytest.fixture(scope="session")
+def tiny_depth_anything(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny random Depth Anything saved to a temp dir, loaded offline by the tests."""
+    import torch
+    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
+
+    bb = Dinov2Config(
+        hidden_size=32,
+        num_hidden_layers=4,
+        num_attention_heads=2,
+        intermediate_size=64,
+        patch_size=14,
+        image_size=56,
+        out_features=["stage1", "stage2", "stage3", "stage4"],
+        reshape_hidden_states=False,
+    )
+    cfg = DepthAnythingConfig(
+        backbone_config=bb,
+        fusion_hidden_size=16,
+        neck_hidden_sizes=[8, 16, 32, 32],
+        reassemble_hidden_size=32,
+        head_hidden_size=8,
+        patch_size=14,
+    )
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("depth_anything")
+    DepthAnythingForDepthEstimation(cfg).save_pretrained(path)
+    return path

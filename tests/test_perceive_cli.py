@@ -50,29 +50,8 @@ def test_perceive_writes_one_target_per_frame(video, tmp_path: Path, capsys) -> 
     assert "24 frames at 25 fps" in capsys.readouterr().out
 
 
-def test_perceive_with_a_depth_model_reports_D(video, tmp_path: Path) -> None:
-    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
-
-    backbone = Dinov2Config(
-        hidden_size=32,
-        num_hidden_layers=4,
-        num_attention_heads=2,
-        intermediate_size=64,
-        patch_size=14,
-        image_size=56,
-        out_features=["stage1", "stage2", "stage3", "stage4"],
-        reshape_hidden_states=False,
-    )
-    cfg = DepthAnythingConfig(
-        backbone_config=backbone,
-        fusion_hidden_size=16,
-        neck_hidden_sizes=[8, 16, 32, 32],
-        reassemble_hidden_size=32,
-        head_hidden_size=8,
-        patch_size=14,
-    )
-    weights = tmp_path / "depth"
-    DepthAnythingForDepthEstimation(cfg).save_pretrained(weights)
+def test_perceive_with_a_depth_model_reports_D(video, tmp_path: Path, tiny_depth_anything) -> None:
+    weights = tiny_depth_anything
     out = tmp_path / "t.jsonl"
     argv = ["perceive", "--video", str(video[0]), "--out", str(out), "--max-frames", "5"]
     assert main([*argv, "--depth-weights", str(weights)]) == 0

@@ -70,34 +70,6 @@ def test_motion_setpoint_moves_from_near_to_far():
     assert (e.d_near, e.d_far) == pytest.approx((0.1, 0.9))
 
 
-@pytest.fixture(scope="module")
-def tiny_depth_anything(tmp_path_factory):
-    from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config
-
-    bb = Dinov2Config(
-        hidden_size=32,
-        num_hidden_layers=4,
-        num_attention_heads=2,
-        intermediate_size=64,
-        patch_size=14,
-        image_size=56,
-        out_features=["stage1", "stage2", "stage3", "stage4"],
-        reshape_hidden_states=False,
-    )
-    cfg = DepthAnythingConfig(
-        backbone_config=bb,
-        fusion_hidden_size=16,
-        neck_hidden_sizes=[8, 16, 32, 32],
-        reassemble_hidden_size=32,
-        head_hidden_size=8,
-        patch_size=14,
-    )
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("depth_anything")
-    DepthAnythingForDepthEstimation(cfg).save_pretrained(path)
-    return path
-
-
 def test_depth_anything_offline(tiny_depth_anything, monkeypatch):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     est = DepthAnythingEstimator(tiny_depth_anything, input_size=56)
