@@ -200,12 +200,17 @@ def _stage1_batches(
 def _stage2_groups(
     data: _Data, stage: StageConfig, seed: int, epoch: int, rank: int, world: int
 ) -> list[list[int]]:
+    """Groups of `batch_size` videos streamed side by side (fewer if the shard is smaller).
+
+    Videos that do not fill a last group are left out of this epoch; the shuffle differs per
+    epoch, so every video is used over several epochs. Every rank gets the same group count.
+    """
     rng = np.random.default_rng([seed, 2, epoch])
     order = rng.permutation(len(data.videos))
     per_rank = len(order) // world
     mine = order[rank * per_rank : (rank + 1) * per_rank]
-    n = max(1, len(mine) // stage.batch_size) if len(mine) >= 1 else 0
     size = min(stage.batch_size, len(mine))
+    n = len(mine) // size if size else 0
     return [[int(v) for v in mine[g * size : (g + 1) * size]] for g in range(n)]
 
 

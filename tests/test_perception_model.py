@@ -111,7 +111,9 @@ def test_state_to_token_attention_equals_multihead_attention():
 
 def test_gamma_initialised_and_learnable():
     heads = SurgLATHeads(tiny_config(gamma_init=0.1))
-    assert heads.memory.gamma.requires_grad and float(heads.memory.gamma.detach()) == pytest.approx(0.1)
+    assert heads.memory.gamma.requires_grad and float(heads.memory.gamma.detach()) == pytest.approx(
+        0.1
+    )
 
 
 def _model(**kw) -> SurgLAT:
@@ -215,3 +217,17 @@ def test_few_query_cross_attention_equals_cross_attention():
     fast.load_state_dict(ref.state_dict())
     q, x = torch.randn(2, 5, C), torch.randn(2, 50, C)
     torch.testing.assert_close(fast(q, x), ref(q, x), atol=1e-5, rtol=1e-5)
+
+
+def test_state_norm_stays_bounded_over_long_stream():
+    """Z_t is layer-normalised: its norm is the same at frame 20 and frame 150."""
+    torch.manual_seed(5)
+    heads = SurgLATHeads(tiny_config()).eval()
+    state = heads.init_state(1)
+    norms = []
+    with torch.no_grad():
+        for _ in range(150):
+            _, state = heads.step(torch.randn(1, G * G, D), state)
+            norms.append(float(state.z.norm(dim=-1).mean()))
+    assert norms[-1] == pytest.approx(norms[19], rel=0.2)
+    assert max(norms) < 2.0 * C**0.5

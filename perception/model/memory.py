@@ -66,7 +66,12 @@ class SourceSelectiveMemory(nn.Module):
         [w^c, w^s, w^l] = Softmax(MLP([mean E_t, mean R^s_t, mean R^l_t]))
         dZ_t  = w^c E_t + w^s R^s_t + w^l R^l_t
         Z^_t  = Z_{t-1} + gamma dZ_t     (gamma learnable, initialised to 0.1)
-        Z_t   = Z^_t + FFN(Z^_t)
+        Z_t   = LN(Z^_t + FFN(Z^_t))
+
+    The final LayerNorm is the project's addition: with the literal update the pre-norm FFN
+    adds a roughly constant vector every frame, so ||Z_t|| grew linearly (about 4 per frame in
+    a trained model) and the state, and with it the prior centre, froze after a few dozen
+    frames. Normalising Z_t keeps the recurrence bounded over arbitrarily long streams.
 
     A disabled source (config switch) gets weight 0; an empty cache contributes a zero residual.
     """
@@ -109,6 +114,7 @@ class SourceSelectiveMemory(nn.Module):
         )
         self.gamma = nn.Parameter(torch.tensor(float(gamma_init)))
         self.ffn = FeedForward(hidden_dim, 4, dropout)
+        self.state_norm = nn.LayerNorm(hidden_dim)
         mask = torch.tensor(
             [0.0, 0.0 if use_short else float("-inf"), 0.0 if use_long else float("-inf")]
         )
@@ -165,7 +171,7 @@ class SourceSelectiveMemory(nn.Module):
         w = torch.softmax(self.router(pooled) + self.source_mask, dim=-1)  # (B, 3)
         dz = w[:, 0, None, None] * e + w[:, 1, None, None] * r_s + w[:, 2, None, None] * r_l
         z_hat = z_prev + self.gamma * dz
-        return z_hat + self.ffn(z_hat), w
+        return self.state_norm(z_hat + self.ffn(z_hat)), w
 
     def advance(self, state: MemoryState, z: torch.Tensor) -> MemoryState:
         """Push Z_t into the caches; both caches keep a fixed capacity."""
