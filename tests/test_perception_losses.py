@@ -46,7 +46,7 @@ def test_heatmap_loss_minimal_at_target_logits():
     loss.backward()
     assert float(best.grad.abs().max()) < 1e-6  # stationary point
     for scale in (0.8, 1.2):
-        assert float(heatmap_loss(best.detach() * scale, center, valid, 1.5)) > float(loss)
+        assert float(heatmap_loss(best.detach() * scale, center, valid, 1.5)) > float(loss.detach())
 
 
 def test_center_loss_minimal_when_axes_match_targets():
