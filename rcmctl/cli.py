@@ -96,6 +96,22 @@ _SCENARIO_NAMES = (
 )
 
 
+def _add_episode_arguments(p: argparse.ArgumentParser, duration_help: str, rate_help: str) -> None:
+    """The flags `compare` and `track` share: problem, seed, duration, rates, limits."""
+    p.add_argument("--problem", default="panda", help="problem TOML file or bundled name")
+    p.add_argument("--seed", type=int, default=0, help="scenario and perception seed")
+    p.add_argument("--duration", type=float, default=10.0, help=duration_help)
+    p.add_argument("--camera-rate", type=float, default=30.0, help=rate_help)
+    p.add_argument("--servo-bandwidth", type=float, default=20.0, help="joint servo bandwidth [Hz]")
+    p.add_argument(
+        "--position-limit",
+        action="append",
+        default=[],
+        metavar="JOINT=LO,HI",
+        help="override a joint's position limits [rad] (repeatable)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rcmctl", description="Laparoscope control under the trocar's RCM constraint."
@@ -145,20 +161,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="pinv vs hqp vs PlaCo on identical MuJoCo closed-loop scenarios",
         description="Writes summary.json, summary.md, PNG plots and the episode logs to --out.",
     )
-    p.add_argument("--problem", default="panda", help="problem TOML file or bundled name")
     p.add_argument("--scenario", default="all", help=f"'all' or comma-separated: {_SCENARIO_NAMES}")
     p.add_argument("--methods", default="pinv,hqp,placo", help="comma-separated: pinv, hqp, placo")
-    p.add_argument("--seed", type=int, default=0, help="scenario and perception seed")
-    p.add_argument("--duration", type=float, default=10.0, help="seconds per scenario")
-    p.add_argument("--camera-rate", type=float, default=30.0, help="camera frames per second")
+    _add_episode_arguments(p, "seconds per scenario", "camera frames per second")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument(
-        "--position-limit",
-        action="append",
-        default=[],
-        metavar="JOINT=LO,HI",
-        help="override a joint's position limits [rad] (repeatable)",
-    )
     p.add_argument("--pixel-std", type=float, default=1.5, help="oracle pixel noise std [px]")
     p.add_argument(
         "--dropout-rate", type=float, default=0.02, help="oracle: P(a dropout burst starts)"
@@ -167,7 +173,6 @@ def build_parser() -> argparse.ArgumentParser:
         "--dropout-length", type=float, default=3.0, help="oracle: mean burst length [frames]"
     )
     p.add_argument("--latency-frames", type=int, default=0, help="oracle latency [frames]")
-    p.add_argument("--servo-bandwidth", type=float, default=20.0, help="joint servo bandwidth [Hz]")
     p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser(
@@ -175,24 +180,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="one MuJoCo closed-loop run recorded as a laparoscope video",
         description="Renders the laparoscope view with the target and the image centre drawn.",
     )
-    p.add_argument("--problem", default="panda", help="problem TOML file or bundled name")
     p.add_argument("--scenario", default="trajectory_following", help=_SCENARIO_NAMES)
     p.add_argument("--method", default="hqp", choices=["pinv", "hqp", "placo"])
     p.add_argument("--video", required=True, help="output video file (.mp4, mp4v codec)")
-    p.add_argument("--seed", type=int, default=0, help="scenario and perception seed")
-    p.add_argument("--duration", type=float, default=10.0, help="seconds")
-    p.add_argument("--camera-rate", type=float, default=30.0, help="camera (and video) fps")
+    _add_episode_arguments(p, "seconds", "camera (and video) fps")
     p.add_argument("--width", type=int, default=320, help="video width [px]")
     p.add_argument("--height", type=int, default=240, help="video height [px]")
     p.add_argument("--log", default=None, help="also save the episode log (.npz)")
-    p.add_argument("--servo-bandwidth", type=float, default=20.0, help="joint servo bandwidth [Hz]")
-    p.add_argument(
-        "--position-limit",
-        action="append",
-        default=[],
-        metavar="JOINT=LO,HI",
-        help="override a joint's position limits [rad] (repeatable)",
-    )
     p.set_defaults(func=_cmd_track)
     return parser
 
