@@ -110,13 +110,19 @@ def test_tracking_a_target_sequence_keeps_the_rcm_and_centres_each_target(proble
     assert rcm_max <= 1e-4
 
 
-def test_initialize_reaches_q_star_with_the_scope_held(problem):
+def _self_motion_target(problem, steps):
+    """(kin, q0, lam0, p_trocar, q*): q* reached from q0 along the scope pose's self-motion."""
     kin = problem.kinematics()
     q0, lam0 = _start(problem, kin)
     p_t = np.asarray(problem.p_trocar)
     direction = np.zeros(kin.nv + 1)
     direction[0] = 1.0
-    q_star, _ = self_motion(kin, p_t, q0, lam0, direction, steps=40)
+    q_star, _ = self_motion(kin, p_t, q0, lam0, direction, steps=steps)
+    return kin, q0, lam0, p_t, q_star
+
+
+def test_initialize_reaches_q_star_with_the_scope_held(problem):
+    kin, q0, lam0, _, q_star = _self_motion_target(problem, steps=40)
     assert kin.robot.limit_violations(q_star) == []
     assert np.linalg.norm(kin.robot.difference(q0, q_star)) > 0.2
     axis0 = kin.state(q0).optical_axis.copy()
@@ -144,12 +150,7 @@ def _limited_kinematics(problem, joint, bound):
 
 
 def test_hqp_keeps_joint_limits_where_pinv_violates_them(problem):
-    kin = problem.kinematics()
-    q0, lam0 = _start(problem, kin)
-    p_t = np.asarray(problem.p_trocar)
-    direction = np.zeros(kin.nv + 1)
-    direction[0] = 1.0
-    q_star, _ = self_motion(kin, p_t, q0, lam0, direction, steps=40)
+    kin, q0, lam0, _, q_star = _self_motion_target(problem, steps=40)
     delta = kin.robot.angles(q_star) - kin.robot.angles(q0)
     j = int(np.argmax(np.abs(delta)))
     name = kin.robot.joint_names[j]
@@ -172,12 +173,7 @@ def test_hqp_keeps_joint_limits_where_pinv_violates_them(problem):
 
 
 def test_hqp_keeps_the_collision_distance_where_pinv_does_not(problem):
-    kin = problem.kinematics()
-    q0, lam0 = _start(problem, kin)
-    p_t = np.asarray(problem.p_trocar)
-    direction = np.zeros(kin.nv + 1)
-    direction[0] = 1.0
-    q_star, _ = self_motion(kin, p_t, q0, lam0, direction, steps=80)
+    kin, q0, lam0, p_t, q_star = _self_motion_target(problem, steps=80)
     # a ball just beyond where the elbow ends up at q*: the self-motion runs into it
     robot = kin.robot
     data = robot.model.createData()
