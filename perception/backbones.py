@@ -9,6 +9,7 @@ normalisation happen inside the encoder.
 from __future__ import annotations
 
 import os
+from abc import ABC, abstractmethod
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
@@ -68,13 +69,56 @@ def _resize(images: torch.Tensor, size: int) -> torch.Tensor:
     return F.interpolate(images, size=(size, size), mode="bilinear", align_corners=False)
 
 
-class DINOv3Encoder(nn.Module):
+class _EncoderModule(nn.Module, ABC):
+    """What both encoders share: the square input, the token grid, ImageNet normalisation
+    and the `Encoder` properties. Subclasses set `FROZEN` and implement `encode`."""
+
+    FROZEN: bool = False
+
+    def _init_geometry(self, input_size: int, side: int, embed_dim: int) -> None:
+        self._input_size = input_size
+        self._grid = (side, side)
+        self._embed_dim = embed_dim
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        return self._grid
+
+    @property
+    def embed_dim(self) -> int:
+        return self._embed_dim
+
+    @property
+    def frozen(self) -> bool:
+        return self.FROZEN
+
+    @property
+    def input_size(self) -> int:
+        return self._input_size
+
+    def _normalised(self, images: torch.Tensor) -> torch.Tensor:
+        """Checked, resized to the square input and ImageNet-normalised (B, 3, S, S)."""
+        _check_images(images)
+        return (_resize(images, self._input_size) - self.mean) / self.std
+
+    @abstractmethod
+    def encode(self, images: torch.Tensor) -> torch.Tensor: ...
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.encode(images)
+
+
+class DINOv3Encoder(_EncoderModule):
     """Frozen DINOv3 ViT from a local directory (transformers `DINOv3ViTModel`).
 
     The model's output sequence is [CLS, R register tokens, h * w patch tokens];
     the adapter drops the first 1 + R tokens. Loading is offline only
     (`local_files_only=True`): no weights are ever downloaded.
     """
+
+    FROZEN = True
 
     def __init__(self, weights_dir: str | os.PathLike[str], input_size: int = 512):
         super().__init__()
@@ -120,27 +164,7 @@ class DINOv3Encoder(nn.Module):
         for p in self.model.parameters():
             p.requires_grad_(False)
         self.num_prefix_tokens = 1 + int(config.num_register_tokens)
-        self._input_size = input_size
-        self._grid = (input_size // patch, input_size // patch)
-        self._embed_dim = int(config.hidden_size)
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
-
-    @property
-    def grid(self) -> tuple[int, int]:
-        return self._grid
-
-    @property
-    def embed_dim(self) -> int:
-        return self._embed_dim
-
-    @property
-    def frozen(self) -> bool:
-        return True
-
-    @property
-    def input_size(self) -> int:
-        return self._input_size
+        self._init_geometry(input_size, input_size // patch, int(config.hidden_size))
 
     def train(self, mode: bool = True) -> DINOv3Encoder:
         super().train(mode)
@@ -150,8 +174,7 @@ class DINOv3Encoder(nn.Module):
     @torch.no_grad()
     def encode(self, images: torch.Tensor) -> torch.Tensor:
         """images: (B, 3, H, W) RGB in [0, 1] -> tokens (B, h * w, D)."""
-        _check_images(images)
-        x = (_resize(images, self._input_size) - self.mean) / self.std
+        x = self._normalised(images)
         hidden = self.model(pixel_values=x).last_hidden_state  # (B, 1 + R + h*w, D)
         tokens = hidden[:, self.num_prefix_tokens :, :]
         expected = self._grid[0] * self._grid[1]
@@ -159,11 +182,8 @@ class DINOv3Encoder(nn.Module):
             raise InvalidShape("DINOv3 patch tokens", f"(B, {expected}, D)", tuple(tokens.shape))
         return tokens
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return self.encode(images)
 
-
-class CNNEncoder(nn.Module):
+class CNNEncoder(_EncoderModule):
     """Small trainable CNN: `depth` stride-2 conv blocks, then a 3 x 3 conv to `embed_dim`.
 
     input_size / 2**depth must be an integer; it is the grid side.
@@ -188,37 +208,12 @@ class CNNEncoder(nn.Module):
             c_in = c_out
         layers.append(nn.Conv2d(c_in, embed_dim, 3, padding=1))
         self.net = nn.Sequential(*layers)
-        self._input_size = input_size
-        side = input_size // (2**depth)
-        self._grid = (side, side)
-        self._embed_dim = embed_dim
+        self._init_geometry(input_size, input_size // (2**depth), embed_dim)
         self.depth = depth
         self.width = width
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
-
-    @property
-    def grid(self) -> tuple[int, int]:
-        return self._grid
-
-    @property
-    def embed_dim(self) -> int:
-        return self._embed_dim
-
-    @property
-    def frozen(self) -> bool:
-        return False
-
-    @property
-    def input_size(self) -> int:
-        return self._input_size
 
     def encode(self, images: torch.Tensor) -> torch.Tensor:
         """images: (B, 3, H, W) RGB in [0, 1] -> tokens (B, h * w, D)."""
-        _check_images(images)
-        x = (_resize(images, self._input_size) - self.mean) / self.std
+        x = self._normalised(images)
         feat = self.net(x)  # (B, D, h, w)
         return feat.flatten(2).transpose(1, 2)
-
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return self.encode(images)
