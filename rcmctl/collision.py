@@ -84,6 +84,40 @@ class _Geom:
         self.center_joint = placement.act(center)  # its centre in the parent joint frame
 
 
+def _levers(robot: Robot, geoms: Sequence[_Geom]) -> Vec:
+    """(n_geoms, nv) upper bounds of |d c_g / d q_i| for each geometry's sphere centre c_g.
+
+    Walking from the geometry's parent joint toward the base, r bounds the distance from
+    the current joint's origin to c_g (the chain of joint offsets, prismatic strokes
+    included, plus the centre's offset in its parent frame). A revolute or continuous joint
+    moves c_g by at most r |dq_i|, a prismatic joint by |dq_i|, any other joint type by
+    max(1, r) |dq_i| per coordinate; a joint of unbounded stroke makes the bounds above it
+    infinite: the caller then recomputes the broad phase every tick.
+    """
+    model = robot.model
+    levers = np.zeros((len(geoms), model.nv))
+    for gi, g in enumerate(geoms):
+        r = float(np.linalg.norm(g.center_joint))
+        for j in reversed(list(model.supports[g.joint])[1:]):
+            jm = model.joints[j]
+            kind = jm.shortname()
+            sl = slice(jm.idx_v, jm.idx_v + jm.nv)
+            prismatic = jm.nv == 1 and kind.startswith("JointModelP")
+            if prismatic:
+                levers[gi, sl] = 1.0
+                lo = model.lowerPositionLimit[jm.idx_q]
+                hi = model.upperPositionLimit[jm.idx_q]
+                stroke = max(abs(lo), abs(hi))
+            elif jm.nv == 1 and kind.startswith("JointModelR"):
+                levers[gi, sl] = r
+                stroke = 0.0
+            else:
+                levers[gi, sl] = max(1.0, r)
+                stroke = 0.0 if kind == "JointModelSpherical" else np.inf
+            r += float(np.linalg.norm(model.jointPlacements[j].translation)) + stroke
+    return levers
+
+
 class CollisionChecker:
     """Distances between the robot's moving collision geometry and a set of obstacles.
 
@@ -170,21 +204,14 @@ class CollisionChecker:
                 self._round_r[k] = r + 0.5 * length
             else:
                 self._round_r[k] = float(np.hypot(r, 0.5 * length))
-        # Upper bound of how far any robot point moves per unit of ||dq||_1 (a point at
-        # distance r from a joint axis moves r |dq_i|): the sum of the joint offsets plus
-        # the farthest geometry from its joint, at least 1 (prismatic joints).
-        model = robot.model
-        chain = sum(
-            float(np.linalg.norm(model.jointPlacements[j].translation))
-            for j in range(1, model.njoints)
-        )
-        far = max(
-            (float(np.linalg.norm(g.center_joint)) + g.radius for g in self.geoms), default=0.0
-        )
-        self._reach = max(chain + far, 1.0)
+        # levers[g, i]: how far geometry g's bounding-sphere centre can move per unit of
+        # |dq_i| (conservative, configuration independent; see `_levers`)
+        self._levers = _levers(robot, self.geoms)
+        self._cache_ok = bool(np.all(np.isfinite(self._levers)))  # else: no reuse
         self._q_broad: Vec | None = None
         self._near = np.zeros((len(self.geoms), len(self.obstacles)), dtype=bool)
-        self._slack = -1.0
+        self._skip_margin = np.full(len(self.geoms), -1.0)  # per geometry, skipped pairs
+        self._near_margin = np.full(len(self.geoms), -1.0)  # per geometry, kept pairs
         self._request = coal.DistanceRequest()
         self._result = coal.DistanceResult()
 
@@ -210,29 +237,33 @@ class CollisionChecker:
             out[:, k] = np.linalg.norm(local, axis=1) - self._round_r[k]
         return out - radii[:, None]
 
-    def _broad_phase(self, state: ControlState) -> Vec:
-        """(n_geoms, n_obstacles) mask of the pairs that may be within d_influence.
+    def _broad_phase(self, state: ControlState) -> tuple[Vec, Vec]:
+        """((n_geoms, n_obstacles) mask of the pairs that may be within d_influence,
+        (n_geoms,) bound of how far each geometry moved since the mask was computed).
 
-        Recomputed only when the robot may have moved enough since the last broad phase
-        to bring a skipped pair within d_influence: with the smallest skipped margin
-        m = min(lower bound - d_influence) >= broad_margin and ||q (-) q_broad||_1 reach < m,
-        every skipped pair is still farther than d_influence (conservative, no false skip).
+        With motion_g = sum_i levers[g, i] |(q (-) q_broad)_i| (an upper bound of the
+        displacement of g's bounding-sphere centre, so its lower bound shrank by at most
+        motion_g), the mask is reused while motion_g < the smallest margin lb - d_influence
+        of g's skipped pairs (>= broad_margin when computed): no skipped pair can have come
+        within d_influence (conservative, no false skip). Otherwise it is recomputed.
         """
         data = self.robot.data
-        if self._q_broad is not None:
+        if self._q_broad is not None and self._cache_ok:
             dq = pin.difference(self.robot.model, self._q_broad, state.q)
-            if float(np.abs(dq).sum()) * self._reach < self._slack:
-                return self._near
+            motion = self._levers @ np.abs(dq)
+            if np.all(motion < self._skip_margin):
+                return self._near, motion
         centers = np.empty((len(self.geoms), 3))
         for j, ids, c in zip(self._joints, self._joint_geoms, self._geom_centers, strict=True):
             M = data.oMi[j]
             centers[ids] = c @ M.rotation.T + M.translation
         lb = self._lower_bounds(centers, self._geom_radii)
         self._near = lb <= self.d_influence + self.broad_margin
-        skipped = lb[~self._near]
-        self._slack = float(skipped.min() - self.d_influence) if skipped.size else np.inf
+        margin = lb - self.d_influence
+        self._skip_margin = np.where(self._near, np.inf, margin).min(axis=1)
+        self._near_margin = np.where(self._near, margin, np.inf).min(axis=1)
         self._q_broad = state.q.copy()
-        return self._near
+        return self._near, np.zeros(len(self.geoms))
 
     def distances(
         self, state: ControlState, all_pairs: bool = False, max_candidates: int | None = None
@@ -252,10 +283,15 @@ class CollisionChecker:
             return out
         if all_pairs:
             near = np.ones((len(self.geoms), len(self.obstacles)), dtype=bool)
+            rows = np.arange(len(self.geoms))
         else:
-            near = self._broad_phase(state)
-        rows = np.flatnonzero(near.any(axis=1))
-        if not all_pairs and rows.size:
+            near, motion = self._broad_phase(state)
+            # a geometry whose kept pairs were all farther than d_influence + motion at the
+            # broad phase is still beyond d_influence: no narrow phase for it
+            rows = np.flatnonzero(motion >= self._near_margin)
+            if not rows.size:
+                return out
+        if not all_pairs:
             # the broad phase keeps a margin for its cache; the narrow phase only needs the
             # pairs whose current bounding sphere is within d_influence
             centers = np.array(

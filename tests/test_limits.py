@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -231,3 +233,75 @@ def test_bound_rows_are_the_jacobians_of_their_coordinates(name, mixed_urdf):
         np.testing.assert_allclose(rows.G[m:] @ d, -fd[jl.v_idx], atol=1e-6)
         ins = il.rows(ControlState(kin, q, lam))
         np.testing.assert_allclose(ins.G @ d, [d[-1], -d[-1]])
+
+
+@pytest.mark.parametrize("name", ["panda", "xarm7", "mixed"])
+def test_geometry_levers_bound_the_motion_of_every_sphere_centre(name, mixed_urdf):
+    """|c_g(q2) - c_g(q1)| <= levers_g . |q2 (-) q1| for any two configurations within the
+    limits: the bound that lets the broad and narrow phases be skipped is conservative
+    (revolute, continuous and prismatic joints, strokes included)."""
+    import coal
+    import pinocchio as pin
+
+    from rcmctl.collision import _Geom, _levers
+
+    kin = make_kinematics(name, mixed_urdf)
+    robot = kin.robot
+    model = robot.model
+    rng = np.random.default_rng(3)
+    geoms = [  # one sphere per joint, its centre offset in the joint frame
+        _Geom(f"g{j}", j, pin.SE3(np.eye(3), rng.normal(scale=0.1, size=3)), coal.Sphere(0.01))
+        for j in range(1, model.njoints)
+    ]
+    levers = _levers(robot, geoms)
+    assert np.all(np.isfinite(levers)) and np.all(levers >= 0)
+    data = model.createData()
+
+    def centres(q):
+        pin.forwardKinematics(model, data, q)
+        return np.array([data.oMi[g.joint].act(g.center_joint) for g in geoms])
+
+    qs = random_configurations(kin, 40, seed=21)
+    tight = 0.0
+    for q1, q2 in itertools.pairwise(qs):
+        for scale in (1.0, 1e-3):  # far apart and one control tick apart
+            q_b = pin.integrate(model, q1, scale * pin.difference(model, q1, q2))
+            moved = np.linalg.norm(centres(q_b) - centres(q1), axis=1)
+            bound = levers @ np.abs(pin.difference(model, q1, q_b))
+            assert np.all(moved <= bound + 1e-12), (moved - bound).max()
+            tight = max(tight, float(np.max(moved / np.maximum(bound, 1e-15))))
+    assert tight > 0.3  # the bound is not vacuous
+
+
+def test_narrow_phase_is_skipped_only_when_no_pair_can_be_within_influence(panda):
+    """Along a sweep toward an obstacle, the cached path (no sphere bounds, no Coal call)
+    is taken while the robot is far, and every tick's pairs equal a from-scratch check."""
+    problem, kin = panda
+    ball = Obstacle("ball", "sphere", (0.05,), (0.3, 0.3, 0.5))
+    checker = CollisionChecker(kin.robot, (*problem.obstacles, ball), d_influence=0.05)
+    reference = CollisionChecker(kin.robot, (*problem.obstacles, ball), d_influence=0.05)
+    bounds_calls = 0
+    lower_bounds = checker._lower_bounds
+
+    def counting(*args):
+        nonlocal bounds_calls
+        bounds_calls += 1
+        return lower_bounds(*args)
+
+    checker._lower_bounds = counting
+    q = problem.q0_configuration(kin.robot)
+    v = np.zeros(kin.nv)
+    v[0] = 0.8  # [rad/s]: joint 1 swings the arm into the ball
+    ticks = empty = 0
+    for _ in range(800):
+        q = kin.robot.integrate(q, v, 1e-3)
+        state = ControlState(kin, q, 0.7)
+        fast = checker.distances(state)
+        reference._q_broad = None  # no cache: broad and narrow phase from scratch
+        full = reference.distances(state)
+        assert [d.pair for d in fast] == [d.pair for d in full]
+        np.testing.assert_allclose([d.distance for d in fast], [d.distance for d in full])
+        ticks += 1
+        empty += not full
+    assert 100 < empty < ticks - 100  # far ticks and ticks with pairs within influence
+    assert bounds_calls < ticks  # and the far ticks were decided without any bound
