@@ -443,9 +443,10 @@ class LaparoscopeController:
     def _advance_references(self) -> tuple[References, bool]:
         nv = self.robot.nv
         if self.config.smoothing:
-            sm = self._smoother.step(
+            sm = self._smoother.step(  # targets built here from validated inputs
                 np.concatenate([self._x_target, self._r_target]),
                 np.concatenate([self._x_target_vel, self._r_target_vel]),
+                validate=False,
             )
             x, x_dot = sm.position[: nv + 1], sm.velocity[: nv + 1]
             r, r_dot = sm.position[nv + 1 :], sm.velocity[nv + 1 :]

@@ -16,6 +16,7 @@ and benchmarks can time each half.
 
 from __future__ import annotations
 
+import math
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
@@ -24,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import proxsuite
 from numpy.typing import NDArray
+from scipy.linalg import lapack
 
 from rcmctl.errors import InvalidValue
 from rcmctl.limits import Limit, LimitRows, LimitSet, active_rows, stack_limits
@@ -81,10 +83,11 @@ def build(
 
 
 def _residuals(problem: HierarchyProblem, xi: Vec) -> tuple[float, ...]:
-    return tuple(
-        float(np.sqrt(r @ r))
-        for r in (J @ xi - v for J, v in zip(problem.jacobians, problem.velocities, strict=True))
-    )
+    out = []
+    for J, v in zip(problem.jacobians, problem.velocities, strict=True):
+        r = J @ xi - v
+        out.append(math.sqrt(r @ r))
+    return tuple(out)
 
 
 class Solver(ABC):
@@ -104,14 +107,24 @@ class Solver(ABC):
         """Forget warm-start data (no-op for stateless solvers)."""
 
 
+def _eigh(M: Vec) -> tuple[Vec, Vec]:
+    """Eigenvalues (ascending) and eigenvectors of a small symmetric matrix: LAPACK dsyevd
+    directly (a third of numpy.linalg.eigh's time at 6 x 6), numpy's eigh if it fails."""
+    w, U, info = lapack.dsyevd(M)
+    if info != 0:
+        return np.linalg.eigh(M)
+    return w, U
+
+
 def damped_pinv(A: Vec, damping: float, threshold: float, rank_tol: float = 1e-7):
     """Damped pseudo-inverse A^# (n, m) and an orthonormal basis V_r (n, r) of A's row space.
 
     Singular-value-dependent damping (Maciejewski & Klein): with A = U S V^T,
     A^# = V diag(s / (s^2 + mu^2)) U^T, mu^2 = damping^2 (1 - (s / threshold)^2) for
     s < threshold, 0 above; singular values below rank_tol * max(1, s_max) are dropped.
-    Computed from the symmetric eigen-decomposition A A^T = U S^2 U^T (m <= 7 rows:
-    cheaper than an SVD), with V_r = A^T U_r / s_r and A^# = A^T U diag(1 / (s^2 + mu^2)) U^T.
+    Computed from the symmetric eigen-decomposition A A^T = U S^2 U^T (`_eigh`; m <= 7
+    rows: cheaper than an SVD), with V_r = A^T U_r / s_r and
+    A^# = A^T U diag(1 / (s^2 + mu^2)) U^T.
     """
     m = A.shape[0]
     if m == 1:  # one row: closed form
@@ -122,12 +135,16 @@ def damped_pinv(A: Vec, damping: float, threshold: float, rank_tol: float = 1e-7
             return np.zeros((A.shape[1], 1)), np.zeros((A.shape[1], 0))
         mu2 = damping**2 * (1.0 - (s_ / threshold) ** 2) if s_ < threshold else 0.0
         return (a / (s2 + mu2))[:, None], (a / s_)[:, None]
-    s2, U = np.linalg.eigh(A @ A.T)
+    s2, U = _eigh(A @ A.T)
+    AtU = A.T @ U
+    if s2[0] >= threshold**2 and s2[0] > rank_tol**2 * max(1.0, float(s2[-1])):
+        # full rank, every singular value above the threshold: no damping, nothing dropped
+        # (the general expressions below reduce to these)
+        return (AtU * (1.0 / s2)) @ U.T, AtU / np.sqrt(s2)
     keep = s2 > rank_tol**2 * max(1.0, float(s2[-1]))
     s2 = np.where(keep, s2, 0.0)
     mu2 = damping**2 * np.maximum(1.0 - s2 / threshold**2, 0.0)  # 0 for s >= threshold
     inv = keep / (s2 + mu2 + ~keep)
-    AtU = A.T @ U
     return (AtU * inv) @ U.T, AtU[:, keep] / np.sqrt(s2[keep])
 
 
@@ -170,7 +187,7 @@ class PinvSolver(Solver):
         self.threshold = float(threshold)
         self.limit_mode = limit_mode
         self._mask_labels: tuple[str, ...] | None = None
-        self._mask = np.zeros(0, dtype=bool)
+        self._mask = np.zeros(0, dtype=int)  # indices of the velocity-limit rows
 
     @staticmethod
     def _scale(G: Vec, h: Vec, parts: list[Vec], scales: list[float], n: int) -> Vec:
@@ -188,38 +205,41 @@ class PinvSolver(Solver):
     def solve_problem(self, problem: HierarchyProblem) -> Solution:
         t0 = time.perf_counter()
         n = problem.n
+        last = len(problem.jacobians) - 1
         xi = np.zeros(n)
-        N = np.eye(n)
-        status = []
+        N: Vec | None = None  # None: the identity (level 1 projects nothing)
         parts = []
-        for J, v in zip(problem.jacobians, problem.velocities, strict=True):
-            A = J @ N
+        for k, (J, v) in enumerate(zip(problem.jacobians, problem.velocities, strict=True)):
+            A = J if N is None else J @ N
             A_pinv, V = damped_pinv(A, self.damping, self.threshold)
-            dxi = A_pinv @ (v - J @ xi)
+            dxi = A_pinv @ (v - J @ xi) if k else A_pinv @ v
             xi = xi + dxi
             parts.append(dxi)
-            N = N - V @ V.T
-            status.append("solved")
+            if k < last:  # the last level's null space is not needed
+                N = (np.eye(n) if N is None else N) - V @ V.T
+        status = ["solved"] * len(parts)
         rows = problem.limits
         scales = [1.0] * len(parts)
-        if self.limit_mode != "none" and rows.size:
-            if self.limit_mode == "velocity":
-                if rows.labels is not self._mask_labels:
-                    self._mask = np.array([lab.startswith("velocity:") for lab in rows.labels])
-                    self._mask_labels = rows.labels
-                sel = self._mask
-            else:
-                sel = rows.h >= 0.0
-            G, h = rows.G[sel], rows.h[sel]
-            if np.any(G @ xi > h):  # only then scale (the unscaled result is the common case)
-                xi = self._scale(G, h, parts, scales, n)
+        Gx = rows.G @ xi if rows.size else None
+        if self.limit_mode != "none" and Gx is not None:
+            if rows.labels is not self._mask_labels:
+                if self.limit_mode == "velocity":
+                    sel = [i for i, lab in enumerate(rows.labels) if lab.startswith("velocity:")]
+                    self._mask = np.array(sel, dtype=int)
+                self._mask_labels = rows.labels
+            sel = self._mask if self.limit_mode == "velocity" else rows.h >= 0.0
+            h = rows.h[sel]
+            if np.any(Gx[sel] > h):  # only then scale (the unscaled result is the common case)
+                xi = self._scale(rows.G[sel], h, parts, scales, n)
+                Gx = rows.G @ xi
         if not np.isfinite(xi.sum()):
             xi = np.zeros(n)
+            Gx = None if Gx is None else np.zeros(rows.size)
             status = ["failed"] * len(status)
         return Solution(
             xi,
             _residuals(problem, xi),
-            active_rows(rows, xi),
+            active_rows(rows, xi, Gx),
             tuple(status),
             time.perf_counter() - t0,
             tuple(scales),

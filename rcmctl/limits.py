@@ -257,11 +257,16 @@ class LimitSet:
         return LimitRows(self._G, self._h, self._labels)
 
 
-def active_rows(rows: LimitRows, xi_dot: Vec, tol: float = 1e-6) -> tuple[str, ...]:
-    """Labels of the rows active (G xi_dot >= h - tol (1 + |h|)) or violated at xi_dot."""
+def active_rows(
+    rows: LimitRows, xi_dot: Vec, Gx: Vec | None = None, tol: float = 1e-6
+) -> tuple[str, ...]:
+    """Labels of the rows active (G xi_dot >= h - tol (1 + |h|)) or violated at xi_dot.
+
+    `Gx`: G xi_dot if the caller has it already."""
     if rows.size == 0:
         return ()
-    Gx = rows.G @ xi_dot
+    if Gx is None:
+        Gx = rows.G @ xi_dot
     hit = np.flatnonzero(Gx - rows.h >= -tol * (1.0 + np.abs(rows.h)))
     # a padding row (G = 0) cannot be active: 0 <= h
     return tuple(rows.labels[i] for i in hit if rows.G[i].any())

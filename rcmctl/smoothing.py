@@ -75,6 +75,7 @@ class RuckigSmoother:
         self.max_velocity = _limits("max_velocity", max_velocity, self.dofs)
         self.max_acceleration = _limits("max_acceleration", max_acceleration, self.dofs)
         self.max_jerk = _limits("max_jerk", max_jerk, self.dofs)
+        self._v_target_max = 0.99 * self.max_velocity
         self._otg = ruckig.Ruckig(self.dofs, self.dt)
         self._inp = ruckig.InputParameter(self.dofs)
         self._out = ruckig.OutputParameter(self.dofs)
@@ -119,21 +120,35 @@ class RuckigSmoother:
         )
 
     def step(
-        self, target_position: ArrayLike, target_velocity: ArrayLike | None = None
+        self,
+        target_position: ArrayLike,
+        target_velocity: ArrayLike | None = None,
+        validate: bool = True,
     ) -> SmoothedState:
         """Advance one period toward the streamed target; returns the new state.
 
         The target velocity is clipped to 99 % of max_velocity (Ruckig rejects more).
+        `validate=False` skips the shape and finiteness checks of the targets, for a
+        caller that built them itself as finite float arrays of `dofs` entries (the
+        controller's per-tick path).
         """
         if not self.initialized:
             raise InvalidValue("RuckigSmoother.step before reset(position)")
-        p_t = _validate.vector("target_position", target_position, self.dofs)
-        v_t = (
-            np.zeros(self.dofs)
-            if target_velocity is None
-            else _validate.vector("target_velocity", target_velocity, self.dofs)
-        )
-        v_t = np.clip(v_t, -0.99 * self.max_velocity, 0.99 * self.max_velocity)
+        if validate:
+            p_t = _validate.vector("target_position", target_position, self.dofs)
+            v_t = (
+                np.zeros(self.dofs)
+                if target_velocity is None
+                else _validate.vector("target_velocity", target_velocity, self.dofs)
+            )
+        else:
+            p_t = np.asarray(target_position, dtype=float)
+            v_t = (
+                np.zeros(self.dofs)
+                if target_velocity is None
+                else np.asarray(target_velocity, dtype=float)
+            )
+        v_t = np.minimum(np.maximum(v_t, -self._v_target_max), self._v_target_max)
         if self._finished and not v_t.any() and np.array_equal(p_t, self._last_target):
             # at rest on an unchanged target: the next sample is the same (no Ruckig call)
             return SmoothedState(

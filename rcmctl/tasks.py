@@ -12,6 +12,7 @@ Tasks never see the solver; solvers see only (J, v) (`stack`).
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 
@@ -77,7 +78,7 @@ class Task(ABC):
         if self.feedforward is not None:
             v = v + self.feedforward
         if self.max_speed is not None:
-            norm = float(np.linalg.norm(v))
+            norm = math.sqrt(float(v @ v))
             if norm > self.max_speed:
                 v *= self.max_speed / norm
         return v
@@ -154,11 +155,15 @@ class OrientationTask(Task):
 
     def jacobian(self, state: ControlState) -> Vec:
         R = state.kinematics.R_cam_world
-        J_w = state.J_omega_xi
         if self.axis_only:
             a, a_des = R[:, 2], self.R_des[:, 2]
-            return -self.R_des[:, :2].T @ skew(a_des) @ skew(a) @ J_w
-        return np.asarray(pin.Jlog3(self._log(state)[0])) @ J_w
+            M = -self.R_des[:, :2].T @ skew(a_des) @ skew(a)
+        else:
+            M = np.asarray(pin.Jlog3(self._log(state)[0]))
+        J = np.empty((M.shape[0], state.n))  # M [J_omega, 0]
+        J[:, :-1] = M @ state.kinematics.J_omega
+        J[:, -1] = 0.0
+        return J
 
     def angle(self, state: ControlState) -> float:
         """Rotation angle [rad] from the camera orientation to R_des (axis angle if axis_only)."""
@@ -232,7 +237,14 @@ def stack(level: Level, state: ControlState) -> tuple[Vec, Vec]:
         raise InvalidValue("a priority level needs at least one task, got an empty level")
     if len(level) == 1:
         return level[0].jacobian(state), level[0].velocity(state)
-    return (
-        np.vstack([t.weight * t.jacobian(state) for t in level]),
-        np.concatenate([t.weight * t.velocity(state) for t in level]),
-    )
+    Js = [t.jacobian(state) for t in level]
+    vs = [t.velocity(state) for t in level]
+    m = sum(J.shape[0] for J in Js)
+    J_out, v_out = np.empty((m, state.n)), np.empty(m)
+    i = 0
+    for t, J, v in zip(level, Js, vs, strict=True):
+        k = J.shape[0]
+        np.multiply(J, t.weight, out=J_out[i : i + k])
+        np.multiply(v, t.weight, out=v_out[i : i + k])
+        i += k
+    return J_out, v_out
