@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -18,7 +20,9 @@ def vector(name: str, value: ArrayLike, size: int) -> NDArray[np.float64]:
         arr = arr.reshape(-1)
     if arr.shape != (size,):
         raise InvalidShape(name, (size,), arr.shape)
-    if not np.all(np.isfinite(arr)):
+    # a finite sum means every entry is finite (one sum is cheaper than isfinite + all);
+    # an overflowing sum of finite entries falls through to the exact check
+    if not math.isfinite(arr.sum()) and not np.all(np.isfinite(arr)):
         raise NonFiniteInput(name, arr)
     return arr
 
@@ -29,7 +33,7 @@ def scalar(name: str, value: object) -> float:
         out = float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError) as exc:
         raise InvalidShape(name, (), np.shape(value) if _has_shape(value) else ()) from exc
-    if not np.isfinite(out):
+    if not math.isfinite(out):
         raise NonFiniteInput(name, out)
     return out
 

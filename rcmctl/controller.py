@@ -22,6 +22,7 @@ the limits) is the command that leaves `step`.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -531,7 +532,8 @@ class LaparoscopeController:
             self._latched = "non-finite input (q or lam)"
             return self._stop(self._q_last, self._lam_last, self._latched, t0, self._rcm_last)
         self._q_last, self._lam_last = state.q.copy(), lam_f
-        rcm_error = float(np.linalg.norm(self.p_trocar - state.p_rcm))
+        e_rcm = self.p_trocar - state.p_rcm
+        rcm_error = math.sqrt(e_rcm @ e_rcm)
         self._rcm_last = rcm_error
         if self._latched is not None:
             return self._stop(state.q, lam_f, self._latched, t0, rcm_error)
@@ -547,7 +549,7 @@ class LaparoscopeController:
         levels = self.levels(refs)
         sol: Solution = self.solver.solve(levels, self._limit_set, state)
         xi = sol.xi_dot
-        if not np.all(np.isfinite(xi)):
+        if not math.isfinite(xi.sum()):
             self._latched = "solver returned a non-finite velocity"
             return self._stop(state.q, lam_f, self._latched, t0, rcm_error)
         nv = self.robot.nv

@@ -312,11 +312,13 @@ class HqpSolver(Solver):
         self._qps: list = []
         self._dims: list[tuple[int, int, int]] = []
         self._split_labels: tuple[str, ...] | None = None
-        self._general = np.zeros(0, dtype=bool)
+        self._n_rows = -1
+        self._reg: Vec = np.zeros((0, 0))
 
     def reset(self) -> None:
         self._qps, self._dims = [], []
         self._split_labels = None
+        self._n_rows = -1
 
     @staticmethod
     def _violation(rows: LimitRows, x: Vec, A: Vec, b: Vec, tol: float = 1e-6) -> float:
@@ -335,8 +337,17 @@ class HqpSolver(Solver):
 
         Only coordinate limits (constant G rows: joint position, velocity, insertion) become
         box bounds; collision rows n^T J change with q, so they stay general rows even when
-        they happen to have one nonzero entry (geometry on the first joint)."""
-        if rows.labels is not self._split_labels or rows.size != self._general.size:
+        they happen to have one nonzero entry (geometry on the first joint). The row
+        classification is cached per label tuple; coefficients and right-hand sides are
+        read every call. Each bound goes to its variable through a padded index table
+        (variable x its bounding rows, padding -> +-inf), so the tightest bound per
+        variable is one gather and one min / max."""
+        coef = None
+        if rows.labels is self._split_labels and rows.size == self._n_rows:
+            coef = rows.G[self._single, self._cols]
+            if not np.array_equal(coef > 0, self._pos):  # a coefficient changed sign
+                coef = None
+        if coef is None:
             G = rows.G
             nnz = np.count_nonzero(G, axis=1)
             coordinate = np.array(
@@ -345,17 +356,17 @@ class HqpSolver(Solver):
             box = (nnz == 1) & coordinate
             single = np.flatnonzero(box)
             cols = np.argmax(G[single] != 0.0, axis=1)
-            self._single, self._cols = single, cols
-            self._general = ~box
-            self._split_labels = rows.labels
-        coef = rows.G[self._single, self._cols]
-        pos = coef > 0
-        self._pos = pos
+            coef = G[single, cols]
+            pos = coef > 0
+            self._single, self._cols, self._pos = single, cols, pos
+            self._general = np.flatnonzero(~box)
+            self._split_labels, self._n_rows = rows.labels, rows.size
+            pad = single.size  # index of the +-inf appended to the bounds
+            self._upper_idx = _scatter_table(cols, pos, n, pad)
+            self._lower_idx = _scatter_table(cols, ~pos, n, pad)
         bound = rows.h[self._single] / coef
-        u_box = np.full(n, np.inf)
-        l_box = np.full(n, -np.inf)
-        np.minimum.at(u_box, self._cols[self._pos], bound[self._pos])
-        np.maximum.at(l_box, self._cols[~self._pos], bound[~self._pos])
+        u_box = np.append(bound, np.inf)[self._upper_idx].min(axis=1)
+        l_box = np.append(bound, -np.inf)[self._lower_idx].max(axis=1)
         return rows.G[self._general], rows.h[self._general], l_box, u_box
 
     def _qp(self, k: int, n: int, n_eq: int, n_in: int):
@@ -384,17 +395,22 @@ class HqpSolver(Solver):
         C, u, l_box, u_box = self._split(rows, n)
         n_in = u.shape[0]
         lo = np.full(n_in, -np.inf)
-        reg = self.regularization * np.eye(n)
+        if self._reg.shape[0] != n:
+            self._reg = self.regularization * np.eye(n)
+        reg = self._reg
         x_prev = np.zeros(n)
         eq_rows: list[Vec] = []
         status: list[str] = []
         for k, (J, v) in enumerate(zip(problem.jacobians, problem.velocities, strict=True)):
             # objective scaled by c = 1 / max(1, largest squared row norm): same minimiser,
             # but ProxQP's absolute dual tolerance then means the same for every level
-            c = 1.0 / max(1.0, float(np.max(np.einsum("ij,ij->i", J, J))))
+            c = 1.0 / max(1.0, float(np.square(J).sum(axis=1).max()))
             H = c * (J.T @ J) + reg
             g = -c * (J.T @ v)
-            A = np.vstack(eq_rows) if eq_rows else np.zeros((0, n))
+            if len(eq_rows) > 1:
+                A = np.vstack(eq_rows)
+            else:
+                A = eq_rows[0] if eq_rows else np.zeros((0, n))
             b = A @ x_prev
             qp, warm = self._qp(k, n, A.shape[0], n_in)
             Aq, bq = (A, b) if A.shape[0] else (None, None)
@@ -417,9 +433,11 @@ class HqpSolver(Solver):
             qp.solve()
             # from the second solve on, start from the previous tick's primal-dual solution
             qp.settings.initial_guess = _PQP.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-            x = np.asarray(qp.results.x, dtype=float)
-            st = _STATUS.get(qp.results.info.status, str(qp.results.info.status))
-            if x.shape != (n,) or not np.isfinite(x.sum()):
+            res = qp.results
+            x = np.asarray(res.x, dtype=float)
+            code = res.info.status
+            st = _STATUS.get(code) or str(code)
+            if x.shape != (n,) or not math.isfinite(x.sum()):
                 x = x_prev
                 st = "failed"
             elif st != "solved" and self._violation(rows, x, A, b) > self._violation(
@@ -436,10 +454,23 @@ class HqpSolver(Solver):
         return Solution(
             xi,
             _residuals(problem, xi),
-            active_rows(rows, xi),
+            active_rows(rows, xi, rows.G @ xi if rows.size else None),
             tuple(status),
             time.perf_counter() - t0,
         )
+
+
+def _scatter_table(cols: NDArray[np.intp], use: NDArray[np.bool_], n: int, pad: int):
+    """(n, k) index table: row j lists the entries i with use[i] and cols[i] == j, padded
+    with `pad` (k = the most entries of one variable, at least 1)."""
+    per_var: list[list[int]] = [[] for _ in range(n)]
+    for i in np.flatnonzero(use):
+        per_var[int(cols[i])].append(int(i))
+    width = max(1, max(len(r) for r in per_var))
+    table = np.full((n, width), pad, dtype=np.intp)
+    for j, r in enumerate(per_var):
+        table[j, : len(r)] = r
+    return table
 
 
 def make_solver(name: str, **options) -> Solver:

@@ -95,6 +95,10 @@ class JointPositionLimit(Limit):
         self.upper = robot.upper[finite] - self.margin
         self.lower = robot.lower[finite] + self.margin
         m = finite.size
+        # rows as h = k (bound - sign q): upper bounds with +1, lower bounds with -1
+        self._bound = np.concatenate([self.upper, -self.lower])
+        self._sign = np.concatenate([np.ones(m), -np.ones(m)])
+        self._q_rows = np.concatenate([self.q_idx, self.q_idx])
         self._G = np.zeros((2 * m, robot.nv + 1))
         self._G[np.arange(m), finite] = 1.0
         self._G[m + np.arange(m), finite] = -1.0
@@ -104,10 +108,8 @@ class JointPositionLimit(Limit):
         )
 
     def rows(self, state: ControlState) -> LimitRows:
-        q = state.q[self.q_idx]
-        k = self.gain / self.dt
-        h = np.concatenate([k * (self.upper - q), k * (q - self.lower)])
-        return LimitRows(self._G, np.maximum(h, 0.0), self.labels)
+        h = (self.gain / self.dt) * (self._bound - self._sign * state.q[self._q_rows])
+        return LimitRows(self._G, np.maximum(h, 0.0, out=h), self.labels)
 
 
 class VelocityLimit(Limit):

@@ -18,6 +18,7 @@ acceleration, and `fallback` is flagged; Ruckig restarts from that state next ti
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,7 @@ from rcmctl import _validate
 from rcmctl.errors import InvalidValue
 
 Vec = NDArray[np.float64]
+_RUCKIG_OK = (ruckig.Result.Working, ruckig.Result.Finished)
 
 
 def _limits(name: str, value: ArrayLike, dofs: int) -> Vec:
@@ -167,7 +169,7 @@ class RuckigSmoother:
         inp.target_velocity = v_t.tolist()
         try:
             result = self._otg.update(inp, self._out)
-            ok = result in (ruckig.Result.Working, ruckig.Result.Finished)
+            ok = result in _RUCKIG_OK
             name = result.name
         except ruckig.RuckigError as exc:
             ok, name = False, f"RuckigError: {exc}".strip()
@@ -175,7 +177,7 @@ class RuckigSmoother:
             p = np.array(self._out.new_position)
             v = np.array(self._out.new_velocity)
             a = np.array(self._out.new_acceleration)
-            ok = bool(np.isfinite(p.sum() + v.sum() + a.sum()))
+            ok = math.isfinite(p.sum() + v.sum() + a.sum())
         if not ok:
             step = np.clip(
                 p_t - self._position, -self.max_velocity * self.dt, self.max_velocity * self.dt

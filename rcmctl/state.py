@@ -34,6 +34,7 @@ class ControlState:
         self.lam = _validate.scalar("lam", lam)
         self.nv = kin.nv
         self._J_rcm: Vec | None = None
+        self._p_rcm: Vec | None = None
 
     @property
     def n(self) -> int:
@@ -42,8 +43,10 @@ class ControlState:
 
     @property
     def p_rcm(self) -> Vec:
-        """p_rcm = p_ee + lambda (p_cam - p_ee) (3,) [m]."""
-        return self.kinematics.p_rcm(self.lam)
+        """p_rcm = p_ee + lambda (p_cam - p_ee) (3,) [m], cached for the tick."""
+        if self._p_rcm is None:
+            self._p_rcm = self.kinematics.p_rcm(self.lam)
+        return self._p_rcm
 
     @property
     def J_rcm(self) -> Vec:
