@@ -9,9 +9,9 @@ and benchmarks can time each half.
 
 - `PinvSolver`: the paper's damped pseudo-inverse null-space projection (Sec. IV-C),
   recursive for N levels; limits only by scaling each level's contribution, top-down.
-- `HqpSolver`: a strict lexicographic cascade of ProxQP dense QPs; every limit is a hard
-  inequality at every level; the optimal task velocities of the higher levels are kept
-  as equalities J_i xi_dot = J_i xi_dot*_{k-1}.
+- `HqpSolver`: a strict lexicographic QP cascade; every limit is a hard inequality at
+  every level; level 1 is a warm-started ProxQP dense QP, each lower level a small QP on
+  the null space of the levels above it (the higher optima kept exactly).
 """
 
 from __future__ import annotations
@@ -257,41 +257,50 @@ _STATUS = {
 
 
 class HqpSolver(Solver):
-    """Strict lexicographic hierarchical QP (ProxQP dense), all limits hard at every level.
+    """Strict lexicographic hierarchical QP, all limits hard at every level.
 
-    Level k solves
+    Level 1 solves, with ProxQP dense (warm-started from the previous tick),
 
-        min_x  c_k ||J_k x - v_k||^2 + reg ||x||^2,   c_k = 1 / max(1, max_i ||J_k,i||^2)
-        s.t.   J_i x = J_i x*_{k-1}   for every level i < k      (previous optima kept)
-               G x <= h                                         (all limits, hard)
+        min_x  c_1 ||J_1 x - v_1||^2 + reg ||x||^2,   c_k = 1 / max(1, max_i ||J_k,i||^2)
+        s.t.   G x <= h                                         (all limits, hard)
 
-    with x*_{k-1} the solution of level k - 1 (x*_0 = 0 and no equality at level 1).
-    Keeping the achieved task velocities as equalities (rather than reducing to a
-    null-space basis Z of the stacked Jacobians) keeps every QP the same size from tick
-    to tick, so each level's ProxQP object is built once and then only `update()`d and
-    warm-started from the previous tick's primal-dual solution; rank-deficient stacked
-    equalities are handled by ProxQP's proximal (augmented-Lagrangian) method without an
-    SVD per tick. A level whose task is infeasible with the limits minimises its
-    residual (that is the least-squares objective: the residual is the slack) and
-    reports it; if the limits themselves conflict, ProxQP returns the closest feasible
-    point (`primal_infeasibility_solving`) and the level's status says so. A level whose
-    result is not finite keeps the previous level's solution ("failed"), and so does a
-    level that did not report "solved" (max_iter, numerically infeasible equalities)
-    whose point breaks a limit or a higher level's equality more than the previous
-    level's point ("<status>:previous_level_kept"): what leaves the solver is within the
-    limits and keeps the higher levels whenever a higher level's point did. `max_iter`
-    (outer and inner iterations, 30) bounds the time of a tick: a level below a saturated
-    one has a degenerate feasible set (the higher optimum sits on active limits, so the
-    kept equalities and the active limits are linearly dependent) on which the proximal
-    method converges slowly or reports numerical infeasibility; it then keeps the
-    higher level's point, which is feasible, and says so in its status. Each level's
-    objective is scaled by c_k so that ProxQP's absolute tolerance means the same at
-    every level (the weighted RCM rows would otherwise make the dual residual stall).
+    and level k >= 2 the same problem restricted to x = x*_{k-1} + Z_k y, with Z_k an
+    orthonormal basis of the null space of J_1 .. J_{k-1} stacked (`_null_basis`), so that
+    every higher level's task velocity J_i x*_{k-1} is kept exactly:
 
-    Rows of G with a single non-zero entry (joint position dampers, velocity limits,
-    the insertion range) are passed to ProxQP as box constraints l_box <= x <= u_box
-    (the tightest per variable); only the others (collision rows) are general
-    inequalities. The preconditioner is computed at a QP's first solve and kept.
+        min_y  c_k ||J_k Z_k y - (v_k - J_k x*_{k-1})||^2 + reg ||x*_{k-1} + Z_k y||^2
+        s.t.   G Z_k y <= max(h - G x*_{k-1}, 0)
+
+    (rows that x*_{k-1} meets keep their room; a row it breaks, which only conflicting
+    limits can cause, may not get worse). The reduced QPs are tiny: with a 7-DoF arm and
+    the scope (8 variables) and a 6-row first level, 2 variables at level 2 and 1 at level
+    3, solved exactly (`_qp_1d`, `_qp_2d`: closed form and line enumeration, no iteration
+    cap); 3 or more free variables (a more redundant robot) go to ProxQP.
+
+    Why the null-space reduction and not the higher optima as equality constraints: when
+    a level is infeasible under the limits its optimum sits on active limits whose
+    normals lie (up to the regularisation) in the row space of its Jacobian, so kept
+    equalities J_i x = J_i x* plus those active limits are linearly dependent; ProxQP
+    then ran into its iteration cap at the level below (on `rcmctl bench control` on
+    panda: 3.5 % of the 2-level and 17 % of the 3-level ticks once a joint velocity
+    limit saturated, the level falling back to the higher level's point). In the
+    reduced space those limits are ordinary half-planes.
+
+    A level whose task is infeasible with the limits minimises its residual (that is
+    the least-squares objective: the residual is the slack) and reports it; if the limits
+    themselves conflict, ProxQP returns the closest feasible point at level 1
+    (`primal_infeasibility_solving`) and the status says so. A non-finite level-1 result
+    gives xi_dot = 0 ("failed"); an unconverged ProxQP level whose point breaks a limit
+    more than the higher level's point keeps that point ("<status>:previous_level_kept").
+    `max_iter` (ProxQP's outer and inner iterations, 30) bounds the time of level 1.
+    Each level's objective is scaled by c_k so that the absolute tolerance means the same
+    at every level (the weighted RCM rows would otherwise make the dual residual stall).
+
+    At level 1, rows of G with a single non-zero entry (joint position dampers, velocity
+    limits, the insertion range) are passed to ProxQP as box constraints l_box <= x <=
+    u_box (the tightest per variable) and met exactly by clipping the result into the
+    box; only the others (collision rows) are general inequalities. The preconditioner
+    is computed at the first solve and kept.
     """
 
     name = "hqp"
@@ -310,7 +319,7 @@ class HqpSolver(Solver):
         self.eps_abs = float(eps_abs)
         self.max_iter = int(max_iter)
         self._qps: list = []
-        self._dims: list[tuple[int, int, int]] = []
+        self._dims: list[tuple[int, int, int, bool] | None] = []
         self._split_labels: tuple[str, ...] | None = None
         self._n_rows = -1
         self._reg: Vec = np.zeros((0, 0))
@@ -321,16 +330,12 @@ class HqpSolver(Solver):
         self._n_rows = -1
 
     @staticmethod
-    def _violation(rows: LimitRows, x: Vec, A: Vec, b: Vec, tol: float = 1e-6) -> float:
-        """Largest violation at x of a limit row, beyond tol (1 + |h|), or of a higher
-        level's equality J_i x = J_i x*, beyond tol (1 + |b|); 0 when within."""
-        worst = 0.0
-        if rows.size:
-            excess = rows.G @ x - rows.h - tol * (1.0 + np.abs(rows.h))
-            worst = max(worst, float(np.max(excess)))
-        if A.shape[0]:
-            worst = max(worst, float(np.max(np.abs(A @ x - b) - tol * (1.0 + np.abs(b)))))
-        return worst
+    def _violation(rows: LimitRows, x: Vec, tol: float = 1e-6) -> float:
+        """Largest violation at x of a limit row, beyond tol (1 + |h|); 0 when within."""
+        if not rows.size:
+            return 0.0
+        excess = rows.G @ x - rows.h - tol * (1.0 + np.abs(rows.h))
+        return max(0.0, float(np.max(excess)))
 
     def _split(self, rows: LimitRows, n: int) -> tuple[Vec, Vec, Vec, Vec]:
         """(C, u, l_box, u_box): general rows C x <= u and box bounds from single-entry rows.
@@ -369,11 +374,11 @@ class HqpSolver(Solver):
         l_box = np.append(bound, -np.inf)[self._lower_idx].max(axis=1)
         return rows.G[self._general], rows.h[self._general], l_box, u_box
 
-    def _qp(self, k: int, n: int, n_eq: int, n_in: int):
-        dims = (n, n_eq, n_in)
+    def _qp(self, k: int, n: int, n_eq: int, n_in: int, box: bool = True):
+        dims = (n, n_eq, n_in, box)
         if k < len(self._qps) and self._dims[k] == dims:
             return self._qps[k], True
-        qp = _PQP.dense.QP(n, n_eq, n_in, True)  # with box constraints
+        qp = _PQP.dense.QP(n, n_eq, n_in, box)
         s = qp.settings
         s.eps_abs = self.eps_abs
         s.eps_rel = 0.0
@@ -381,83 +386,182 @@ class HqpSolver(Solver):
         s.max_iter_in = self.max_iter  # bounds the inner (semi-smooth Newton) iterations too
         s.primal_infeasibility_solving = self.primal_infeasibility_solving
         s.initial_guess = _PQP.InitialGuess.NO_INITIAL_GUESS
-        if k < len(self._qps):
-            self._qps[k], self._dims[k] = qp, dims
-        else:
-            self._qps.append(qp)
-            self._dims.append(dims)
+        while len(self._qps) <= k:  # a slot per level (reduced levels may need none)
+            self._qps.append(None)
+            self._dims.append(None)
+        self._qps[k], self._dims[k] = qp, dims
         return qp, False
+
+    def _first_level(self, J: Vec, v: Vec, rows: LimitRows, n: int) -> tuple[Vec, str]:
+        """Level 1 on all n variables: box + general rows, warm-started ProxQP."""
+        C, u, l_box, u_box = self._split(rows, n)
+        n_in = u.shape[0]
+        if self._reg.shape[0] != n:
+            self._reg = self.regularization * np.eye(n)
+        # objective scaled by c = 1 / max(1, largest squared row norm): same minimiser,
+        # but ProxQP's absolute dual tolerance then means the same at every level
+        c = 1.0 / max(1.0, float(np.square(J).sum(axis=1).max()))
+        H = c * (J.T @ J) + self._reg
+        g = -c * (J.T @ v)
+        qp, warm = self._qp(0, n, 0, n_in)
+        Cq, lq, uq = (C, np.full(n_in, -np.inf), u) if n_in else (None, None, None)
+        if warm:
+            qp.update(
+                H=H, g=g, C=Cq, l=lq, u=uq, l_box=l_box, u_box=u_box, update_preconditioner=False
+            )
+        else:
+            qp.init(H, g, None, None, Cq, lq, uq, l_box, u_box)
+        qp.solve()
+        # from the second solve on, start from the previous tick's primal-dual solution
+        qp.settings.initial_guess = _PQP.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        res = qp.results
+        x = np.asarray(res.x, dtype=float)
+        code = res.info.status
+        if x.shape != (n,) or not math.isfinite(x.sum()):
+            return np.zeros(n), "failed"
+        if np.all(l_box <= u_box):  # exact on the box rows (ProxQP meets them to eps_abs)
+            x = np.minimum(np.maximum(x, l_box), u_box)
+        st = _STATUS.get(code) or str(code)
+        if st != "solved" and self._violation(rows, x) > self._violation(rows, np.zeros(n)):
+            # unconverged (or infeasible limits) and worse on the limits than standing
+            # still: stand still
+            return np.zeros(n), f"{st}:previous_level_kept"
+        return x, st
+
+    def _reduced_level(
+        self, k: int, J: Vec, v: Vec, rows: LimitRows, x: Vec, Z: Vec, dead2: Vec
+    ) -> tuple[Vec, str]:
+        """Level k >= 2 on x = x* + Z y: the best y within the limits (see the class doc).
+
+        dead2: per limit row, the squared norm below which ||G_i Z|| counts as zero."""
+        r = Z.shape[1]
+        if r == 0:  # the higher levels fix every variable: x* is this level's optimum
+            return x, "solved"
+        c = 1.0 / max(1.0, float(np.square(J).sum(axis=1).max()))
+        JZ = J @ Z
+        H = c * (JZ.T @ JZ)
+        H.flat[:: r + 1] += self.regularization
+        g = -c * (JZ.T @ (v - J @ x)) + self.regularization * (Z.T @ x)
+        if rows.size:
+            G = rows.G
+            CZ = G @ Z
+            d = np.maximum(rows.h - G @ x, 0.0)  # x* feasible: rows violated at x* get no worse
+            # rows constant on the feasible set (G_i Z = 0, e.g. padding) cannot change
+            live = np.square(CZ).sum(axis=1) > dead2
+            CZ, d = CZ[live], d[live]
+        else:
+            CZ, d = np.zeros((0, r)), np.zeros(0)
+        if r == 1:
+            y = _qp_1d(H, g, CZ, d)
+        elif r == 2:
+            y = _qp_2d(H, g, CZ, d)
+        else:
+            return self._reduced_proxqp(k, H, g, CZ, d, rows, x, Z)
+        return x + Z @ y, "solved"
+
+    def _reduced_proxqp(self, k, H, g, CZ, d, rows, x, Z) -> tuple[Vec, str]:
+        """A reduced level with 3 or more free directions: ProxQP (cold, preconditioned)."""
+        r, m = Z.shape[1], d.shape[0]
+        qp, _ = self._qp(k, r, 0, m, box=False)
+        qp.settings.initial_guess = _PQP.InitialGuess.NO_INITIAL_GUESS
+        if m:
+            qp.init(H, g, None, None, CZ, np.full(m, -np.inf), d)
+        else:
+            qp.init(H, g, None, None, None, None, None)
+        qp.solve()
+        res = qp.results
+        y = np.asarray(res.x, dtype=float)
+        code = res.info.status
+        st = _STATUS.get(code) or str(code)
+        if y.shape != (r,) or not math.isfinite(y.sum()):
+            return x, "failed"
+        x_new = x + Z @ y
+        if st != "solved" and self._violation(rows, x_new) > self._violation(rows, x):
+            # unconverged and worse on the limits than the higher level's point: keep it
+            return x, f"{st}:previous_level_kept"
+        return x_new, st
 
     def solve_problem(self, problem: HierarchyProblem) -> Solution:
         t0 = time.perf_counter()
         n = problem.n
         rows = problem.limits
-        C, u, l_box, u_box = self._split(rows, n)
-        n_in = u.shape[0]
-        lo = np.full(n_in, -np.inf)
-        if self._reg.shape[0] != n:
-            self._reg = self.regularization * np.eye(n)
-        reg = self._reg
-        x_prev = np.zeros(n)
-        eq_rows: list[Vec] = []
-        status: list[str] = []
-        for k, (J, v) in enumerate(zip(problem.jacobians, problem.velocities, strict=True)):
-            # objective scaled by c = 1 / max(1, largest squared row norm): same minimiser,
-            # but ProxQP's absolute dual tolerance then means the same for every level
-            c = 1.0 / max(1.0, float(np.square(J).sum(axis=1).max()))
-            H = c * (J.T @ J) + reg
-            g = -c * (J.T @ v)
-            if len(eq_rows) > 1:
-                A = np.vstack(eq_rows)
-            else:
-                A = eq_rows[0] if eq_rows else np.zeros((0, n))
-            b = A @ x_prev
-            qp, warm = self._qp(k, n, A.shape[0], n_in)
-            Aq, bq = (A, b) if A.shape[0] else (None, None)
-            Cq, lq, uq = (C, lo, u) if n_in else (None, None, None)
-            if warm:
-                qp.update(
-                    H=H,
-                    g=g,
-                    A=Aq,
-                    b=bq,
-                    C=Cq,
-                    l=lq,
-                    u=uq,
-                    l_box=l_box,
-                    u_box=u_box,
-                    update_preconditioner=False,
-                )
-            else:
-                qp.init(H, g, Aq, bq, Cq, lq, uq, l_box, u_box)
-            qp.solve()
-            # from the second solve on, start from the previous tick's primal-dual solution
-            qp.settings.initial_guess = _PQP.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-            res = qp.results
-            x = np.asarray(res.x, dtype=float)
-            code = res.info.status
-            st = _STATUS.get(code) or str(code)
-            if x.shape != (n,) or not math.isfinite(x.sum()):
-                x = x_prev
-                st = "failed"
-            elif st != "solved" and self._violation(rows, x, A, b) > self._violation(
-                rows, x_prev, A, b
-            ):
-                # an unconverged or numerically infeasible level whose point breaks a limit
-                # more than the previous level's point: keep the previous level's point
-                x = x_prev
-                st = f"{st}:previous_level_kept"
+        Js, vs = problem.jacobians, problem.velocities
+        x, st = self._first_level(Js[0], vs[0], rows, n)
+        status = [st]
+        Z: Vec | None = None  # orthonormal basis of the higher levels' null space
+        dead2 = 1e-24 * (1.0 + np.square(rows.G).sum(axis=1)) if len(Js) > 1 else None
+        for k in range(1, len(Js)):
+            Z = _null_basis(Js[k - 1], Z, n)
+            x, st = self._reduced_level(k, Js[k], vs[k], rows, x, Z, dead2)
             status.append(st)
-            x_prev = x.copy()
-            eq_rows.append(J)
-        xi = x_prev
         return Solution(
-            xi,
-            _residuals(problem, xi),
-            active_rows(rows, xi, rows.G @ xi if rows.size else None),
+            x,
+            _residuals(problem, x),
+            active_rows(rows, x, rows.G @ x if rows.size else None),
             tuple(status),
             time.perf_counter() - t0,
         )
+
+
+def _null_basis(J: Vec, Z: Vec | None, n: int, rank_tol: float = 1e-7) -> Vec:
+    """Orthonormal basis (n, r) of the null space of J within span(Z) (Z None: R^n).
+
+    From the eigen-decomposition of (J Z)^T (J Z); directions whose singular value is
+    below rank_tol * max(1, s_max) count as null (the damped pseudo-inverse's rank rule).
+    """
+    B = J if Z is None else J @ Z
+    r_in = B.shape[1]
+    if r_in == 0:
+        return np.zeros((n, 0)) if Z is None else Z
+    w, W = _eigh(B.T @ B)
+    null = w <= rank_tol**2 * max(1.0, float(w[-1]))
+    W = W[:, null]
+    return W if Z is None else Z @ W
+
+
+def _qp_1d(H: Vec, g: Vec, C: Vec, d: Vec) -> Vec:
+    """argmin 1/2 H y^2 + g y s.t. C y <= d (one variable, d >= 0): exact, closed form."""
+    y = -g[0] / H[0, 0]
+    c = C[:, 0]
+    up, down = c > 0, c < 0
+    if up.any():
+        y = min(y, float(np.min(d[up] / c[up])))
+    if down.any():
+        y = max(y, float(np.max(d[down] / c[down])))
+    return np.array([y])
+
+
+def _qp_2d(H: Vec, g: Vec, C: Vec, d: Vec, tol: float = 1e-12) -> Vec:
+    """argmin 1/2 y^T H y + g^T y s.t. C y <= d (two variables, H > 0, d >= 0): exact.
+
+    The unconstrained minimiser if it is feasible; otherwise the optimum lies on a
+    constraint line, where it is the line's own 1-D optimum within the other rows: all
+    lines are solved at once and the best feasible candidate is returned (y = 0 is
+    feasible, so there always is one).
+    """
+    det = H[0, 0] * H[1, 1] - H[0, 1] * H[1, 0]
+    y0 = -np.array([H[1, 1] * g[0] - H[0, 1] * g[1], H[0, 0] * g[1] - H[1, 0] * g[0]]) / det
+    if not C.shape[0] or np.all(C @ y0 <= d + tol * (1.0 + np.abs(d))):
+        return y0
+    norm2 = np.square(C).sum(axis=1)
+    P = C * (d / norm2)[:, None]  # a point of each line C_i y = d_i
+    U = np.stack([-C[:, 1], C[:, 0]], axis=1) / np.sqrt(norm2)[:, None]  # its direction
+    a = ((U @ H) * U).sum(axis=1)
+    t = -((P @ H + g) * U).sum(axis=1) / a  # the line's unconstrained optimum
+    slack = d[:, None] - C @ P.T  # [j, i]: row j along line i is  CU[j, i] t <= slack[j, i]
+    CU = C @ U.T
+    small = np.abs(CU) <= tol * np.sqrt(norm2)[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = slack / CU
+    hi = np.where(~small & (CU > 0), ratio, np.inf).min(axis=0)
+    lo = np.where(~small & (CU < 0), ratio, -np.inf).max(axis=0)
+    parallel_ok = np.where(small, slack >= -tol * (1.0 + np.abs(d))[:, None], True).all(axis=0)
+    feasible = (lo <= hi + tol) & parallel_ok
+    Y = P + np.clip(t, lo, hi)[:, None] * U
+    f = 0.5 * ((Y @ H) * Y).sum(axis=1) + Y @ g
+    f[~feasible] = np.inf
+    best = int(np.argmin(f))
+    return Y[best] if np.isfinite(f[best]) else np.zeros(2)
 
 
 def _scatter_table(cols: NDArray[np.intp], use: NDArray[np.bool_], n: int, pad: int):

@@ -187,3 +187,87 @@ def test_hqp_uses_each_ticks_collision_row_even_with_one_nonzero_entry():
     second = LimitRows(np.array([[-1.0, 0.0, 0.0, 0.0]]), np.array([0.1]), labels)
     sol = solver.solve_problem(HierarchyProblem((J,), (np.array([-1.0, 0, 0, 0]),), second, n))
     assert sol.xi_dot[0] == pytest.approx(-0.1, abs=1e-6)  # -x0 <= 0.1 holds on this tick
+
+
+def _reference_qp(H, g, C, d, tol=1e-9):
+    """The same small QP (r <= 2 variables) by brute-force active-set enumeration: the
+    minimiser over every affine set of at most r rows held as equalities, the best
+    feasible one (the optimum is one of them). Independent of the solver under test."""
+    r, m = H.shape[0], C.shape[0]
+    sets = [()] + [(i,) for i in range(m)]
+    if r == 2:
+        sets += [(i, j) for i in range(m) for j in range(i + 1, m)]
+    best, f_best = None, np.inf
+    for S in sets:
+        A = C[list(S)]
+        K = np.block([[H, A.T], [A, np.zeros((len(S), len(S)))]])
+        if np.linalg.matrix_rank(K) < K.shape[0]:
+            continue  # dependent rows: covered by a smaller set
+        y = np.linalg.solve(K, np.concatenate([-g, d[list(S)]]))[:r]
+        if np.all(C @ y <= d + tol * (1 + np.abs(d))):
+            f = 0.5 * y @ H @ y + g @ y
+            if f < f_best:
+                best, f_best = y, f
+    return best
+
+
+@pytest.mark.parametrize("r", [1, 2])
+def test_reduced_level_qps_are_exact(r):
+    """The closed-form 1-D and the line-enumeration 2-D QPs of the reduced HQP levels give
+    the optimum of an independent high-accuracy solve, with and without active rows."""
+    from rcmctl.hierarchy import _qp_1d, _qp_2d
+
+    solve = _qp_1d if r == 1 else _qp_2d
+    rng = np.random.default_rng(40 + r)
+    active = 0
+    for trial in range(200):
+        L = rng.normal(size=(r, r))
+        H = L @ L.T + 1e-3 * np.eye(r)
+        g = rng.normal(size=r) * 3.0
+        m = int(rng.integers(0, 12))
+        C = rng.normal(size=(m, r))
+        d = np.abs(rng.normal(size=m))
+        d[rng.random(m) < 0.3] = 0.0  # rows active at y = 0, as at a saturated level
+        y = solve(H, g, C, d)
+        assert np.all(C @ y <= d + 1e-9)
+        ref = _reference_qp(H, g, C, d)
+        f = 0.5 * y @ H @ y + g @ y
+        f_ref = 0.5 * ref @ H @ ref + g @ ref
+        assert f <= f_ref + 1e-8 * (1 + abs(f_ref)), (trial, f, f_ref)
+        np.testing.assert_allclose(y, ref, atol=1e-5)
+        active += bool(m) and bool(np.any(C @ y >= d - 1e-9))
+    assert active > 50
+
+
+def test_hqp_level_below_a_saturated_level_is_solved_exactly():
+    """Level 1 infeasible under the bounds (its optimum sits on active bounds, whose normals
+    then lie in the row space of J_1): level 2 is still solved, lexicographically. The
+    former equality formulation hit ProxQP's iteration cap on exactly this."""
+    rng = np.random.default_rng(12)
+    n = 8
+    checked = 0
+    for _ in range(20):
+        J1 = rng.normal(size=(6, n))
+        v1 = 5.0 * rng.normal(size=6)  # far beyond |x| <= 0.3: saturated
+        J2 = np.zeros((1, n))
+        J2[0, -1] = 1.0  # an insertion-like row
+        v2 = rng.normal(size=1)
+        p = HierarchyProblem((J1, J2), (v1, v2), _box(n, 0.3), n)
+        sol = HqpSolver().solve_problem(p)
+        assert sol.status == ("solved", "solved")
+        x = sol.xi_dot
+        assert np.all(np.abs(x) <= 0.3 + 1e-12)
+        # level 1 kept: the same J_1 x as level 1 alone
+        x1 = HqpSolver().solve_problem(HierarchyProblem((J1,), (v1,), p.limits, n)).xi_dot
+        np.testing.assert_allclose(J1 @ x, J1 @ x1, atol=1e-6)
+        # level 2 optimal on {J_1 x = J_1 x1, |x| <= 0.3}: a high-accuracy reference
+        Z = np.linalg.svd(J1)[2][6:].T
+        c = 1.0 / max(1.0, float(np.max(np.sum(J2 * J2, axis=1))))
+        H = c * (J2 @ Z).T @ (J2 @ Z) + 1e-9 * np.eye(2)
+        g = -c * (J2 @ Z).T @ (v2 - J2 @ x1) + 1e-9 * Z.T @ x1
+        G = p.limits.G
+        y = _reference_qp(H, g, G @ Z, np.maximum(p.limits.h - G @ x1, 0.0))
+        best = abs(float((J2 @ (x1 + Z @ y))[0] - v2[0]))
+        assert sol.residuals[1] <= best + 1e-6
+        checked += sol.residuals[0] > 1e-3
+    assert checked == 20
