@@ -259,7 +259,9 @@ _STATUS = {
 class HqpSolver(Solver):
     """Strict lexicographic hierarchical QP, all limits hard at every level.
 
-    Level 1 solves, with ProxQP dense (warm-started from the previous tick),
+    Level 1 solves (in closed form, x = J_1^T (J_1 J_1^T + (reg / c_1) I)^-1 v_1, when
+    that unconstrained minimiser meets every limit, which makes it the optimum; else with
+    ProxQP dense, warm-started from its previous solve)
 
         min_x  c_1 ||J_1 x - v_1||^2 + reg ||x||^2,   c_k = 1 / max(1, max_i ||J_k,i||^2)
         s.t.   G x <= h                                         (all limits, hard)
@@ -393,14 +395,23 @@ class HqpSolver(Solver):
         return qp, False
 
     def _first_level(self, J: Vec, v: Vec, rows: LimitRows, n: int) -> tuple[Vec, str]:
-        """Level 1 on all n variables: box + general rows, warm-started ProxQP."""
+        """Level 1 on all n variables: the unconstrained minimiser when it meets every
+        limit (then it is the QP's optimum), else ProxQP (box + general rows, warm start)."""
+        # objective scaled by c = 1 / max(1, largest squared row norm): same minimiser,
+        # but ProxQP's absolute dual tolerance then means the same at every level
+        c = 1.0 / max(1.0, float(np.square(J).sum(axis=1).max()))
+        # x = (c J^T J + reg I)^-1 c J^T v = J^T (J J^T + (reg / c) I)^-1 v (m x m, SPD)
+        M = J @ J.T
+        M.flat[:: M.shape[0] + 1] += self.regularization / c
+        _, w, info = lapack.dposv(M, v)
+        if info == 0:
+            x = J.T @ w
+            if math.isfinite(x.sum()) and (not rows.size or np.all(rows.G @ x <= rows.h)):
+                return x, "solved"
         C, u, l_box, u_box = self._split(rows, n)
         n_in = u.shape[0]
         if self._reg.shape[0] != n:
             self._reg = self.regularization * np.eye(n)
-        # objective scaled by c = 1 / max(1, largest squared row norm): same minimiser,
-        # but ProxQP's absolute dual tolerance then means the same at every level
-        c = 1.0 / max(1.0, float(np.square(J).sum(axis=1).max()))
         H = c * (J.T @ J) + self._reg
         g = -c * (J.T @ v)
         qp, warm = self._qp(0, n, 0, n_in)
@@ -513,21 +524,20 @@ def _null_basis(J: Vec, Z: Vec | None, n: int, rank_tol: float = 1e-7) -> Vec:
     r_in = B.shape[1]
     if r_in == 0:
         return np.zeros((n, 0)) if Z is None else Z
-    w, W = _eigh(B.T @ B)
-    null = w <= rank_tol**2 * max(1.0, float(w[-1]))
-    W = W[:, null]
+    w, W = _eigh(B.T @ B)  # ascending: the null directions come first
+    k = int(np.searchsorted(w, rank_tol**2 * max(1.0, float(w[-1])), side="right"))
+    W = W[:, :k]
     return W if Z is None else Z @ W
 
 
 def _qp_1d(H: Vec, g: Vec, C: Vec, d: Vec) -> Vec:
     """argmin 1/2 H y^2 + g y s.t. C y <= d (one variable, d >= 0): exact, closed form."""
     y = -g[0] / H[0, 0]
-    c = C[:, 0]
-    up, down = c > 0, c < 0
-    if up.any():
-        y = min(y, float(np.min(d[up] / c[up])))
-    if down.any():
-        y = max(y, float(np.max(d[down] / c[down])))
+    if C.shape[0]:
+        c = C[:, 0]  # no zero entries (the caller drops rows with G_i Z = 0)
+        ratio = d / c
+        y = min(y, float(np.min(ratio, where=c > 0, initial=np.inf)))
+        y = max(y, float(np.max(ratio, where=c < 0, initial=-np.inf)))
     return np.array([y])
 
 
@@ -539,9 +549,11 @@ def _qp_2d(H: Vec, g: Vec, C: Vec, d: Vec, tol: float = 1e-12) -> Vec:
     lines are solved at once and the best feasible candidate is returned (y = 0 is
     feasible, so there always is one).
     """
-    det = H[0, 0] * H[1, 1] - H[0, 1] * H[1, 0]
-    y0 = -np.array([H[1, 1] * g[0] - H[0, 1] * g[1], H[0, 0] * g[1] - H[1, 0] * g[0]]) / det
-    if not C.shape[0] or np.all(C @ y0 <= d + tol * (1.0 + np.abs(d))):
+    (h00, h01), (h10, h11) = H.tolist()
+    g0, g1 = g.tolist()
+    det = h00 * h11 - h01 * h10
+    y0 = np.array([(h01 * g1 - h11 * g0) / det, (h10 * g0 - h00 * g1) / det])
+    if not C.shape[0] or float(np.max(C @ y0 - (1.0 + tol) * d)) <= tol:  # d >= 0
         return y0
     norm2 = np.square(C).sum(axis=1)
     P = C * (d / norm2)[:, None]  # a point of each line C_i y = d_i

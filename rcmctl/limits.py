@@ -185,11 +185,19 @@ class CollisionLimit(Limit):
         self.max_pairs = int(max_pairs)
         self.escape_speed = _in_range("escape_speed", escape_speed, 0.0, np.inf)
         self.last_distances: list = []
+        self._idle: LimitRows | None = None  # all padding: the rows when no pair is near
 
     def rows(self, state: ControlState) -> LimitRows:
         # narrow phase on the 2 max_pairs pairs with the smallest sphere bounds, keep max_pairs
         ds = self.checker.distances(state, max_candidates=2 * self.max_pairs)[: self.max_pairs]
         self.last_distances = ds
+        if not ds:  # the common case far from every obstacle: constant (read-only) rows
+            if self._idle is None or self._idle.G.shape[1] != state.n:
+                G = np.zeros((self.max_pairs, state.n))
+                h = np.full(self.max_pairs, INACTIVE)
+                G.flags.writeable = h.flags.writeable = False
+                self._idle = LimitRows(G, h, (f"{self.name}:-",) * self.max_pairs)
+            return self._idle
         G = np.zeros((self.max_pairs, state.n))
         h = np.full(self.max_pairs, INACTIVE)
         labels = [f"{self.name}:-"] * self.max_pairs

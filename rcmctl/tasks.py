@@ -182,6 +182,7 @@ class InsertionTask(Task):
     def __init__(self, lambda_target: float, gain: float = 5.0):
         super().__init__(gain)
         self.lambda_target = _validate.scalar("lambda_target", lambda_target)
+        self._J = np.zeros((1, 0))
 
     def set_target(self, lambda_target: float, validate: bool = True) -> None:
         self.lambda_target = (
@@ -192,9 +193,11 @@ class InsertionTask(Task):
         return np.array([self.lambda_target - state.lam])
 
     def jacobian(self, state: ControlState) -> Vec:
-        J = np.zeros((1, state.n))
-        J[0, -1] = 1.0
-        return J
+        if self._J.shape[1] != state.n:  # constant: built once (read-only, like all rows)
+            self._J = np.zeros((1, state.n))
+            self._J[0, -1] = 1.0
+            self._J.flags.writeable = False
+        return self._J
 
 
 class PostureTask(Task):
@@ -211,6 +214,7 @@ class PostureTask(Task):
         super().__init__(gain)
         self.model = robot_model
         self.q_ref = _validate.vector("q_ref", q_ref, robot_model.nq)
+        self._J = np.zeros((0, 0))
 
     def set_target(self, q_ref: ArrayLike, validate: bool = True) -> None:
         self.q_ref = _validate.vector("q_ref", q_ref, self.model.nq) if validate else q_ref
@@ -219,9 +223,11 @@ class PostureTask(Task):
         return np.asarray(pin.difference(self.model, state.q, self.q_ref))
 
     def jacobian(self, state: ControlState) -> Vec:
-        J = np.zeros((state.nv, state.n))
-        J[:, : state.nv] = np.eye(state.nv)
-        return J
+        if self._J.shape != (state.nv, state.n):  # constant: built once (read-only)
+            self._J = np.zeros((state.nv, state.n))
+            self._J[:, : state.nv] = np.eye(state.nv)
+            self._J.flags.writeable = False
+        return self._J
 
 
 Level = Sequence[Task]

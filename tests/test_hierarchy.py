@@ -271,3 +271,25 @@ def test_hqp_level_below_a_saturated_level_is_solved_exactly():
         assert sol.residuals[1] <= best + 1e-6
         checked += sol.residuals[0] > 1e-3
     assert checked == 20
+
+
+def test_hqp_first_level_is_closed_form_when_no_limit_binds():
+    """When the unconstrained least-squares minimiser meets every limit it is the QP's
+    optimum: no ProxQP solve, and the same point as the regularised normal equations;
+    when a limit binds, ProxQP runs and the limit holds."""
+    rng = np.random.default_rng(21)
+    n = 8
+    J1, v1 = rng.normal(size=(6, n)), rng.normal(size=6)
+    reg = 1e-9
+    loose = HierarchyProblem((J1,), (v1,), _box(n, 1e3), n)
+    solver = HqpSolver(regularization=reg)
+    sol = solver.solve_problem(loose)
+    assert solver._qps == [] and sol.status == ("solved",)
+    c = 1.0 / max(1.0, float(np.max(np.sum(J1 * J1, axis=1))))
+    normal = np.linalg.solve(c * J1.T @ J1 + reg * np.eye(n), c * J1.T @ v1)
+    np.testing.assert_allclose(sol.xi_dot, normal, rtol=1e-6, atol=1e-9)
+    assert sol.residuals[0] < 1e-6
+    tight = HierarchyProblem((J1,), (v1,), _box(n, 0.05), n)
+    sol = solver.solve_problem(tight)
+    assert len(solver._qps) == 1
+    assert np.all(np.abs(sol.xi_dot) <= 0.05 + 1e-12) and sol.active_limits
