@@ -440,11 +440,9 @@ class HqpSolver(Solver):
         return x, st
 
     def _reduced_level(
-        self, k: int, J: Vec, v: Vec, rows: LimitRows, x: Vec, Z: Vec, dead2: Vec
+        self, k: int, J: Vec, v: Vec, rows: LimitRows, x: Vec, Z: Vec
     ) -> tuple[Vec, str]:
-        """Level k >= 2 on x = x* + Z y: the best y within the limits (see the class doc).
-
-        dead2: per limit row, the squared norm below which ||G_i Z|| counts as zero."""
+        """Level k >= 2 on x = x* + Z y: the best y within the limits (see the class doc)."""
         r = Z.shape[1]
         if r == 0:  # the higher levels fix every variable: x* is this level's optimum
             return x, "solved"
@@ -453,15 +451,16 @@ class HqpSolver(Solver):
         H = c * (JZ.T @ JZ)
         H.flat[:: r + 1] += self.regularization
         g = -c * (JZ.T @ (v - J @ x)) + self.regularization * (Z.T @ x)
-        if rows.size:
-            G = rows.G
-            CZ = G @ Z
-            d = np.maximum(rows.h - G @ x, 0.0)  # x* feasible: rows violated at x* get no worse
-            # rows constant on the feasible set (G_i Z = 0, e.g. padding) cannot change
-            live = np.square(CZ).sum(axis=1) > dead2
-            CZ, d = CZ[live], d[live]
-        else:
-            CZ, d = np.zeros((0, r)), np.zeros(0)
+        # the unconstrained minimiser is the optimum whenever it meets every limit
+        x_free = x + Z @ np.linalg.solve(H, -g)
+        if not rows.size or np.all(rows.G @ x_free <= rows.h):
+            return x_free, "solved"
+        G = rows.G
+        CZ = G @ Z
+        d = np.maximum(rows.h - G @ x, 0.0)  # x* feasible: rows violated at x* get no worse
+        # rows constant on the feasible set (G_i Z = 0, e.g. padding) cannot change
+        live = np.square(CZ).sum(axis=1) > 1e-24 * (1.0 + np.square(G).sum(axis=1))
+        CZ, d = CZ[live], d[live]
         if r == 1:
             y = _qp_1d(H, g, CZ, d)
         elif r == 2:
@@ -500,10 +499,9 @@ class HqpSolver(Solver):
         x, st = self._first_level(Js[0], vs[0], rows, n)
         status = [st]
         Z: Vec | None = None  # orthonormal basis of the higher levels' null space
-        dead2 = 1e-24 * (1.0 + np.square(rows.G).sum(axis=1)) if len(Js) > 1 else None
         for k in range(1, len(Js)):
             Z = _null_basis(Js[k - 1], Z, n)
-            x, st = self._reduced_level(k, Js[k], vs[k], rows, x, Z, dead2)
+            x, st = self._reduced_level(k, Js[k], vs[k], rows, x, Z)
             status.append(st)
         return Solution(
             x,
