@@ -45,4 +45,4 @@ class TokenProjection(nn.Module):
         n = self.grid[0] * self.grid[1]
         if tokens.ndim != 3 or tokens.shape[1] != n or tokens.shape[2] != self.embed_dim:
             raise InvalidShape("encoder tokens", f"(B, {n}, {self.embed_dim})", tuple(tokens.shape))
-        return self.norm(self.proj(tokens)) + self.pos
+        return self.norm(self.proj(tokens)).add_(self.pos)  # in place: LN keeps its input
