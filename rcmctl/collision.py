@@ -17,6 +17,7 @@ reused while the robot provably cannot have closed the smallest skipped margin.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -27,7 +28,6 @@ from numpy.typing import NDArray
 
 from rcmctl.errors import InvalidValue, UrdfError
 from rcmctl.problem import Obstacle
-from rcmctl.rcm import skew
 from rcmctl.robot import Robot
 from rcmctl.state import ControlState
 
@@ -82,6 +82,13 @@ class _Geom:
         center = 0.5 * (lo + hi)  # bounding sphere, geometry frame
         self.radius = float(np.max(np.linalg.norm(pts - center, axis=1)))
         self.center_joint = placement.act(center)  # its centre in the parent joint frame
+
+
+def _cross(a: Vec, b: Vec) -> Vec:
+    """a x b for 3-vectors (numpy's cross costs several times more at this size)."""
+    a0, a1, a2 = a.tolist()
+    b0, b1, b2 = b.tolist()
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def _levers(robot: Robot, geoms: Sequence[_Geom]) -> Vec:
@@ -168,6 +175,7 @@ class CollisionChecker:
             self.geoms.append(_Geom(g.name, int(g.parentJoint), g.placement.copy(), shape))
         self.obstacles = tuple(obstacles)
         self._obs_shapes = [obstacle_shape(o) for o in self.obstacles]
+        self._pair_names = [[f"{g.name}|{o.name}" for o in self.obstacles] for g in self.geoms]
         self._obs_tf: list[coal.Transform3s] = []
         self._obs_R: list[Vec] = []
         self._obs_p: list[Vec] = []
@@ -291,9 +299,11 @@ class CollisionChecker:
             rows = np.flatnonzero(motion >= self._near_margin)
             if not rows.size:
                 return out
-        if not all_pairs:
+        if not all_pairs and (max_candidates is None or int(near[rows].sum()) > max_candidates):
             # the broad phase keeps a margin for its cache; the narrow phase only needs the
-            # pairs whose current bounding sphere is within d_influence
+            # pairs whose current bounding sphere is within d_influence (below the cap, GJK
+            # on a hull, 2-7 us a pair, is cheaper than this prefilter: the pairs it would
+            # drop are farther than d_influence and dropped after the narrow phase anyway)
             centers = np.array(
                 [data.oMi[self.geoms[gi].joint].act(self.geoms[gi].center_joint) for gi in rows]
             )
@@ -309,13 +319,11 @@ class CollisionChecker:
         for gi in rows:
             g = self.geoms[gi]
             oMi = data.oMi[g.joint]
-            oMg = oMi * g.placement
-            tf = coal.Transform3s(oMg.rotation, oMg.translation)
+            oMg = oMi * g.placement  # coal takes pinocchio's SE3 directly
             for k in np.flatnonzero(near[gi]):
-                o = self.obstacles[k]
                 self._result.clear()
                 d = coal.distance(
-                    g.shape, tf, self._obs_shapes[k], self._obs_tf[k], self._request, self._result
+                    g.shape, oMg, self._obs_shapes[k], self._obs_tf[k], self._request, self._result
                 )
                 if not all_pairs and d > self.d_influence:
                     continue
@@ -324,17 +332,17 @@ class CollisionChecker:
                 # unit normal from the obstacle's witness point to the robot's; in contact,
                 # coal's normal (from o1 = robot to o2) reversed
                 normal = p1 - p2 if d > 1e-9 else -np.array(self._result.normal)
-                nn = float(np.linalg.norm(normal))
-                if not np.isfinite(nn) or nn < 1e-12:
+                nn = math.sqrt(normal @ normal)
+                if not math.isfinite(nn) or nn < 1e-12:
                     continue
                 normal /= nn
                 Jj = joint_jac.get(g.joint)
                 if Jj is None:
                     Jj = joint_jac[g.joint] = pin.getJointJacobian(model, data, g.joint, _LWA)
-                J_p = Jj[:3] - skew(p1 - oMi.translation) @ Jj[3:]
+                # n^T J_p with J_p = J_lin - [p1 - p_joint]x J_ang: n^T [r]x w = (r x n)^T w
                 J = np.zeros((1, n))
-                J[0, : state.nv] = normal @ J_p
-                out.append(Distance(f"{g.name}|{o.name}", float(d), p1, p2, normal, J))
+                J[0, : state.nv] = normal @ Jj[:3] + _cross(p1 - oMi.translation, normal) @ Jj[3:]
+                out.append(Distance(self._pair_names[gi][k], float(d), p1, p2, normal, J))
         out.sort(key=lambda x: x.distance)
         return out
 

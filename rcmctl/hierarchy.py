@@ -542,34 +542,40 @@ def _qp_1d(H: Vec, g: Vec, C: Vec, d: Vec) -> Vec:
 def _qp_2d(H: Vec, g: Vec, C: Vec, d: Vec, tol: float = 1e-12) -> Vec:
     """argmin 1/2 y^T H y + g^T y s.t. C y <= d (two variables, H > 0, d >= 0): exact.
 
-    The unconstrained minimiser if it is feasible; otherwise the optimum lies on a
-    constraint line, where it is the line's own 1-D optimum within the other rows: all
-    lines are solved at once and the best feasible candidate is returned (y = 0 is
-    feasible, so there always is one).
+    The unconstrained minimiser y0 if it is feasible. Otherwise some row active at the
+    optimum is violated by y0 (were all of them met at y0, the segment from the optimum
+    toward y0 would be a feasible descent direction), so the optimum is the best of the
+    1-D optima on the lines C_i y = d_i of the rows y0 violates, each within the other
+    rows; y = 0 is feasible (d >= 0), the fallback if rounding leaves no candidate.
     """
     (h00, h01), (h10, h11) = H.tolist()
     g0, g1 = g.tolist()
     det = h00 * h11 - h01 * h10
     y0 = np.array([(h01 * g1 - h11 * g0) / det, (h10 * g0 - h00 * g1) / det])
-    if not C.shape[0] or float(np.max(C @ y0 - (1.0 + tol) * d)) <= tol:  # d >= 0
+    if not C.shape[0]:
         return y0
-    norm2 = np.square(C).sum(axis=1)
-    P = C * (d / norm2)[:, None]  # a point of each line C_i y = d_i
-    U = np.stack([-C[:, 1], C[:, 0]], axis=1) / np.sqrt(norm2)[:, None]  # its direction
+    excess = C @ y0 - (1.0 + tol) * d  # d >= 0
+    lines = np.flatnonzero(excess > tol)
+    if not lines.size:
+        return y0
+    Ci, di = C[lines], d[lines]
+    norm = np.sqrt(np.square(Ci).sum(axis=1))
+    P = Ci * (di / np.square(norm))[:, None]  # a point of each line C_i y = d_i
+    U = Ci[:, ::-1] * (np.array([-1.0, 1.0]) / norm[:, None])  # its unit direction
     a = ((U @ H) * U).sum(axis=1)
-    t = -((P @ H + g) * U).sum(axis=1) / a  # the line's unconstrained optimum
+    t = -((P @ H + g) * U).sum(axis=1) / a  # each line's unconstrained optimum
     slack = d[:, None] - C @ P.T  # [j, i]: row j along line i is  CU[j, i] t <= slack[j, i]
     CU = C @ U.T
-    small = np.abs(CU) <= tol * np.sqrt(norm2)[:, None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = slack / CU
-    hi = np.where(~small & (CU > 0), ratio, np.inf).min(axis=0)
-    lo = np.where(~small & (CU < 0), ratio, -np.inf).max(axis=0)
-    parallel_ok = np.where(small, slack >= -tol * (1.0 + np.abs(d))[:, None], True).all(axis=0)
-    feasible = (lo <= hi + tol) & parallel_ok
-    Y = P + np.clip(t, lo, hi)[:, None] * U
+    scale = tol * np.sqrt(np.square(C).sum(axis=1))[:, None]
+    up, down = CU > scale, CU < -scale
+    ratio = slack / np.where(up | down, CU, 1.0)
+    hi = np.min(ratio, axis=0, where=up, initial=np.inf)
+    lo = np.max(ratio, axis=0, where=down, initial=-np.inf)
+    # rows parallel to a line hold along all of it or nowhere on it
+    parallel_ok = np.all((slack >= -tol * (1.0 + d)[:, None]) | up | down, axis=0)
+    Y = P + np.minimum(np.maximum(t, lo), hi)[:, None] * U
     f = 0.5 * ((Y @ H) * Y).sum(axis=1) + Y @ g
-    f[~feasible] = np.inf
+    f[(lo > hi + tol) | ~parallel_ok] = np.inf
     best = int(np.argmin(f))
     return Y[best] if np.isfinite(f[best]) else np.zeros(2)
 
