@@ -316,33 +316,36 @@ class CollisionChecker:
             near[rows] = now
             rows = rows[now.any(axis=1)]
         joint_jac: dict[int, Vec] = {}
-        for gi in rows:
-            g = self.geoms[gi]
-            oMi = data.oMi[g.joint]
-            oMg = oMi * g.placement  # coal takes pinocchio's SE3 directly
-            for k in np.flatnonzero(near[gi]):
-                self._result.clear()
-                d = coal.distance(
-                    g.shape, oMg, self._obs_shapes[k], self._obs_tf[k], self._request, self._result
-                )
-                if not all_pairs and d > self.d_influence:
-                    continue
-                p1 = np.array(self._result.getNearestPoint1())
-                p2 = np.array(self._result.getNearestPoint2())
-                # unit normal from the obstacle's witness point to the robot's; in contact,
-                # coal's normal (from o1 = robot to o2) reversed
-                normal = p1 - p2 if d > 1e-9 else -np.array(self._result.normal)
-                nn = math.sqrt(normal @ normal)
-                if not math.isfinite(nn) or nn < 1e-12:
-                    continue
-                normal /= nn
-                Jj = joint_jac.get(g.joint)
-                if Jj is None:
-                    Jj = joint_jac[g.joint] = pin.getJointJacobian(model, data, g.joint, _LWA)
-                # n^T J_p with J_p = J_lin - [p1 - p_joint]x J_ang: n^T [r]x w = (r x n)^T w
-                J = np.zeros((1, n))
-                J[0, : state.nv] = normal @ Jj[:3] + _cross(p1 - oMi.translation, normal) @ Jj[3:]
-                out.append(Distance(self._pair_names[gi][k], float(d), p1, p2, normal, J))
+        sub_g, sub_k = np.nonzero(near[rows])
+        gi_prev = -1
+        for gi, k in zip(rows[sub_g].tolist(), sub_k.tolist(), strict=True):
+            if gi != gi_prev:
+                g = self.geoms[gi]
+                oMi = data.oMi[g.joint]
+                oMg = oMi * g.placement  # coal takes pinocchio's SE3 directly
+                gi_prev = gi
+            self._result.clear()
+            d = coal.distance(
+                g.shape, oMg, self._obs_shapes[k], self._obs_tf[k], self._request, self._result
+            )
+            if not all_pairs and d > self.d_influence:
+                continue
+            p1 = np.array(self._result.getNearestPoint1())
+            p2 = np.array(self._result.getNearestPoint2())
+            # unit normal from the obstacle's witness point to the robot's; in contact,
+            # coal's normal (from o1 = robot to o2) reversed
+            normal = p1 - p2 if d > 1e-9 else -np.array(self._result.normal)
+            nn = math.sqrt(normal @ normal)
+            if not math.isfinite(nn) or nn < 1e-12:
+                continue
+            normal /= nn
+            Jj = joint_jac.get(g.joint)
+            if Jj is None:
+                Jj = joint_jac[g.joint] = pin.getJointJacobian(model, data, g.joint, _LWA)
+            # n^T J_p with J_p = J_lin - [p1 - p_joint]x J_ang: n^T [r]x w = (r x n)^T w
+            J = np.zeros((1, n))
+            J[0, : state.nv] = normal @ Jj[:3] + _cross(p1 - oMi.translation, normal) @ Jj[3:]
+            out.append(Distance(self._pair_names[gi][k], float(d), p1, p2, normal, J))
         out.sort(key=lambda x: x.distance)
         return out
 

@@ -452,7 +452,7 @@ class HqpSolver(Solver):
         H.flat[:: r + 1] += self.regularization
         g = -c * (JZ.T @ (v - J @ x)) + self.regularization * (Z.T @ x)
         # the unconstrained minimiser is the optimum whenever it meets every limit
-        x_free = x + Z @ np.linalg.solve(H, -g)
+        x_free = x - Z @ _solve_small(H, g)
         if not rows.size or np.all(rows.G @ x_free <= rows.h):
             return x_free, "solved"
         G = rows.G
@@ -528,6 +528,20 @@ def _null_basis(J: Vec, Z: Vec | None, n: int, rank_tol: float = 1e-7) -> Vec:
     return W if Z is None else Z @ W
 
 
+def _solve_small(H: Vec, b: Vec) -> Vec:
+    """H^-1 b for a small SPD H: closed form for 1 x 1 and 2 x 2 (numpy's solve costs
+    more than the arithmetic there), LAPACK beyond."""
+    r = H.shape[0]
+    if r == 1:
+        return b / H[0, 0]
+    if r == 2:
+        (h00, h01), (h10, h11) = H.tolist()
+        b0, b1 = b.tolist()
+        det = h00 * h11 - h01 * h10
+        return np.array([(h11 * b0 - h01 * b1) / det, (h00 * b1 - h10 * b0) / det])
+    return np.linalg.solve(H, b)
+
+
 def _qp_1d(H: Vec, g: Vec, C: Vec, d: Vec) -> Vec:
     """argmin 1/2 H y^2 + g y s.t. C y <= d (one variable, d >= 0): exact, closed form."""
     y = -g[0] / H[0, 0]
@@ -548,10 +562,7 @@ def _qp_2d(H: Vec, g: Vec, C: Vec, d: Vec, tol: float = 1e-12) -> Vec:
     1-D optima on the lines C_i y = d_i of the rows y0 violates, each within the other
     rows; y = 0 is feasible (d >= 0), the fallback if rounding leaves no candidate.
     """
-    (h00, h01), (h10, h11) = H.tolist()
-    g0, g1 = g.tolist()
-    det = h00 * h11 - h01 * h10
-    y0 = np.array([(h01 * g1 - h11 * g0) / det, (h10 * g0 - h00 * g1) / det])
+    y0 = -_solve_small(H, g)
     if not C.shape[0]:
         return y0
     excess = C @ y0 - (1.0 + tol) * d  # d >= 0
