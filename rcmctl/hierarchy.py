@@ -198,7 +198,7 @@ class PinvSolver(Solver):
             room = np.maximum(h - G @ xi, 0.0)
             over = gd > room
             if np.any(over):
-                scales[k] = float(np.clip(np.min(room[over] / gd[over]), 0.0, 1.0))
+                scales[k] = min(max(float(np.min(room[over] / gd[over])), 0.0), 1.0)
             xi = xi + scales[k] * part
         return xi
 
