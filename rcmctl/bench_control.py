@@ -2,11 +2,14 @@
 
 One closed-loop tracking run (targets changing at camera rate, alignment outside the
 timed region) steps every solver once per tick, round-robin, so that all of them see
-the same machine load. A tick is the whole `step(q, lam)`: state update (FK +
-Jacobians), tasks, every limit (joint position, joint and lambda velocity, insertion
-range, Coal collision distances to the problem's obstacles) and the solve. PlaCo solves
-the equivalent RCM problem (hard position task on a frame carried by a virtual
-prismatic joint along the shaft) fed with the same references.
+the same machine load. A tick (the issue's "state update + tasks + solve") is
+`step(q, lam)` without its reference shaping: state update (FK + Jacobians), tasks,
+every limit (joint position, joint and lambda velocity, insertion range, Coal collision
+distances to the problem's obstacles) and the solve. PlaCo solves the equivalent RCM
+problem (hard position task on a frame carried by a virtual prismatic joint along the
+shaft) fed with the same references, which an rcmctl controller shapes itself (Ruckig
+step, `Diagnostics.reference_time`); the whole step, references included, is reported
+too.
 
 Wall time is what a real-time loop sees; on a shared machine its p99 is dominated by
 the scheduler (another process running for a few ms), so each line also gives the p99
@@ -59,6 +62,7 @@ def bench_control(problem: Problem, ticks: int, with_placo: bool = True) -> list
     lam0 = kin.lambda_at(q0, np.asarray(problem.p_trocar)).lam
     states = {name: (q0.copy(), lam0) for name in ctrls}
     times = {name: np.empty(ticks) for name in ctrls}
+    steps = {name: np.empty(ticks) for name in ctrls}
     cpu = {name: np.empty(ticks) for name in ctrls}
     peer = ref_ctrl = None
     if with_placo:
@@ -71,20 +75,21 @@ def bench_control(problem: Problem, ticks: int, with_placo: bool = True) -> list
         states["PlaCo (hard RCM task)"] = (q0.copy(), lam0)
         states["_ref"] = (q0.copy(), lam0)
         times["PlaCo (hard RCM task)"] = np.empty(ticks)
+        steps["PlaCo (hard RCM task)"] = times["PlaCo (hard RCM task)"]  # given its references
         cpu["PlaCo (hard RCM task)"] = np.empty(ticks)
     pixels = _targets(intr, ticks // CAMERA_PERIOD + 1, np.random.default_rng(0))
     rcm_max = dict.fromkeys(times, 0.0)
     gc_was_enabled = gc.isenabled()
     gc.disable()  # like timeit: a collection pause is not the solver's (run one per frame)
     try:
-        _loop(ticks, ctrls, ref_ctrl, peer, states, times, cpu, rcm_max, pixels)
+        _loop(ticks, ctrls, ref_ctrl, peer, states, times, steps, cpu, rcm_max, pixels)
     finally:
         if gc_was_enabled:
             gc.enable()
-    return _lines(ctrls, times, cpu, rcm_max, ticks, with_placo)
+    return _lines(ctrls, times, steps, cpu, rcm_max, ticks, with_placo)
 
 
-def _loop(ticks, ctrls, ref_ctrl, peer, states, times, cpu, rcm_max, pixels) -> None:
+def _loop(ticks, ctrls, ref_ctrl, peer, states, times, steps, cpu, rcm_max, pixels) -> None:
     """The timed closed loop (every solver steps once per tick, round-robin)."""
     for i in range(ticks):
         if i % CAMERA_PERIOD == CAMERA_PERIOD - 1:
@@ -100,8 +105,10 @@ def _loop(ticks, ctrls, ref_ctrl, peer, states, times, cpu, rcm_max, pixels) -> 
             cmd = ctrl.step(*states[name])
             cpu[name][i] = time.thread_time() - c0
             states[name] = (cmd.q_next, cmd.lam_next)
-            times[name][i] = cmd.diagnostics.solve_time
-            rcm_max[name] = max(rcm_max[name], cmd.diagnostics.rcm_error)
+            d = cmd.diagnostics
+            steps[name][i] = d.solve_time
+            times[name][i] = d.solve_time - d.reference_time
+            rcm_max[name] = max(rcm_max[name], d.rcm_error)
         if peer is not None and ref_ctrl is not None:
             cmd = ref_ctrl.step(*states["_ref"])
             states["_ref"] = (cmd.q_next, cmd.lam_next)
@@ -114,7 +121,7 @@ def _loop(ticks, ctrls, ref_ctrl, peer, states, times, cpu, rcm_max, pixels) -> 
             rcm_max[name] = max(rcm_max[name], pc.diagnostics.rcm_error)
 
 
-def _lines(ctrls, times, cpu, rcm_max, ticks: int, with_placo: bool) -> list[str]:
+def _lines(ctrls, times, steps, cpu, rcm_max, ticks: int, with_placo: bool) -> list[str]:
     warm = min(200, ticks // 10)
     lines = []
     base = np.median(times["PlaCo (hard RCM task)"][warm:]) if with_placo else None
@@ -128,13 +135,23 @@ def _lines(ctrls, times, cpu, rcm_max, ticks: int, with_placo: bool) -> list[str
         line += f"   cpu p99 {c_p99 * 1e6:7.1f} us"
         line += f"   max RCM {rcm_max[name] * 1e3:.4f} mm"
         lines.append(line)
+    lines.append("whole step (tick + the Ruckig reference shaping PlaCo is given; cpu p99 above):")
+    for name, t in steps.items():
+        t = t[warm:]
+        line = report(f"  {name}", t)
+        if base is not None:
+            line += f"   x{np.median(t) / base:5.2f} PlaCo"
+        line += f"   p99<1ms {'yes' if np.percentile(t, 99) < 1e-3 else 'NO'}"
+        lines.append(line)
     if base is not None:
         goals = {"pinv": 2.0, "hqp": 3.0}
         for name in ctrls:
             kind = name.split()[0]
             ratio = np.median(times[name][warm:]) / base
+            whole = np.median(steps[name][warm:]) / base
             verdict = "met" if ratio <= goals[kind] else "missed"
             lines.append(
-                f"goal {name:<14s} median <= {goals[kind]:.0f}x PlaCo: {ratio:.2f}x ({verdict})"
+                f"goal {name:<14s} median <= {goals[kind]:.0f}x PlaCo: {ratio:.2f}x ({verdict}); "
+                f"whole step {whole:.2f}x"
             )
     return lines

@@ -146,12 +146,15 @@ class Diagnostics:
     active_limits: tuple[str, ...]
     residuals: tuple[float, ...]  # per level ||J_k xi_dot - v_k||
     level_status: tuple[str, ...]
-    solve_time: float  # [s] whole step: state update + tasks + limits + solve
+    solve_time: float  # [s] whole step: state update + references + tasks + limits + solve
     stopped: bool
     reason: str
     lambda_target: float
     min_distance: float | None  # [m] closest robot-obstacle pair within d_influence, or None
     smoothing_fallback: bool = False
+    # [s] of solve_time spent shaping the references (Ruckig step, q_ref, R_ref): what a
+    # peer solver fed the same references does not pay
+    reference_time: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -544,7 +547,9 @@ class LaparoscopeController:
             return self._stop(state.q, lam_f, self._latched, t0, rcm_error)
         if self._pending:
             self._anchor(state)
+        t_ref = time.perf_counter()
         refs, fallback = self._advance_references()
+        t_ref = time.perf_counter() - t_ref
         self._refs = refs
         levels = self.levels(refs)
         sol: Solution = self.solver.solve(levels, self._limit_set, state)
@@ -576,6 +581,7 @@ class LaparoscopeController:
             lambda_target=float(self._x_target[-1]),
             min_distance=min_d,
             smoothing_fallback=fallback,
+            reference_time=t_ref,
         )
         return Command(q_next, v, lam_f + lam_dot * self.dt, lam_dot, diag)
 

@@ -323,3 +323,24 @@ def test_reanchoring_the_orientation_reference_keeps_it_continuous():
         q, lam = cmd.q_next, cmd.lam_next
         assert cmd.diagnostics.rcm_error <= 1e-4
     assert cmd.diagnostics.orientation_error < np.deg2rad(0.5)
+
+
+def test_bench_control_reports_ticks_without_the_reference_shaping():
+    """`rcmctl bench control`: every solver gets a tick line (state update + tasks + limits
+    + solve) and a whole-step line; the tick excludes exactly the reference shaping the
+    controller timed, which PlaCo is given by the reference controller."""
+    from rcmctl.bench_control import bench_control
+
+    problem = Problem.load("panda")
+    ctrl = LaparoscopeController.from_problem(problem, hierarchy="pinv")
+    kin = ctrl.kinematics
+    q0 = problem.q0_configuration(kin.robot)
+    lam0 = kin.lambda_at(q0, np.asarray(problem.p_trocar)).lam
+    ctrl.track(Target(pixel=(300.0, 200.0)), q0, lam0)
+    d = ctrl.step(q0, lam0).diagnostics
+    assert 0.0 < d.reference_time < d.solve_time
+    lines = bench_control(problem, ticks=300)
+    names = ["pinv 2 levels", "pinv 3 levels", "hqp 2 levels", "hqp 3 levels"]
+    for name in [*names, "PlaCo (hard RCM task)"]:
+        assert sum(line.lstrip().startswith(name) for line in lines) == 2, name
+    assert sum(line.startswith("goal ") for line in lines) == len(names)
