@@ -342,7 +342,7 @@ class CollisionChecker:
             Jj = joint_jac.get(g.joint)
             if Jj is None:
                 Jj = joint_jac[g.joint] = pin.getJointJacobian(model, data, g.joint, _LWA)
-            # n^T J_p with J_p = J_lin - [p1 - p_joint]x J_ang: n^T [r]x w = (r x n)^T w
+            # n^T J_p with J_p = J_lin - [r]x J_ang, r = p1 - p_joint: -n^T [r]x w = (r x n)^T w
             J = np.zeros((1, n))
             J[0, : state.nv] = normal @ Jj[:3] + _cross(p1 - oMi.translation, normal) @ Jj[3:]
             out.append(Distance(self._pair_names[gi][k], float(d), p1, p2, normal, J))

@@ -292,8 +292,10 @@ class HqpSolver(Solver):
     the least-squares objective: the residual is the slack) and reports it; if the limits
     themselves conflict, ProxQP returns the closest feasible point at level 1
     (`primal_infeasibility_solving`) and the status says so. A non-finite level-1 result
-    gives xi_dot = 0 ("failed"); an unconverged ProxQP level whose point breaks a limit
-    more than the higher level's point keeps that point ("<status>:previous_level_kept").
+    gives xi_dot = 0 ("failed"); a non-finite lower level is dropped ("failed": the point
+    above is kept and the level binds nothing below); an unconverged ProxQP level whose
+    point breaks a limit more than the higher level's point keeps that point
+    ("<status>:previous_level_kept").
     `max_iter` (ProxQP's outer and inner iterations, 30) bounds the time of level 1.
     Each level's objective is scaled by c_k so that the absolute tolerance means the same
     at every level (the weighted RCM rows would otherwise make the dual residual stall).
@@ -426,7 +428,7 @@ class HqpSolver(Solver):
         # from the second solve on, start from the previous tick's primal-dual solution
         qp.settings.initial_guess = _PQP.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
         res = qp.results
-        x = np.asarray(res.x, dtype=float)
+        x = np.array(res.x, dtype=float)  # a copy: res.x views ProxQP's buffer
         code = res.info.status
         if x.shape != (n,) or not math.isfinite(x.sum()):
             return np.zeros(n), "failed"
@@ -499,9 +501,19 @@ class HqpSolver(Solver):
         x, st = self._first_level(Js[0], vs[0], rows, n)
         status = [st]
         Z: Vec | None = None  # orthonormal basis of the higher levels' null space
+        above = Js[0] if st != "failed" else None  # the last level that binds the next one
         for k in range(1, len(Js)):
-            Z = _null_basis(Js[k - 1], Z, n)
-            x, st = self._reduced_level(k, Js[k], vs[k], rows, x, Z)
+            if above is not None:
+                Z = _null_basis(above, Z, n)
+            elif Z is None:
+                Z = np.eye(n)
+            x_k, st = self._reduced_level(k, Js[k], vs[k], rows, x, Z)
+            above = Js[k]
+            if not math.isfinite(x_k.sum()):
+                # a non-finite task: this level is dropped (its point is the one above) and
+                # binds nothing below
+                x_k, st, above = x, "failed", None
+            x = x_k
             status.append(st)
         return Solution(
             x,

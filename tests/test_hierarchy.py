@@ -293,3 +293,28 @@ def test_hqp_first_level_is_closed_form_when_no_limit_binds():
     sol = solver.solve_problem(tight)
     assert len(solver._qps) == 1
     assert np.all(np.abs(sol.xi_dot) <= 0.05 + 1e-12) and sol.active_limits
+
+
+def test_hqp_non_finite_lower_level_keeps_the_level_above():
+    """A non-finite task at a lower level (NaN in its Jacobian or velocity) does not reach
+    xi_dot: that level reports "failed", keeps the point above and binds nothing below;
+    the levels below still run, within the null space of the levels above it."""
+    rng = np.random.default_rng(31)
+    n = 8
+    J1, v1 = rng.normal(size=(6, n)), rng.normal(size=6)
+    x1 = HqpSolver().solve_problem(HierarchyProblem((J1,), (v1,), _box(n, 10.0), n)).xi_dot
+    for bad_J in (True, False):
+        J2, v2 = rng.normal(size=(1, n)), rng.normal(size=1)
+        if bad_J:
+            J2[0, 3] = np.nan
+        else:
+            v2[0] = np.inf
+        J3, v3 = rng.normal(size=(7, n)), rng.normal(size=7)
+        p = HierarchyProblem((J1, J2, J3), (v1, v2, v3), _box(n, 10.0), n)
+        sol = HqpSolver().solve_problem(p)
+        assert np.all(np.isfinite(sol.xi_dot))
+        assert sol.status == ("solved", "failed", "solved")
+        np.testing.assert_allclose(J1 @ sol.xi_dot, J1 @ x1, atol=1e-9)  # level 1 kept
+        # level 3 is optimal within level 1's null space, as if level 2 were absent
+        ref = HqpSolver().solve_problem(HierarchyProblem((J1, J3), (v1, v3), p.limits, n))
+        np.testing.assert_allclose(sol.xi_dot, ref.xi_dot, atol=1e-9)
