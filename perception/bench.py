@@ -8,6 +8,10 @@
    synthetic frames at the data set's resolution (letterbox and colour conversion included).
 3. With --paper-e2e: end-to-end FPS of the paper configuration with a random-initialised
    DINOv3 ViT-B/16 (12 layers, 768 wide, 4 registers) at 512 x 512, on --device.
+
+The heads are timed twice in one process: with glibc's default malloc settings, then
+after `perception.runtime.keep_freed_memory()` (what `python -m perception` and `rcmctl
+perceive` do at start); items 2 and 3 run after it.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import torch
 
 from perception.config import SurgLATConfig
 from perception.model import SurgLATHeads
+from perception.runtime import keep_freed_memory
 
 
 def _sync(device: torch.device) -> None:
@@ -134,15 +139,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     print(f"torch {torch.__version__}, device {device}, threads {torch.get_num_threads()}")
-    r = bench_heads(args.long_frames, device)
-    print("SurgLAT heads, paper config (32x32 grid, C=256), batch 1:")
-    print(
-        f"  median {r['median_ms']:.2f} ms, p99 {r['p99_ms']:.2f} ms, worst {r['worst_ms']:.2f} ms"
-    )
-    print(
-        f"  frame 10: {r['frame10_ms']:.2f} ms, frame {args.long_frames}: "
-        f"{r[f'frame{args.long_frames}_ms']:.2f} ms, ratio {r['late_over_early']:.3f}"
-    )
+    for tuned in (False, True):
+        if tuned and not keep_freed_memory():
+            print("(no glibc mallopt here: the heads are not re-timed)")
+            break
+        r = bench_heads(args.long_frames, device)
+        malloc = "glibc keeping freed memory" if tuned else "default malloc settings"
+        print(f"SurgLAT heads, paper config (32x32 grid, C=256), batch 1, {malloc}:")
+        print(
+            f"  median {r['median_ms']:.2f} ms, p99 {r['p99_ms']:.2f} ms, "
+            f"worst {r['worst_ms']:.2f} ms"
+        )
+        print(
+            f"  frame 10: {r['frame10_ms']:.2f} ms, frame {args.long_frames}: "
+            f"{r[f'frame{args.long_frames}_ms']:.2f} ms, ratio {r['late_over_early']:.3f}"
+        )
     s = bench_shipped(args.shipped_frames)
     print(f"Shipped checkpoint end to end (input {s['input']}, frames {s['frame']}, CPU):")
     print(f"  median {s['median_ms']:.2f} ms, worst {s['worst_ms']:.2f} ms, {s['fps']:.1f} FPS")

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from perception.config import CENTER_DECODINGS, LossWeights, SurgLATConfig
 from perception.errors import PerceptionError
+from perception.runtime import keep_freed_memory
 
 
 def _add_generate(sub: argparse._SubParsersAction) -> None:
@@ -205,6 +206,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     _add_train(sub)
     _add_evaluate(sub)
     args = parser.parse_args(argv)
+    keep_freed_memory()  # per-frame temporaries stay mapped (perception.runtime)
     try:
         if args.command == "generate":
             from perception.data.synthetic import SyntheticConfig, write_split

@@ -74,12 +74,14 @@ def run(args: argparse.Namespace) -> int:
             MotionSetpoint,
         )
         from perception.errors import PerceptionError
+        from perception.runtime import keep_freed_memory
         from perception.tracker import SurgLATTracker
     except ImportError as exc:
         raise InvalidValue(
             f"rcmctl perceive needs the perception extra (torch, opencv): {exc}; "
             "pip install 'rcmctl[perception]'"
         ) from exc
+    keep_freed_memory()  # a streaming process: no per-frame page faults (perception.runtime)
     if args.max_frames is not None and args.max_frames < 1:
         raise InvalidValue(f"--max-frames must be >= 1, got {args.max_frames}")
     if not args.video.is_file():
