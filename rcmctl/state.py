@@ -54,10 +54,3 @@ class ControlState:
         if self._J_rcm is None:
             self._J_rcm = self.kinematics.jacobian(self.lam)
         return self._J_rcm
-
-    @property
-    def J_omega_xi(self) -> Vec:
-        """World-aligned angular Jacobian of the scope with a zero lambda column (3, nv + 1)."""
-        J = np.zeros((3, self.n))
-        J[:, : self.nv] = self.kinematics.J_omega
-        return J
