@@ -4,8 +4,7 @@ The control core never imports torch or OpenCV; perception lives in the separate
 `perception` package and talks to the core through pixel targets.
 """
 
-from rcmctl.camera import Intrinsics, backproject, project
-from rcmctl.controller import (
+from rcmctl.control.controller import (
     Command,
     ControllerConfig,
     Diagnostics,
@@ -14,10 +13,11 @@ from rcmctl.controller import (
     Target,
 )
 from rcmctl.errors import RcmctlError
+from rcmctl.kinematics.camera import Intrinsics, backproject, project
+from rcmctl.kinematics.rcm import KinematicState, LambdaAt, RcmKinematics
+from rcmctl.kinematics.robot import BUNDLED, Robot, load_robot
+from rcmctl.kinematics.tool import Laparoscope
 from rcmctl.problem import Problem
-from rcmctl.rcm import KinematicState, LambdaAt, RcmKinematics
-from rcmctl.robot import BUNDLED, Robot, load_robot
-from rcmctl.tool import Laparoscope
 
 __version__ = "0.1.0"
 

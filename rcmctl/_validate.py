@@ -7,7 +7,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from rcmctl.errors import InvalidShape, NonFiniteInput
+from rcmctl.errors import InvalidShape, InvalidValue, NonFiniteInput
 
 
 def vector(name: str, value: ArrayLike, size: int) -> NDArray[np.float64]:
@@ -36,6 +36,37 @@ def scalar(name: str, value: object) -> float:
     if not math.isfinite(out):
         raise NonFiniteInput(name, out)
     return out
+
+
+def positive(name: str, value: object) -> float:
+    """Return `value` as a finite float > 0, or raise."""
+    out = scalar(name, value)
+    if out <= 0:
+        raise InvalidValue(f"{name} must be > 0, got {out}")
+    return out
+
+
+def in_range(name: str, value: object, lo: float, hi: float) -> float:
+    """Return `value` as a finite float in (lo, hi], or raise."""
+    out = scalar(name, value)
+    if not lo < out <= hi:
+        raise InvalidValue(f"{name} must be in ({lo}, {hi}], got {out}")
+    return out
+
+
+def rotation_matrix(name: str, R: ArrayLike) -> NDArray[np.float64]:
+    """Return a copy of R (3, 3), finite, orthonormal, det +1, or raise."""
+    try:
+        M = np.array(R, dtype=np.float64, copy=True)
+    except (TypeError, ValueError) as exc:
+        raise InvalidShape(name, (3, 3), np.shape(R) if _has_shape(R) else ()) from exc
+    if M.shape != (3, 3):
+        raise InvalidShape(name, (3, 3), M.shape)
+    if not np.all(np.isfinite(M)):
+        raise InvalidValue(f"{name} must be finite, got {M.tolist()}")
+    if np.linalg.norm(M.T @ M - np.eye(3)) > 1e-6 or np.linalg.det(M) < 0:
+        raise InvalidValue(f"{name} must be a rotation matrix (R^T R = I, det R = 1), got {M}")
+    return M
 
 
 def _has_shape(value: object) -> bool:

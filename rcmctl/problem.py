@@ -16,11 +16,12 @@ from typing import Any
 
 import numpy as np
 
-from rcmctl.camera import Intrinsics
 from rcmctl.errors import ProblemError
-from rcmctl.rcm import RcmKinematics
-from rcmctl.robot import Robot, load_robot
-from rcmctl.tool import Laparoscope
+from rcmctl.kinematics.camera import Intrinsics
+from rcmctl.kinematics.obstacles import SHAPE_SIZES, Obstacle
+from rcmctl.kinematics.rcm import RcmKinematics
+from rcmctl.kinematics.robot import Robot, load_robot
+from rcmctl.kinematics.tool import Laparoscope
 
 PROBLEMS_DIR = Path(__file__).resolve().parent.parent / "problems"
 
@@ -115,18 +116,6 @@ _OBSTACLE_KEYS = {
     "position": (_vec(3), _REQUIRED),
     "rpy": (_vec(3), [0.0, 0.0, 0.0]),
 }
-_SHAPES = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2}
-
-
-@dataclass(frozen=True)
-class Obstacle:
-    """An environment object for collision limits (patient body, table)."""
-
-    name: str
-    shape: str  # box (size = x, y, z), sphere (radius), cylinder/capsule (radius, length)
-    size: tuple[float, ...]  # [m]
-    position: tuple[float, float, float]  # [m], world
-    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)  # [rad]
 
 
 @dataclass(frozen=True)
@@ -323,12 +312,12 @@ def _obstacle(where: str, index: int, raw: Any) -> Obstacle:
     if not isinstance(raw, dict):
         raise ProblemError(f"{where}obstacles[{index}] must be a table, got {raw!r}")
     o = _check_section(where, f"obstacles[{index}]", raw, _OBSTACLE_KEYS)
-    if o["shape"] not in _SHAPES:
+    if o["shape"] not in SHAPE_SIZES:
         raise ProblemError(
-            f"{where}obstacles[{index}].shape: expected one of {sorted(_SHAPES)}, "
+            f"{where}obstacles[{index}].shape: expected one of {sorted(SHAPE_SIZES)}, "
             f"got {o['shape']!r}"
         )
-    n = _SHAPES[o["shape"]]
+    n = SHAPE_SIZES[o["shape"]]
     if len(o["size"]) != n or not all(s > 0 for s in o["size"]):
         raise ProblemError(
             f"{where}obstacles[{index}].size: a {o['shape']} takes {n} positive sizes, "

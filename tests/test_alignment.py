@@ -7,9 +7,9 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from rcmctl.alignment import RotationAligner, exp_so3
-from rcmctl.camera import Intrinsics, project
+from rcmctl.control.alignment import RotationAligner, exp_so3
 from rcmctl.errors import InvalidValue
+from rcmctl.kinematics.camera import Intrinsics, project
 
 INTR = Intrinsics.from_fov(640, 480, 70.0)
 

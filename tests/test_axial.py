@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from rcmctl.axial import AxialRegulator
+from rcmctl.control.axial import AxialRegulator
 from rcmctl.errors import InvalidValue, NonFiniteInput
 
 

@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rcmctl.camera import Intrinsics, backproject, pixel_ray, project
 from rcmctl.errors import InvalidShape, InvalidValue, PointBehindCamera
+from rcmctl.kinematics.camera import Intrinsics, backproject, pixel_ray, project
 
 INTR = Intrinsics.from_fov(640, 480, 70.0)
 

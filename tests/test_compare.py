@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 
 from rcmctl.cli import EXIT_BAD_INPUT, main
-from rcmctl.compare import (
+from rcmctl.errors import JointNotFound, SimError
+from rcmctl.problem import Problem
+from rcmctl.sim.compare import (
     METHODS,
     CompareSettings,
     run_compare,
     summary_table,
     with_position_limits,
 )
-from rcmctl.errors import JointNotFound, SimError
-from rcmctl.problem import Problem
 from rcmctl.sim.log import EpisodeLog
 
 SCENARIO = "tissue_manipulation"
@@ -185,7 +185,7 @@ def test_position_limit_overrides_are_validated() -> None:
 
 
 def test_a_failing_peer_becomes_a_recorded_stop_not_a_crash() -> None:
-    from rcmctl.compare import PeerMethod, make_method
+    from rcmctl.sim.compare import PeerMethod, make_method
     from rcmctl.sim.oracle import OraclePerception
     from rcmctl.sim.runner import run_episode
     from rcmctl.sim.scenarios import make_scenario

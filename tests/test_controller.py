@@ -7,15 +7,15 @@ import pinocchio as pin
 import pytest
 
 from rcmctl import Problem
-from rcmctl.camera import project
-from rcmctl.collision import CollisionChecker
-from rcmctl.controller import ControllerConfig, LaparoscopeController, Target
+from rcmctl.control.controller import ControllerConfig, LaparoscopeController, Target
+from rcmctl.control.limits.collision import CollisionChecker
+from rcmctl.control.state import ControlState
+from rcmctl.control.tasks import InsertionTask, OrientationTask, RcmTask
 from rcmctl.errors import InvalidShape, InvalidValue, NonFiniteInput
+from rcmctl.kinematics.camera import project
+from rcmctl.kinematics.rcm import RcmKinematics
+from rcmctl.kinematics.robot import load_robot
 from rcmctl.problem import Obstacle
-from rcmctl.rcm import RcmKinematics
-from rcmctl.robot import load_robot
-from rcmctl.state import ControlState
-from rcmctl.tasks import InsertionTask, OrientationTask, RcmTask
 
 ROBOTS = ["panda", "xarm7"]
 
@@ -329,7 +329,7 @@ def test_bench_control_reports_ticks_without_the_reference_shaping():
     """`rcmctl bench control`: every solver gets a tick line (state update + tasks + limits
     + solve) and a whole-step line; the tick excludes exactly the reference shaping the
     controller timed, which PlaCo is given by the reference controller."""
-    from rcmctl.bench_control import bench_control
+    from rcmctl.bench.control import bench_control
 
     problem = Problem.load("panda")
     ctrl = LaparoscopeController.from_problem(problem, hierarchy="pinv")

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from rcmctl.control.limits import LimitRows, VelocityLimit
+from rcmctl.control.solvers import HierarchyProblem, HqpSolver, PinvSolver, build, make_solver
+from rcmctl.control.state import ControlState
+from rcmctl.control.tasks import InsertionTask, OrientationTask, PostureTask, RcmTask
 from rcmctl.errors import InvalidValue
-from rcmctl.hierarchy import HierarchyProblem, HqpSolver, PinvSolver, build, make_solver
-from rcmctl.limits import LimitRows, VelocityLimit
-from rcmctl.state import ControlState
-from rcmctl.tasks import InsertionTask, OrientationTask, PostureTask, RcmTask
 
 from .conftest import make_kinematics
 
@@ -215,9 +215,9 @@ def _reference_qp(H, g, C, d, tol=1e-9):
 def test_reduced_level_qps_are_exact(r):
     """The closed-form 1-D and the line-enumeration 2-D QPs of the reduced HQP levels give
     the optimum of an independent high-accuracy solve, with and without active rows."""
-    from rcmctl.hierarchy import _qp_1d, _qp_2d
+    from rcmctl.control.solvers.linalg import qp_1d, qp_2d
 
-    solve = _qp_1d if r == 1 else _qp_2d
+    solve = qp_1d if r == 1 else qp_2d
     rng = np.random.default_rng(40 + r)
     active = 0
     for trial in range(200):

@@ -7,9 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
-from rcmctl.collision import CollisionChecker
-from rcmctl.errors import InvalidValue
-from rcmctl.limits import (
+from rcmctl.control.limits import (
     CollisionLimit,
     InsertionLimit,
     JointPositionLimit,
@@ -17,8 +15,10 @@ from rcmctl.limits import (
     active_rows,
     stack_limits,
 )
+from rcmctl.control.limits.collision import CollisionChecker
+from rcmctl.control.state import ControlState
+from rcmctl.errors import InvalidValue
 from rcmctl.problem import Obstacle, Problem
-from rcmctl.state import ControlState
 
 from .conftest import make_kinematics, random_configurations
 
@@ -243,7 +243,7 @@ def test_geometry_levers_bound_the_motion_of_every_sphere_centre(name, mixed_urd
     import coal
     import pinocchio as pin
 
-    from rcmctl.collision import _Geom, _levers
+    from rcmctl.control.limits.collision import _Geom, _levers
 
     kin = make_kinematics(name, mixed_urdf)
     robot = kin.robot

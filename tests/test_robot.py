@@ -17,7 +17,7 @@ from rcmctl.errors import (
     UnknownRobot,
     UrdfError,
 )
-from rcmctl.robot import example_robot_data_share
+from rcmctl.kinematics.robot import example_robot_data_share
 
 from .conftest import BUNDLED_NAMES
 

@@ -11,8 +11,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from rcmctl.compare import make_method
 from rcmctl.errors import SimError
+from rcmctl.sim.compare import make_method
 from rcmctl.sim.metrics import centering_error, rcm_errors
 from rcmctl.sim.oracle import OraclePerception
 from rcmctl.sim.runner import run_episode

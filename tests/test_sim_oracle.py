@@ -9,8 +9,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from rcmctl.camera import Intrinsics, project
 from rcmctl.errors import InvalidShape, SimError
+from rcmctl.kinematics.camera import Intrinsics, project
 from rcmctl.sim.log import EpisodeLog
 from rcmctl.sim.metrics import (
     center_reference_iou,

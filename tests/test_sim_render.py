@@ -10,8 +10,8 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from rcmctl.camera import project
 from rcmctl.errors import RenderUnavailable, SimError
+from rcmctl.kinematics.camera import project
 from rcmctl.sim.render import LaparoscopeRenderer
 from rcmctl.sim.scene import Scene
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import ruckig
 
+from rcmctl.control.references import RuckigSmoother
 from rcmctl.errors import InvalidValue, NonFiniteInput
-from rcmctl.smoothing import RuckigSmoother
 
 
 def _run(sm, targets, velocities=None):

@@ -10,7 +10,7 @@ import pytest
 
 from rcmctl import Problem
 from rcmctl.cli import EXIT_BAD_INPUT, EXIT_INFEASIBLE, main
-from rcmctl.robot import example_robot_data_share
+from rcmctl.kinematics.robot import example_robot_data_share
 
 
 def test_problem_run_prints_the_table_and_writes_json_and_plot(
@@ -83,7 +83,7 @@ def test_urdf_path_with_flags(tmp_path: Path, capsys: pytest.CaptureFixture[str]
 
 
 def test_failed_ipopt_is_reported(monkeypatch, capsys: pytest.CaptureFixture[str]) -> None:
-    from rcmctl import solve_init_cli
+    from rcmctl.cli import solve_init as solve_init_cli
     from rcmctl.initconf import InitConfig
 
     original = solve_init_cli.config_from_problem

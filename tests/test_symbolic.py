@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from rcmctl import RcmKinematics
-from rcmctl.symbolic import SymbolicKinematics
+from rcmctl.kinematics.symbolic import SymbolicKinematics
 
 from .conftest import make_kinematics, random_configurations
 

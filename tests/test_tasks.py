@@ -6,16 +6,16 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from rcmctl.errors import InvalidShape, InvalidValue, NonFiniteInput
-from rcmctl.state import ControlState
-from rcmctl.tasks import (
+from rcmctl import _validate
+from rcmctl.control.state import ControlState
+from rcmctl.control.tasks import (
     InsertionTask,
     OrientationTask,
     PostureTask,
     RcmTask,
-    rotation_matrix,
     stack,
 )
+from rcmctl.errors import InvalidShape, InvalidValue, NonFiniteInput
 
 from .conftest import random_configurations
 
@@ -99,7 +99,7 @@ def test_bad_inputs_raise_typed_errors():
     with pytest.raises(InvalidValue, match="gain"):
         RcmTask([0.0, 0.0, 1.0], gain=-1.0)
     with pytest.raises(InvalidValue, match="rotation matrix"):
-        rotation_matrix("R_des", np.diag([1.0, 1.0, -1.0]))
+        _validate.rotation_matrix("R_des", np.diag([1.0, 1.0, -1.0]))
     with pytest.raises(InvalidShape, match="R_des"):
         OrientationTask(np.eye(2))
     with pytest.raises(NonFiniteInput, match="lambda_target"):

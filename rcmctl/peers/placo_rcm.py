@@ -27,9 +27,9 @@ import placo
 from numpy.typing import ArrayLike
 
 from rcmctl import _validate
-from rcmctl.controller import Command, Diagnostics, References
+from rcmctl.control.controller import Command, Diagnostics, References
 from rcmctl.errors import InvalidValue
-from rcmctl.rcm import RcmKinematics
+from rcmctl.kinematics.rcm import RcmKinematics
 
 SLIDE_JOINT = "rcm_slide"
 RCM_FRAME = "rcm_point"

@@ -17,10 +17,10 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from rcmctl.camera import Intrinsics
 from rcmctl.errors import InvalidShape, InvalidValue
-from rcmctl.rcm import RcmKinematics
-from rcmctl.robot import Robot
+from rcmctl.kinematics.camera import Intrinsics
+from rcmctl.kinematics.rcm import RcmKinematics
+from rcmctl.kinematics.robot import Robot
 from rcmctl.sim.log import EpisodeLog
 
 Vec = NDArray[np.float64]

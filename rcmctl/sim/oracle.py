@@ -12,7 +12,7 @@ projection of the scenario's ground truth through the simulated camera, plus
 - an optional latency of whole frames,
 - a metric depth with relative noise `depth_std`, and, when the scenario asks
   for axial regulation, the depth error e_d = (z - d_set) / d_set (normalized,
-  larger = farther, the sign convention of rcmctl.axial).
+  larger = farther, the sign convention of rcmctl.control.axial).
 
 All random draws happen every frame whatever the outcome, so two control
 methods that see the same frames see the same noise.
@@ -27,8 +27,8 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from rcmctl.camera import Intrinsics, project
 from rcmctl.errors import PointBehindCamera, SimError
+from rcmctl.kinematics.camera import Intrinsics, project
 
 Vec = NDArray[np.float64]
 

@@ -15,8 +15,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from rcmctl.camera import Intrinsics
-from rcmctl.rcm import RcmKinematics
+from rcmctl.kinematics.camera import Intrinsics
+from rcmctl.kinematics.rcm import RcmKinematics
 from rcmctl.sim.log import EpisodeLog
 from rcmctl.sim.metrics import center_reference_iou, centering_error, rcm_errors
 

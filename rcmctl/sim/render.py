@@ -2,7 +2,7 @@
 
 Set MUJOCO_GL=egl (the Makefile does) to render without a display; on this
 project's CPU machines EGL runs on Mesa (~50 ms per 320 x 240 frame). Depth is
-the camera-frame z [m] (OpenCV convention), the quantity `rcmctl.camera`
+the camera-frame z [m] (OpenCV convention), the quantity `rcmctl.kinematics.camera`
 calls depth, not the Euclidean range.
 """
 
@@ -13,8 +13,8 @@ import os
 import numpy as np
 from numpy.typing import NDArray
 
-from rcmctl.camera import Intrinsics
 from rcmctl.errors import RenderUnavailable, SimError
+from rcmctl.kinematics.camera import Intrinsics
 from rcmctl.sim._mujoco import mujoco
 from rcmctl.sim.scene import Scene
 

@@ -21,8 +21,8 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from rcmctl.camera import project
 from rcmctl.errors import PointBehindCamera, SimError
+from rcmctl.kinematics.camera import project
 from rcmctl.sim.log import EpisodeLog
 from rcmctl.sim.oracle import REASONS, Observation, OraclePerception
 from rcmctl.sim.scenarios import Scenario, WorldState
@@ -44,7 +44,7 @@ FrameCallback = Callable[[Scene, WorldState, Observation, int], None]
 
 def default_target_factory() -> Callable[[Observation], Any]:
     """Observation -> rcmctl.Target (imported here: the controller is optional for the scene)."""
-    from rcmctl.controller import Target
+    from rcmctl.control.controller import Target
 
     def make(obs: Observation) -> Any:
         return Target(

@@ -31,10 +31,10 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from rcmctl import _validate
-from rcmctl.camera import Intrinsics
 from rcmctl.errors import SimError
+from rcmctl.kinematics.camera import Intrinsics
+from rcmctl.kinematics.rcm import RcmKinematics
 from rcmctl.problem import Problem
-from rcmctl.rcm import RcmKinematics
 from rcmctl.sim._mujoco import mujoco
 from rcmctl.sim.texture import tissue_texture
 from rcmctl.sim.urdf import mujoco_urdf
@@ -345,12 +345,7 @@ class Scene:
                 "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
                 "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE,
             }[ob.shape]
-            size = {
-                "box": [0.5 * s for s in ob.size],
-                "sphere": [ob.size[0], 0, 0],
-                "cylinder": [ob.size[0], 0.5 * ob.size[-1], 0],
-                "capsule": [ob.size[0], 0.5 * ob.size[-1], 0],
-            }[ob.shape]
+            size = [*ob.half_extents, 0.0, 0.0][:3]
             world.add_geom(
                 name=f"obstacle_{ob.name}",
                 type=kind,

@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from rcmctl.camera import project
 from rcmctl.errors import PointBehindCamera, SimError
+from rcmctl.kinematics.camera import project
 from rcmctl.sim.metrics import ROI_FRACTION
 from rcmctl.sim.oracle import Observation
 from rcmctl.sim.render import LaparoscopeRenderer

@@ -21,8 +21,8 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from rcmctl import _validate
-from rcmctl.robot import Robot
-from rcmctl.tool import Laparoscope
+from rcmctl.kinematics.robot import Robot
+from rcmctl.kinematics.tool import Laparoscope
 
 Vec = NDArray[np.float64]
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED

@@ -114,7 +114,7 @@ def main(args: argparse.Namespace) -> int:
         for line in bench_solve_init(args.problem, args.repeat or 5):
             print(line)
     elif args.what == "control":
-        from rcmctl.bench_control import bench_control
+        from rcmctl.bench.control import bench_control
 
         for line in bench_control(problem, args.repeat or 5000):
             print(line)

@@ -20,7 +20,7 @@ import numpy as np
 import pinocchio as pin
 
 from rcmctl.errors import InvalidValue
-from rcmctl.robot import Robot
+from rcmctl.kinematics.robot import Robot
 
 FRAME_BASE = "scope_base"  # p_ee: shaft base, where the scope is clamped
 FRAME_TIP = "scope_tip"  # p_cam: optical centre, axes parallel to scope_base

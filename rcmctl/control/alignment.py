@@ -30,8 +30,8 @@ import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from rcmctl import _validate
-from rcmctl.camera import Intrinsics, backproject
 from rcmctl.errors import InvalidValue
+from rcmctl.kinematics.camera import Intrinsics, backproject
 
 Vec = NDArray[np.float64]
 _SERIES_BELOW = 1e-4  # [rad^2] t^2 below which the series of A and B is used

@@ -123,7 +123,7 @@ def make_method(name: str, problem: Problem, dt: float) -> ClosedLoopMethod:
     """The closed-loop method `name` ("pinv", "hqp" or "placo") for `problem`."""
     if name not in METHODS:
         raise SimError(f"unknown method {name!r}; expected one of {list(METHODS)}")
-    from rcmctl.controller import LaparoscopeController
+    from rcmctl.control.controller import LaparoscopeController
 
     if name in ("pinv", "hqp"):
         return LaparoscopeController.from_problem(problem, hierarchy=name, dt=dt)

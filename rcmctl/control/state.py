@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from rcmctl import _validate
-from rcmctl.rcm import KinematicState, RcmKinematics
+from rcmctl.kinematics.rcm import KinematicState, RcmKinematics
 
 Vec = NDArray[np.float64]
 

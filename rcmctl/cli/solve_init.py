@@ -12,9 +12,9 @@ import numpy as np
 from rcmctl._json import dumps, finite
 from rcmctl.errors import InvalidValue, ProblemError
 from rcmctl.initconf import InitConfig, InitResult, solve_initial_configuration
+from rcmctl.kinematics.rcm import RcmKinematics
+from rcmctl.kinematics.robot import Robot
 from rcmctl.problem import Problem, read_problem_file
-from rcmctl.rcm import RcmKinematics
-from rcmctl.robot import Robot
 
 DEFAULT_INSERTION = 0.10  # [m] trocar placed this far from the tip when --trocar is omitted
 

@@ -62,13 +62,13 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 
 def _cmd_solve_init(args: argparse.Namespace) -> int:
-    from rcmctl import solve_init_cli
+    from rcmctl.cli import solve_init as solve_init_cli
 
     return solve_init_cli.run(args)
 
 
 def _cmd_perceive(args: argparse.Namespace) -> int:
-    from rcmctl import perceive_cli
+    from rcmctl.cli import perceive as perceive_cli
 
     return perceive_cli.run(args)
 
@@ -80,13 +80,13 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from rcmctl import compare
+    from rcmctl.sim import compare
 
     return compare.main(args)
 
 
 def _cmd_track(args: argparse.Namespace) -> int:
-    from rcmctl import compare
+    from rcmctl.sim import compare
 
     return compare.track_main(args)
 
@@ -127,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="redundancy-aware initial configuration (what `make demo` runs)",
         description="Maximise the rotation score over the self-motion of the scope pose at q0.",
     )
-    from rcmctl.solve_init_cli import add_arguments
+    from rcmctl.cli.solve_init import add_arguments
 
     add_arguments(p)
     p.set_defaults(func=_cmd_solve_init)
@@ -138,7 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Stream a video through the SurgLAT tracker (and depth branch) and "
         "write one target per frame as JSON lines.",
     )
-    from rcmctl.perceive_cli import add_arguments as add_perceive_arguments
+    from rcmctl.cli.perceive import add_arguments as add_perceive_arguments
 
     add_perceive_arguments(p)
     p.set_defaults(func=_cmd_perceive)

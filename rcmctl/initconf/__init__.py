@@ -43,8 +43,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from rcmctl import _validate
 from rcmctl.errors import InfeasibleProblem, InvalidValue
-from rcmctl.rcm import KinematicState, RcmKinematics, skew
-from rcmctl.symbolic import SymbolicKinematics
+from rcmctl.kinematics.rcm import KinematicState, RcmKinematics, skew
+from rcmctl.kinematics.symbolic import SymbolicKinematics
 
 Vec = NDArray[np.float64]
 

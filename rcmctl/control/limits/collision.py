@@ -26,30 +26,15 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
+from rcmctl import _validate
+from rcmctl.control.limits.base import INACTIVE, Limit, LimitRows
+from rcmctl.control.state import ControlState
 from rcmctl.errors import InvalidValue, UrdfError
-from rcmctl.problem import Obstacle
-from rcmctl.robot import Robot
-from rcmctl.state import ControlState
+from rcmctl.kinematics.obstacles import Obstacle, coal_geometry
+from rcmctl.kinematics.robot import Robot
 
 Vec = NDArray[np.float64]
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-
-
-def obstacle_shape(obstacle: Obstacle) -> coal.CollisionGeometry:
-    """The Coal shape of an obstacle (box x y z; sphere r; cylinder / capsule r, length)."""
-    s = obstacle.size
-    if obstacle.shape == "box":
-        return coal.Box(*s)
-    if obstacle.shape == "sphere":
-        return coal.Sphere(s[0])
-    if obstacle.shape == "cylinder":
-        return coal.Cylinder(s[0], s[1])
-    if obstacle.shape == "capsule":
-        return coal.Capsule(s[0], s[1])
-    raise InvalidValue(
-        f"obstacle {obstacle.name!r}: shape {obstacle.shape!r} not one of "
-        "box, sphere, cylinder, capsule"
-    )
 
 
 @dataclass(frozen=True)
@@ -174,7 +159,7 @@ class CollisionChecker:
                 shape = shape.convex
             self.geoms.append(_Geom(g.name, int(g.parentJoint), g.placement.copy(), shape))
         self.obstacles = tuple(obstacles)
-        self._obs_shapes = [obstacle_shape(o) for o in self.obstacles]
+        self._obs_shapes = [coal_geometry(o) for o in self.obstacles]
         self._pair_names = [[f"{g.name}|{o.name}" for o in self.obstacles] for g in self.geoms]
         self._obs_tf: list[coal.Transform3s] = []
         self._obs_R: list[Vec] = []
@@ -353,3 +338,55 @@ class CollisionChecker:
         """Smallest robot-obstacle distance [m] over every pair (inf without obstacles)."""
         ds = self.distances(state, all_pairs=True)
         return ds[0].distance if ds else float("inf")
+
+
+class CollisionLimit(Limit):
+    """Collision distance d >= d_safe by a velocity damper on the Coal distance.
+
+    n^T J_p xi_dot >= -gain (d - d_safe) / dt, i.e. the row -n^T J_p xi_dot <= gain (d -
+    d_safe) / dt, for the `max_pairs` closest pairs within the checker's influence
+    distance; unused rows are padding (0 <= INACTIVE) so the row count is fixed.
+    """
+
+    name = "collision"
+
+    def __init__(
+        self,
+        checker: CollisionChecker,
+        d_safe: float,
+        dt: float,
+        gain: float = 0.5,
+        max_pairs: int = 8,
+        escape_speed: float = 0.05,
+    ):
+        self.checker = checker
+        self.d_safe = _validate.in_range("d_safe", d_safe, 0.0, np.inf)
+        self.dt = _validate.in_range("dt", dt, 0.0, 1.0)
+        self.gain = _validate.in_range("collision gain", gain, 0.0, 1.0)
+        if int(max_pairs) != max_pairs or max_pairs < 1:
+            raise InvalidValue(f"max_pairs must be a positive integer, got {max_pairs}")
+        self.max_pairs = int(max_pairs)
+        self.escape_speed = _validate.in_range("escape_speed", escape_speed, 0.0, np.inf)
+        self.last_distances: list = []
+        self._idle: LimitRows | None = None  # all padding: the rows when no pair is near
+
+    def rows(self, state: ControlState) -> LimitRows:
+        # narrow phase on the 2 max_pairs pairs with the smallest sphere bounds, keep max_pairs
+        ds = self.checker.distances(state, max_candidates=2 * self.max_pairs)[: self.max_pairs]
+        self.last_distances = ds
+        if not ds:  # the common case far from every obstacle: constant (read-only) rows
+            if self._idle is None or self._idle.G.shape[1] != state.n:
+                G = np.zeros((self.max_pairs, state.n))
+                h = np.full(self.max_pairs, INACTIVE)
+                G.flags.writeable = h.flags.writeable = False
+                self._idle = LimitRows(G, h, (f"{self.name}:-",) * self.max_pairs)
+            return self._idle
+        G = np.zeros((self.max_pairs, state.n))
+        h = np.full(self.max_pairs, INACTIVE)
+        labels = [f"{self.name}:-"] * self.max_pairs
+        k = self.gain / self.dt
+        for i, d in enumerate(ds):
+            G[i] = -d.jacobian[0]
+            h[i] = max(k * (d.distance - self.d_safe), -self.escape_speed)
+            labels[i] = f"{self.name}:{d.pair}"
+        return LimitRows(G, h, tuple(labels))

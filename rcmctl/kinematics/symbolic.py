@@ -23,8 +23,8 @@ import numpy as np
 import pinocchio as pin
 
 from rcmctl.errors import UrdfError
-from rcmctl.rcm import RcmKinematics
-from rcmctl.robot import _CONTINUOUS, _PRISMATIC, _REVOLUTE
+from rcmctl.kinematics.rcm import RcmKinematics
+from rcmctl.kinematics.robot import _CONTINUOUS, _PRISMATIC, _REVOLUTE
 
 
 def _rotation_axis_cs(axis: np.ndarray, c: ca.SX, s: ca.SX) -> ca.SX:

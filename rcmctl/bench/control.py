@@ -25,7 +25,7 @@ import time
 import numpy as np
 
 from rcmctl.bench import report
-from rcmctl.controller import ControllerConfig, LaparoscopeController, Target
+from rcmctl.control.controller import ControllerConfig, LaparoscopeController, Target
 from rcmctl.problem import Problem
 
 CAMERA_PERIOD = 33  # ticks between camera frames (~30 Hz at 1 kHz)

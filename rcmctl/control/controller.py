@@ -26,19 +26,20 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
+if TYPE_CHECKING:
+    from rcmctl.problem import Problem
+
 from rcmctl import _validate
-from rcmctl.alignment import AlignmentResult, RotationAligner
-from rcmctl.axial import AxialRegulator
-from rcmctl.camera import Intrinsics
-from rcmctl.collision import CollisionChecker
-from rcmctl.errors import InvalidShape, InvalidValue, NonFiniteInput
-from rcmctl.hierarchy import HqpSolver, PinvSolver, Solution, Solver
-from rcmctl.limits import (
+from rcmctl.control.alignment import AlignmentResult, RotationAligner
+from rcmctl.control.axial import AxialRegulator
+from rcmctl.control.limits import (
+    CollisionChecker,
     CollisionLimit,
     InsertionLimit,
     JointPositionLimit,
@@ -46,11 +47,14 @@ from rcmctl.limits import (
     LimitSet,
     VelocityLimit,
 )
-from rcmctl.problem import Obstacle, Problem
-from rcmctl.rcm import RcmKinematics
-from rcmctl.smoothing import RuckigSmoother
-from rcmctl.state import ControlState
-from rcmctl.tasks import InsertionTask, OrientationTask, PostureTask, RcmTask, Task
+from rcmctl.control.references import RuckigSmoother
+from rcmctl.control.solvers import HqpSolver, PinvSolver, Solution, Solver
+from rcmctl.control.state import ControlState
+from rcmctl.control.tasks import InsertionTask, OrientationTask, PostureTask, RcmTask, Task
+from rcmctl.errors import InvalidShape, InvalidValue, NonFiniteInput
+from rcmctl.kinematics.camera import Intrinsics
+from rcmctl.kinematics.obstacles import Obstacle
+from rcmctl.kinematics.rcm import RcmKinematics
 
 Vec = NDArray[np.float64]
 _REANCHOR_ANGLE = 2.0  # [rad] |r| beyond which the orientation reference is re-anchored

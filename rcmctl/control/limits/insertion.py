@@ -1,0 +1,36 @@
+"""Insertion range lambda in [lambda_min, lambda_max] as a velocity damper."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rcmctl import _validate
+from rcmctl.control.limits.base import Limit, LimitRows
+from rcmctl.control.state import ControlState
+from rcmctl.errors import InvalidValue
+
+Vec = NDArray[np.float64]
+
+
+class InsertionLimit(Limit):
+    """lambda in [lambda_min, lambda_max] by a velocity damper (deeper = smaller lambda)."""
+
+    name = "insertion"
+
+    def __init__(self, lambda_min: float, lambda_max: float, nv: int, dt: float, gain: float = 0.5):
+        lo = _validate.scalar("lambda_min", lambda_min)
+        hi = _validate.scalar("lambda_max", lambda_max)
+        if not lo < hi:
+            raise InvalidValue(f"expected lambda_min < lambda_max, got ({lo}, {hi})")
+        self.lambda_min, self.lambda_max = lo, hi
+        self.dt = _validate.in_range("dt", dt, 0.0, 1.0)
+        self.gain = _validate.in_range("insertion gain", gain, 0.0, 1.0)
+        self._G = np.zeros((2, nv + 1))
+        self._G[0, -1], self._G[1, -1] = 1.0, -1.0
+        self.labels = (f"{self.name}:lambda_max", f"{self.name}:lambda_min")
+
+    def rows(self, state: ControlState) -> LimitRows:
+        k = self.gain / self.dt
+        h = np.array([k * (self.lambda_max - state.lam), k * (state.lam - self.lambda_min)])
+        return LimitRows(self._G, np.maximum(h, 0.0), self.labels)

@@ -1,0 +1,295 @@
+"""Strict lexicographic hierarchical QP (ProxQP level 1, exact null-space QPs below)."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import proxsuite
+from numpy.typing import NDArray
+from scipy.linalg import lapack
+
+from rcmctl.control.limits import LimitRows, active_rows
+from rcmctl.control.solvers.base import HierarchyProblem, Solution, Solver, level_residuals
+from rcmctl.control.solvers.linalg import null_basis, qp_1d, qp_2d, scatter_table, solve_small
+from rcmctl.errors import InvalidValue
+
+Vec = NDArray[np.float64]
+_PQP = proxsuite.proxqp
+_STATUS = {
+    _PQP.PROXQP_SOLVED: "solved",
+    _PQP.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE: "closest_feasible",
+    _PQP.PROXQP_MAX_ITER_REACHED: "max_iter",
+    _PQP.PROXQP_PRIMAL_INFEASIBLE: "primal_infeasible",
+    _PQP.PROXQP_DUAL_INFEASIBLE: "dual_infeasible",
+    _PQP.PROXQP_NOT_RUN: "not_run",
+}
+
+
+class HqpSolver(Solver):
+    """Strict lexicographic hierarchical QP, all limits hard at every level.
+
+    Level 1 solves (in closed form, x = J_1^T (J_1 J_1^T + (reg / c_1) I)^-1 v_1, when
+    that unconstrained minimiser meets every limit, which makes it the optimum; else with
+    ProxQP dense, warm-started from its previous solve)
+
+        min_x  c_1 ||J_1 x - v_1||^2 + reg ||x||^2,   c_k = 1 / max(1, max_i ||J_k,i||^2)
+        s.t.   G x <= h                                         (all limits, hard)
+
+    and level k >= 2 the same problem restricted to x = x*_{k-1} + Z_k y, with Z_k an
+    orthonormal basis of the null space of J_1 .. J_{k-1} stacked (`null_basis`), so that
+    every higher level's task velocity J_i x*_{k-1} is kept exactly:
+
+        min_y  c_k ||J_k Z_k y - (v_k - J_k x*_{k-1})||^2 + reg ||x*_{k-1} + Z_k y||^2
+        s.t.   G Z_k y <= max(h - G x*_{k-1}, 0)
+
+    (rows that x*_{k-1} meets keep their room; a row it breaks, which only conflicting
+    limits can cause, may not get worse). The reduced QPs are tiny: with a 7-DoF arm and
+    the scope (8 variables) and a 6-row first level, 2 variables at level 2 and 1 at level
+    3, solved exactly (`qp_1d`, `qp_2d`: closed form and line enumeration, no iteration
+    cap); 3 or more free variables (a more redundant robot) go to ProxQP.
+
+    Why the null-space reduction and not the higher optima as equality constraints: when
+    a level is infeasible under the limits its optimum sits on active limits whose
+    normals lie (up to the regularisation) in the row space of its Jacobian, so kept
+    equalities J_i x = J_i x* plus those active limits are linearly dependent; ProxQP
+    then ran into its iteration cap at the level below (on `rcmctl bench control` on
+    panda: 3.5 % of the 2-level and 17 % of the 3-level ticks once a joint velocity
+    limit saturated, the level falling back to the higher level's point). In the
+    reduced space those limits are ordinary half-planes.
+
+    A level whose task is infeasible with the limits minimises its residual (that is
+    the least-squares objective: the residual is the slack) and reports it; if the limits
+    themselves conflict, ProxQP returns the closest feasible point at level 1
+    (`primal_infeasibility_solving`) and the status says so. A non-finite level-1 result
+    gives xi_dot = 0 ("failed"); a non-finite lower level is dropped ("failed": the point
+    above is kept and the level binds nothing below); an unconverged ProxQP level whose
+    point breaks a limit more than the higher level's point keeps that point
+    ("<status>:previous_level_kept").
+    `max_iter` (ProxQP's outer and inner iterations, 30) bounds the time of level 1.
+    Each level's objective is scaled by c_k so that the absolute tolerance means the same
+    at every level (the weighted RCM rows would otherwise make the dual residual stall).
+
+    At level 1, rows of G with a single non-zero entry (joint position dampers, velocity
+    limits, the insertion range) are passed to ProxQP as box constraints l_box <= x <=
+    u_box (the tightest per variable) and met exactly by clipping the result into the
+    box; only the others (collision rows) are general inequalities. The preconditioner
+    is computed at the first solve and kept.
+    """
+
+    name = "hqp"
+
+    def __init__(
+        self,
+        regularization: float = 1e-9,
+        eps_abs: float = 1e-8,
+        max_iter: int = 30,
+        primal_infeasibility_solving: bool = True,
+    ):
+        if not (np.isfinite(regularization) and regularization > 0):
+            raise InvalidValue(f"regularization must be > 0, got {regularization}")
+        self.primal_infeasibility_solving = bool(primal_infeasibility_solving)
+        self.regularization = float(regularization)
+        self.eps_abs = float(eps_abs)
+        self.max_iter = int(max_iter)
+        self._qps: list = []
+        self._dims: list[tuple[int, int, int, bool] | None] = []
+        self._split_labels: tuple[str, ...] | None = None
+        self._n_rows = -1
+        self._reg: Vec = np.zeros((0, 0))
+
+    def reset(self) -> None:
+        self._qps, self._dims = [], []
+        self._split_labels = None
+        self._n_rows = -1
+
+    @staticmethod
+    def _violation(rows: LimitRows, x: Vec, tol: float = 1e-6) -> float:
+        """Largest violation at x of a limit row, beyond tol (1 + |h|); 0 when within."""
+        if not rows.size:
+            return 0.0
+        excess = rows.G @ x - rows.h - tol * (1.0 + np.abs(rows.h))
+        return max(0.0, float(np.max(excess)))
+
+    def _split(self, rows: LimitRows, n: int) -> tuple[Vec, Vec, Vec, Vec]:
+        """(C, u, l_box, u_box): general rows C x <= u and box bounds from single-entry rows.
+
+        Only coordinate limits (constant G rows: joint position, velocity, insertion) become
+        box bounds; collision rows n^T J change with q, so they stay general rows even when
+        they happen to have one nonzero entry (geometry on the first joint). The row
+        classification is cached per label tuple; coefficients and right-hand sides are
+        read every call. Each bound goes to its variable through a padded index table
+        (variable x its bounding rows, padding -> +-inf), so the tightest bound per
+        variable is one gather and one min / max."""
+        coef = None
+        if rows.labels is self._split_labels and rows.size == self._n_rows:
+            coef = rows.G[self._single, self._cols]
+            if not np.array_equal(coef > 0, self._pos):  # a coefficient changed sign
+                coef = None
+        if coef is None:
+            G = rows.G
+            nnz = np.count_nonzero(G, axis=1)
+            coordinate = np.array(
+                [not lab.startswith("collision:") for lab in rows.labels], dtype=bool
+            )
+            box = (nnz == 1) & coordinate
+            single = np.flatnonzero(box)
+            cols = np.argmax(G[single] != 0.0, axis=1)
+            coef = G[single, cols]
+            pos = coef > 0
+            self._single, self._cols, self._pos = single, cols, pos
+            self._general = np.flatnonzero(~box)
+            self._split_labels, self._n_rows = rows.labels, rows.size
+            pad = single.size  # index of the +-inf appended to the bounds
+            self._upper_idx = scatter_table(cols, pos, n, pad)
+            self._lower_idx = scatter_table(cols, ~pos, n, pad)
+        bound = rows.h[self._single] / coef
+        u_box = np.append(bound, np.inf)[self._upper_idx].min(axis=1)
+        l_box = np.append(bound, -np.inf)[self._lower_idx].max(axis=1)
+        return rows.G[self._general], rows.h[self._general], l_box, u_box
+
+    def _qp(self, k: int, n: int, n_eq: int, n_in: int, box: bool = True):
+        dims = (n, n_eq, n_in, box)
+        if k < len(self._qps) and self._dims[k] == dims:
+            return self._qps[k], True
+        qp = _PQP.dense.QP(n, n_eq, n_in, box)
+        s = qp.settings
+        s.eps_abs = self.eps_abs
+        s.eps_rel = 0.0
+        s.max_iter = self.max_iter
+        s.max_iter_in = self.max_iter  # bounds the inner (semi-smooth Newton) iterations too
+        s.primal_infeasibility_solving = self.primal_infeasibility_solving
+        s.initial_guess = _PQP.InitialGuess.NO_INITIAL_GUESS
+        while len(self._qps) <= k:  # a slot per level (reduced levels may need none)
+            self._qps.append(None)
+            self._dims.append(None)
+        self._qps[k], self._dims[k] = qp, dims
+        return qp, False
+
+    def _first_level(self, J: Vec, v: Vec, rows: LimitRows, n: int) -> tuple[Vec, str]:
+        """Level 1 on all n variables: the unconstrained minimiser when it meets every
+        limit (then it is the QP's optimum), else ProxQP (box + general rows, warm start)."""
+        # objective scaled by c = 1 / max(1, largest squared row norm): same minimiser,
+        # but ProxQP's absolute dual tolerance then means the same at every level
+        c = 1.0 / max(1.0, float(np.square(J).sum(axis=1).max()))
+        # x = (c J^T J + reg I)^-1 c J^T v = J^T (J J^T + (reg / c) I)^-1 v (m x m, SPD)
+        M = J @ J.T
+        M.flat[:: M.shape[0] + 1] += self.regularization / c
+        _, w, info = lapack.dposv(M, v)
+        if info == 0:
+            x = J.T @ w
+            if math.isfinite(x.sum()) and (not rows.size or np.all(rows.G @ x <= rows.h)):
+                return x, "solved"
+        C, u, l_box, u_box = self._split(rows, n)
+        n_in = u.shape[0]
+        if self._reg.shape[0] != n:
+            self._reg = self.regularization * np.eye(n)
+        H = c * (J.T @ J) + self._reg
+        g = -c * (J.T @ v)
+        qp, warm = self._qp(0, n, 0, n_in)
+        Cq, lq, uq = (C, np.full(n_in, -np.inf), u) if n_in else (None, None, None)
+        if warm:
+            qp.update(
+                H=H, g=g, C=Cq, l=lq, u=uq, l_box=l_box, u_box=u_box, update_preconditioner=False
+            )
+        else:
+            qp.init(H, g, None, None, Cq, lq, uq, l_box, u_box)
+        qp.solve()
+        # from the second solve on, start from the previous tick's primal-dual solution
+        qp.settings.initial_guess = _PQP.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        res = qp.results
+        x = np.array(res.x, dtype=float)  # a copy: res.x views ProxQP's buffer
+        code = res.info.status
+        if x.shape != (n,) or not math.isfinite(x.sum()):
+            return np.zeros(n), "failed"
+        if np.all(l_box <= u_box):  # exact on the box rows (ProxQP meets them to eps_abs)
+            x = np.minimum(np.maximum(x, l_box), u_box)
+        st = _STATUS.get(code) or str(code)
+        if st != "solved" and self._violation(rows, x) > self._violation(rows, np.zeros(n)):
+            # unconverged (or infeasible limits) and worse on the limits than standing
+            # still: stand still
+            return np.zeros(n), f"{st}:previous_level_kept"
+        return x, st
+
+    def _reduced_level(
+        self, k: int, J: Vec, v: Vec, rows: LimitRows, x: Vec, Z: Vec
+    ) -> tuple[Vec, str]:
+        """Level k >= 2 on x = x* + Z y: the best y within the limits (see the class doc)."""
+        r = Z.shape[1]
+        if r == 0:  # the higher levels fix every variable: x* is this level's optimum
+            return x, "solved"
+        c = 1.0 / max(1.0, float(np.square(J).sum(axis=1).max()))
+        JZ = J @ Z
+        H = c * (JZ.T @ JZ)
+        H.flat[:: r + 1] += self.regularization
+        g = -c * (JZ.T @ (v - J @ x)) + self.regularization * (Z.T @ x)
+        # the unconstrained minimiser is the optimum whenever it meets every limit
+        x_free = x - Z @ solve_small(H, g)
+        if not rows.size or np.all(rows.G @ x_free <= rows.h):
+            return x_free, "solved"
+        G = rows.G
+        CZ = G @ Z
+        d = np.maximum(rows.h - G @ x, 0.0)  # x* feasible: rows violated at x* get no worse
+        # rows constant on the feasible set (G_i Z = 0, e.g. padding) cannot change
+        live = np.square(CZ).sum(axis=1) > 1e-24 * (1.0 + np.square(G).sum(axis=1))
+        CZ, d = CZ[live], d[live]
+        if r == 1:
+            y = qp_1d(H, g, CZ, d)
+        elif r == 2:
+            y = qp_2d(H, g, CZ, d)
+        else:
+            return self._reduced_proxqp(k, H, g, CZ, d, rows, x, Z)
+        return x + Z @ y, "solved"
+
+    def _reduced_proxqp(self, k, H, g, CZ, d, rows, x, Z) -> tuple[Vec, str]:
+        """A reduced level with 3 or more free directions: ProxQP (cold, preconditioned)."""
+        r, m = Z.shape[1], d.shape[0]
+        qp, _ = self._qp(k, r, 0, m, box=False)
+        qp.settings.initial_guess = _PQP.InitialGuess.NO_INITIAL_GUESS
+        if m:
+            qp.init(H, g, None, None, CZ, np.full(m, -np.inf), d)
+        else:
+            qp.init(H, g, None, None, None, None, None)
+        qp.solve()
+        res = qp.results
+        y = np.asarray(res.x, dtype=float)
+        code = res.info.status
+        st = _STATUS.get(code) or str(code)
+        if y.shape != (r,) or not math.isfinite(y.sum()):
+            return x, "failed"
+        x_new = x + Z @ y
+        if st != "solved" and self._violation(rows, x_new) > self._violation(rows, x):
+            # unconverged and worse on the limits than the higher level's point: keep it
+            return x, f"{st}:previous_level_kept"
+        return x_new, st
+
+    def solve_problem(self, problem: HierarchyProblem) -> Solution:
+        t0 = time.perf_counter()
+        n = problem.n
+        rows = problem.limits
+        Js, vs = problem.jacobians, problem.velocities
+        x, st = self._first_level(Js[0], vs[0], rows, n)
+        status = [st]
+        Z: Vec | None = None  # orthonormal basis of the higher levels' null space
+        above = Js[0] if st != "failed" else None  # the last level that binds the next one
+        for k in range(1, len(Js)):
+            if above is not None:
+                Z = null_basis(above, Z, n)
+            elif Z is None:
+                Z = np.eye(n)
+            x_k, st = self._reduced_level(k, Js[k], vs[k], rows, x, Z)
+            above = Js[k]
+            if not math.isfinite(x_k.sum()):
+                # a non-finite task: this level is dropped (its point is the one above) and
+                # binds nothing below
+                x_k, st, above = x, "failed", None
+            x = x_k
+            status.append(st)
+        return Solution(
+            x,
+            level_residuals(problem, x),
+            active_rows(rows, x, rows.G @ x if rows.size else None),
+            tuple(status),
+            time.perf_counter() - t0,
+        )

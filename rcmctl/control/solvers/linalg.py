@@ -1,0 +1,142 @@
+"""Small dense linear-algebra kernels of the solvers (exact, closed form where cheaper)."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import lapack
+
+Vec = NDArray[np.float64]
+
+
+def eigh(M: Vec) -> tuple[Vec, Vec]:
+    """Eigenvalues (ascending) and eigenvectors of a small symmetric matrix: LAPACK dsyevd
+    directly (a third of numpy.linalg.eigh's time at 6 x 6), numpy's eigh if it fails."""
+    w, U, info = lapack.dsyevd(M)
+    if info != 0:
+        return np.linalg.eigh(M)
+    return w, U
+
+
+def damped_pinv(A: Vec, damping: float, threshold: float, rank_tol: float = 1e-7):
+    """Damped pseudo-inverse A^# (n, m) and an orthonormal basis V_r (n, r) of A's row space.
+
+    Singular-value-dependent damping (Maciejewski & Klein): with A = U S V^T,
+    A^# = V diag(s / (s^2 + mu^2)) U^T, mu^2 = damping^2 (1 - (s / threshold)^2) for
+    s < threshold, 0 above; singular values below rank_tol * max(1, s_max) are dropped.
+    Computed from the symmetric eigen-decomposition A A^T = U S^2 U^T (`eigh`; m <= 7
+    rows: cheaper than an SVD), with V_r = A^T U_r / s_r and
+    A^# = A^T U diag(1 / (s^2 + mu^2)) U^T.
+    """
+    m = A.shape[0]
+    if m == 1:  # one row: closed form
+        a = A[0]
+        s2 = float(a @ a)
+        s_ = np.sqrt(s2)
+        if s_ <= rank_tol:
+            return np.zeros((A.shape[1], 1)), np.zeros((A.shape[1], 0))
+        mu2 = damping**2 * (1.0 - (s_ / threshold) ** 2) if s_ < threshold else 0.0
+        return (a / (s2 + mu2))[:, None], (a / s_)[:, None]
+    s2, U = eigh(A @ A.T)
+    AtU = A.T @ U
+    if s2[0] >= threshold**2 and s2[0] > rank_tol**2 * max(1.0, float(s2[-1])):
+        # full rank, every singular value above the threshold: no damping, nothing dropped
+        # (the general expressions below reduce to these)
+        return (AtU * (1.0 / s2)) @ U.T, AtU / np.sqrt(s2)
+    keep = s2 > rank_tol**2 * max(1.0, float(s2[-1]))
+    s2 = np.where(keep, s2, 0.0)
+    mu2 = damping**2 * np.maximum(1.0 - s2 / threshold**2, 0.0)  # 0 for s >= threshold
+    inv = keep / (s2 + mu2 + ~keep)
+    return (AtU * inv) @ U.T, AtU[:, keep] / np.sqrt(s2[keep])
+
+
+def null_basis(J: Vec, Z: Vec | None, n: int, rank_tol: float = 1e-7) -> Vec:
+    """Orthonormal basis (n, r) of the null space of J within span(Z) (Z None: R^n).
+
+    From the eigen-decomposition of (J Z)^T (J Z); directions whose singular value is
+    below rank_tol * max(1, s_max) count as null (the damped pseudo-inverse's rank rule).
+    """
+    B = J if Z is None else J @ Z
+    r_in = B.shape[1]
+    if r_in == 0:
+        return np.zeros((n, 0)) if Z is None else Z
+    w, W = eigh(B.T @ B)  # ascending: the null directions come first
+    k = int(np.searchsorted(w, rank_tol**2 * max(1.0, float(w[-1])), side="right"))
+    W = W[:, :k]
+    return W if Z is None else Z @ W
+
+
+def solve_small(H: Vec, b: Vec) -> Vec:
+    """H^-1 b for a small SPD H: closed form for 1 x 1 and 2 x 2 (numpy's solve costs
+    more than the arithmetic there), LAPACK beyond."""
+    r = H.shape[0]
+    if r == 1:
+        return b / H[0, 0]
+    if r == 2:
+        (h00, h01), (h10, h11) = H.tolist()
+        b0, b1 = b.tolist()
+        det = h00 * h11 - h01 * h10
+        return np.array([(h11 * b0 - h01 * b1) / det, (h00 * b1 - h10 * b0) / det])
+    return np.linalg.solve(H, b)
+
+
+def qp_1d(H: Vec, g: Vec, C: Vec, d: Vec) -> Vec:
+    """argmin 1/2 H y^2 + g y s.t. C y <= d (one variable, d >= 0): exact, closed form."""
+    y = -g[0] / H[0, 0]
+    if C.shape[0]:
+        c = C[:, 0]  # no zero entries (the caller drops rows with G_i Z = 0)
+        ratio = d / c
+        y = min(y, float(np.min(ratio, where=c > 0, initial=np.inf)))
+        y = max(y, float(np.max(ratio, where=c < 0, initial=-np.inf)))
+    return np.array([y])
+
+
+def qp_2d(H: Vec, g: Vec, C: Vec, d: Vec, tol: float = 1e-12) -> Vec:
+    """argmin 1/2 y^T H y + g^T y s.t. C y <= d (two variables, H > 0, d >= 0): exact.
+
+    The unconstrained minimiser y0 if it is feasible. Otherwise some row active at the
+    optimum is violated by y0 (were all of them met at y0, the segment from the optimum
+    toward y0 would be a feasible descent direction), so the optimum is the best of the
+    1-D optima on the lines C_i y = d_i of the rows y0 violates, each within the other
+    rows; y = 0 is feasible (d >= 0), the fallback if rounding leaves no candidate.
+    """
+    y0 = -solve_small(H, g)
+    if not C.shape[0]:
+        return y0
+    excess = C @ y0 - (1.0 + tol) * d  # d >= 0
+    lines = np.flatnonzero(excess > tol)
+    if not lines.size:
+        return y0
+    Ci, di = C[lines], d[lines]
+    norm = np.sqrt(np.square(Ci).sum(axis=1))
+    P = Ci * (di / np.square(norm))[:, None]  # a point of each line C_i y = d_i
+    U = Ci[:, ::-1] * (np.array([-1.0, 1.0]) / norm[:, None])  # its unit direction
+    a = ((U @ H) * U).sum(axis=1)
+    t = -((P @ H + g) * U).sum(axis=1) / a  # each line's unconstrained optimum
+    slack = d[:, None] - C @ P.T  # [j, i]: row j along line i is  CU[j, i] t <= slack[j, i]
+    CU = C @ U.T
+    scale = tol * np.sqrt(np.square(C).sum(axis=1))[:, None]
+    up, down = CU > scale, CU < -scale
+    ratio = slack / np.where(up | down, CU, 1.0)
+    hi = np.min(ratio, axis=0, where=up, initial=np.inf)
+    lo = np.max(ratio, axis=0, where=down, initial=-np.inf)
+    # rows parallel to a line hold along all of it or nowhere on it
+    parallel_ok = np.all((slack >= -tol * (1.0 + d)[:, None]) | up | down, axis=0)
+    Y = P + np.minimum(np.maximum(t, lo), hi)[:, None] * U
+    f = 0.5 * ((Y @ H) * Y).sum(axis=1) + Y @ g
+    f[(lo > hi + tol) | ~parallel_ok] = np.inf
+    best = int(np.argmin(f))
+    return Y[best] if np.isfinite(f[best]) else np.zeros(2)
+
+
+def scatter_table(cols: NDArray[np.intp], use: NDArray[np.bool_], n: int, pad: int):
+    """(n, k) index table: row j lists the entries i with use[i] and cols[i] == j, padded
+    with `pad` (k = the most entries of one variable, at least 1)."""
+    per_var: list[list[int]] = [[] for _ in range(n)]
+    for i in np.flatnonzero(use):
+        per_var[int(cols[i])].append(int(i))
+    width = max(1, max(len(r) for r in per_var))
+    table = np.full((n, width), pad, dtype=np.intp)
+    for j, r in enumerate(per_var):
+        table[j, : len(r)] = r
+    return table
