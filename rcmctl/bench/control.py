@@ -24,7 +24,7 @@ import time
 
 import numpy as np
 
-from rcmctl.bench import report
+from rcmctl.bench.timing import report
 from rcmctl.control.controller import ControllerConfig, LaparoscopeController, Target
 from rcmctl.problem import Problem
 

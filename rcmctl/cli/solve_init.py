@@ -5,16 +5,17 @@ from __future__ import annotations
 import argparse
 import copy
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from rcmctl._json import dumps, finite
 from rcmctl.errors import InvalidValue, ProblemError
-from rcmctl.initconf import InitConfig, InitResult, solve_initial_configuration
-from rcmctl.kinematics.rcm import RcmKinematics
-from rcmctl.kinematics.robot import Robot
-from rcmctl.problem import Problem, read_problem_file
+
+if TYPE_CHECKING:
+    from rcmctl.initconf import InitConfig, InitResult
+    from rcmctl.kinematics.robot import Robot
+    from rcmctl.problem import Problem
 
 DEFAULT_INSERTION = 0.10  # [m] trocar placed this far from the tip when --trocar is omitted
 
@@ -76,6 +77,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def problem_from_args(args: argparse.Namespace) -> Problem:
     """A validated Problem from --problem and/or --urdf plus the override flags."""
+    from rcmctl.problem import Problem, read_problem_file
+
     if (args.problem is None) == (args.urdf is None):
         raise ProblemError("give exactly one of --problem FILE or --urdf PATH")
     if args.problem is not None:
@@ -127,6 +130,9 @@ def _fill_defaults(data: dict[str, Any]) -> None:
     The robot and scope are built by `Problem` itself (offsets and limit overrides
     included), from the data with provisional q0 and trocar values.
     """
+    from rcmctl.kinematics.rcm import RcmKinematics
+    from rcmctl.problem import Problem
+
     provisional = copy.deepcopy(data)
     provisional.setdefault("initial", {}).setdefault("q0", [0.0])
     provisional.setdefault("trocar", {}).setdefault("position", [0.0, 0.0, 0.0])
@@ -146,6 +152,8 @@ def _fill_defaults(data: dict[str, Any]) -> None:
 
 
 def config_from_problem(problem: Problem) -> InitConfig:
+    from rcmctl.initconf import InitConfig
+
     return InitConfig(
         w_kappa=problem.weights["w_kappa"],
         w_m=problem.weights["w_m"],
@@ -267,6 +275,8 @@ def plot_landscape(result: InitResult, path: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rcmctl.initconf import solve_initial_configuration
+
     problem = problem_from_args(args)
     kin = problem.kinematics()
     result = solve_initial_configuration(

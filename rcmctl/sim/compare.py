@@ -19,7 +19,6 @@ recompute them from the .npz files (RCM error from the joint logs through
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
 import subprocess
@@ -39,7 +38,7 @@ from rcmctl.sim.metrics import episode_summary
 from rcmctl.sim.oracle import OracleConfig, OraclePerception
 from rcmctl.sim.runner import ClosedLoopMethod, run_episode
 from rcmctl.sim.scenarios import SCENARIOS, make_scenario
-from rcmctl.sim.scene import Scene, SceneConfig, ServoConfig
+from rcmctl.sim.scene import Scene, SceneConfig
 
 METHODS = ("pinv", "hqp", "placo")
 
@@ -356,93 +355,3 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         "",
     ]
     return "\n".join(lines)
-
-
-def main(args: argparse.Namespace) -> int:
-    """Entry point of `rcmctl compare` (arguments from rcmctl.cli)."""
-    problem = with_position_limits(Problem.load(args.problem), args.position_limit)
-    if not (args.duration > 0):
-        raise SimError(f"--duration must be > 0 [s], got {args.duration}")
-    settings = CompareSettings(
-        scenarios=parse_scenarios(args.scenario),
-        methods=parse_methods(args.methods),
-        seed=int(args.seed),
-        duration=float(args.duration),
-        camera_rate=float(args.camera_rate),
-        oracle=OracleConfig(
-            pixel_std=args.pixel_std,
-            dropout_rate=args.dropout_rate,
-            dropout_length=args.dropout_length,
-            latency_frames=args.latency_frames,
-        ),
-        scene=SceneConfig(servo=ServoConfig(bandwidth_hz=args.servo_bandwidth)),
-    )
-    command = " ".join(
-        [
-            "rcmctl compare",
-            f"--problem {args.problem}",
-            f"--scenario {args.scenario}",
-            f"--methods {args.methods}",
-            f"--seed {args.seed}",
-            f"--duration {args.duration:g}",
-            f"--camera-rate {args.camera_rate:g}",
-            *(f"--position-limit {x}" for x in args.position_limit),
-            f"--pixel-std {args.pixel_std:g}",
-            f"--dropout-rate {args.dropout_rate:g}",
-            f"--dropout-length {args.dropout_length:g}",
-            f"--latency-frames {args.latency_frames}",
-            f"--servo-bandwidth {args.servo_bandwidth:g}",
-            f"--out {args.out}",
-        ]
-    )
-    summary = run_compare(problem, settings, args.out, progress=print, command=command)
-    print(summary_table(summary), end="")
-    print(f"wrote {Path(args.out) / 'summary.json'} and {len(summary['plots'])} plots")
-    return 0
-
-
-def track_main(args: argparse.Namespace) -> int:
-    """Entry point of `rcmctl track`: one closed-loop run recorded as a video."""
-    from rcmctl.sim.video import VideoRecorder
-
-    problem = with_position_limits(Problem.load(args.problem), args.position_limit)
-    if args.scenario not in SCENARIOS:
-        raise SimError(f"unknown scenario {args.scenario!r}; expected one of {list(SCENARIOS)}")
-    if not (args.duration > 0):
-        raise SimError(f"--duration must be > 0 [s], got {args.duration}")
-    scene = Scene(problem, SceneConfig(servo=ServoConfig(bandwidth_hz=args.servo_bandwidth)))
-    dt = float(scene.model.opt.timestep)
-    scenario = make_scenario(
-        args.scenario, scene.anatomy, seed=int(args.seed), duration=float(args.duration)
-    )
-    method = make_method(args.method, problem, dt)
-    oracle = OraclePerception(
-        scene.intrinsics, seed=int(args.seed), working_distance=scene.config.working_distance
-    )
-    with VideoRecorder(
-        scene,
-        args.video,
-        fps=args.camera_rate,
-        width=args.width,
-        height=args.height,
-        label=f"{args.method} {args.scenario}",
-    ) as video:
-        log = run_episode(
-            scene,
-            scenario,
-            method,
-            oracle,
-            method_name=args.method,
-            camera_rate=args.camera_rate,
-            on_frame=video,
-        )
-    if args.log:
-        log.save(args.log)
-    s = episode_summary(log, scene.kin)
-    print(
-        f"{args.scenario} {args.method}: RCM max {s['rcm_max_mm']:.3f} mm, center mean "
-        f"{s['center_mean_px']:.1f} px, final {s['center_final_px']:.1f} px, IoU "
-        f"{s['iou_mean']:.3f}, smoothness {s['smoothness_mm']:.4f} mm"
-    )
-    print(f"wrote {video.frames} frames to {args.video}")
-    return 0

@@ -1,0 +1,98 @@
+"""`rcmctl compare`: pinv vs hqp vs PlaCo on identical MuJoCo closed-loop scenarios."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from rcmctl.errors import SimError
+
+SCENARIO_NAMES = (
+    "trajectory_following, target_reaching, tissue_manipulation, bleeding, depth_change"
+)
+
+
+def add_episode_arguments(p: argparse.ArgumentParser, duration_help: str, rate_help: str) -> None:
+    """The flags `compare` and `track` share: problem, seed, duration, rates, limits."""
+    p.add_argument("--problem", default="panda", help="problem TOML file or bundled name")
+    p.add_argument("--seed", type=int, default=0, help="scenario and perception seed")
+    p.add_argument("--duration", type=float, default=10.0, help=duration_help)
+    p.add_argument("--camera-rate", type=float, default=30.0, help=rate_help)
+    p.add_argument("--servo-bandwidth", type=float, default=20.0, help="joint servo bandwidth [Hz]")
+    p.add_argument(
+        "--position-limit",
+        action="append",
+        default=[],
+        metavar="JOINT=LO,HI",
+        help="override a joint's position limits [rad] (repeatable)",
+    )
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="all", help=f"'all' or comma-separated: {SCENARIO_NAMES}")
+    p.add_argument("--methods", default="pinv,hqp,placo", help="comma-separated: pinv, hqp, placo")
+    add_episode_arguments(p, "seconds per scenario", "camera frames per second")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--pixel-std", type=float, default=1.5, help="oracle pixel noise std [px]")
+    p.add_argument(
+        "--dropout-rate", type=float, default=0.02, help="oracle: P(a dropout burst starts)"
+    )
+    p.add_argument(
+        "--dropout-length", type=float, default=3.0, help="oracle: mean burst length [frames]"
+    )
+    p.add_argument("--latency-frames", type=int, default=0, help="oracle latency [frames]")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of `rcmctl compare`."""
+    from rcmctl.problem import Problem
+    from rcmctl.sim.compare import (
+        CompareSettings,
+        parse_methods,
+        parse_scenarios,
+        run_compare,
+        summary_table,
+        with_position_limits,
+    )
+    from rcmctl.sim.oracle import OracleConfig
+    from rcmctl.sim.scene import SceneConfig, ServoConfig
+
+    problem = with_position_limits(Problem.load(args.problem), args.position_limit)
+    if not (args.duration > 0):
+        raise SimError(f"--duration must be > 0 [s], got {args.duration}")
+    settings = CompareSettings(
+        scenarios=parse_scenarios(args.scenario),
+        methods=parse_methods(args.methods),
+        seed=int(args.seed),
+        duration=float(args.duration),
+        camera_rate=float(args.camera_rate),
+        oracle=OracleConfig(
+            pixel_std=args.pixel_std,
+            dropout_rate=args.dropout_rate,
+            dropout_length=args.dropout_length,
+            latency_frames=args.latency_frames,
+        ),
+        scene=SceneConfig(servo=ServoConfig(bandwidth_hz=args.servo_bandwidth)),
+    )
+    command = " ".join(
+        [
+            "rcmctl compare",
+            f"--problem {args.problem}",
+            f"--scenario {args.scenario}",
+            f"--methods {args.methods}",
+            f"--seed {args.seed}",
+            f"--duration {args.duration:g}",
+            f"--camera-rate {args.camera_rate:g}",
+            *(f"--position-limit {x}" for x in args.position_limit),
+            f"--pixel-std {args.pixel_std:g}",
+            f"--dropout-rate {args.dropout_rate:g}",
+            f"--dropout-length {args.dropout_length:g}",
+            f"--latency-frames {args.latency_frames}",
+            f"--servo-bandwidth {args.servo_bandwidth:g}",
+            f"--out {args.out}",
+        ]
+    )
+    summary = run_compare(problem, settings, args.out, progress=print, command=command)
+    print(summary_table(summary), end="")
+    print(f"wrote {Path(args.out) / 'summary.json'} and {len(summary['plots'])} plots")
+    return 0

@@ -1,0 +1,72 @@
+"""`rcmctl track`: one MuJoCo closed-loop run recorded as a laparoscope video."""
+
+from __future__ import annotations
+
+import argparse
+
+from rcmctl.cli.compare import SCENARIO_NAMES, add_episode_arguments
+from rcmctl.errors import SimError
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", default="trajectory_following", help=SCENARIO_NAMES)
+    p.add_argument("--method", default="hqp", choices=["pinv", "hqp", "placo"])
+    p.add_argument("--video", required=True, help="output video file (.mp4, mp4v codec)")
+    add_episode_arguments(p, "seconds", "camera (and video) fps")
+    p.add_argument("--width", type=int, default=320, help="video width [px]")
+    p.add_argument("--height", type=int, default=240, help="video height [px]")
+    p.add_argument("--log", default=None, help="also save the episode log (.npz)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of `rcmctl track`: one closed-loop run recorded as a video."""
+    from rcmctl.problem import Problem
+    from rcmctl.sim.compare import make_method, with_position_limits
+    from rcmctl.sim.metrics import episode_summary
+    from rcmctl.sim.oracle import OraclePerception
+    from rcmctl.sim.runner import run_episode
+    from rcmctl.sim.scenarios import SCENARIOS, make_scenario
+    from rcmctl.sim.scene import Scene, SceneConfig, ServoConfig
+    from rcmctl.sim.video import VideoRecorder
+
+    problem = with_position_limits(Problem.load(args.problem), args.position_limit)
+    if args.scenario not in SCENARIOS:
+        raise SimError(f"unknown scenario {args.scenario!r}; expected one of {list(SCENARIOS)}")
+    if not (args.duration > 0):
+        raise SimError(f"--duration must be > 0 [s], got {args.duration}")
+    scene = Scene(problem, SceneConfig(servo=ServoConfig(bandwidth_hz=args.servo_bandwidth)))
+    dt = float(scene.model.opt.timestep)
+    scenario = make_scenario(
+        args.scenario, scene.anatomy, seed=int(args.seed), duration=float(args.duration)
+    )
+    method = make_method(args.method, problem, dt)
+    oracle = OraclePerception(
+        scene.intrinsics, seed=int(args.seed), working_distance=scene.config.working_distance
+    )
+    with VideoRecorder(
+        scene,
+        args.video,
+        fps=args.camera_rate,
+        width=args.width,
+        height=args.height,
+        label=f"{args.method} {args.scenario}",
+    ) as video:
+        log = run_episode(
+            scene,
+            scenario,
+            method,
+            oracle,
+            method_name=args.method,
+            camera_rate=args.camera_rate,
+            on_frame=video,
+        )
+    if args.log:
+        log.save(args.log)
+    s = episode_summary(log, scene.kin)
+    print(
+        f"{args.scenario} {args.method}: RCM max {s['rcm_max_mm']:.3f} mm, center mean "
+        f"{s['center_mean_px']:.1f} px, final {s['center_final_px']:.1f} px, IoU "
+        f"{s['iou_mean']:.3f}, smoothness {s['smoothness_mm']:.4f} mm"
+    )
+    print(f"wrote {video.frames} frames to {args.video}")
+    return 0
