@@ -2,6 +2,10 @@
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
+# The torch requirement installed before the project. The default is the CPU wheel; on a GPU
+# machine pass a CUDA build, e.g. `make test TORCH=torch==2.13.0 TORCH_INDEX=--index-url=URL`.
+TORCH ?= torch==2.13.0
+TORCH_INDEX ?=
 STAMP := $(VENV)/.installed
 
 export MUJOCO_GL ?= egl
@@ -9,12 +13,12 @@ export HF_HUB_OFFLINE := 1
 
 .PHONY: demo test test-all lint bench venv clean
 
-# Re-install when pyproject.toml is newer than the stamp (i.e. it changed).
-$(STAMP): pyproject.toml
+# Re-install when pyproject.toml or setup.py is newer than the stamp (i.e. it changed).
+$(STAMP): pyproject.toml setup.py
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	# torch first, pinned: the CPU wheel on this machine's disk; a bare range would pull a CUDA build.
-	$(PY) -m pip install --quiet torch==2.13.0
+	# torch first, pinned (TORCH): a bare range would pull a multi-GB CUDA build.
+	$(PY) -m pip install --quiet $(TORCH_INDEX) "$(TORCH)"
 	$(PY) -m pip install --quiet -e ".[all]"
 	touch $(STAMP)
 
@@ -26,8 +30,9 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q
 
+# also the slow end-to-end tests, among them the wheel installed into a fresh venv
 test-all: $(STAMP)
-	$(PY) -m pytest -q -m ""
+	TORCH="$(TORCH)" $(PY) -m pytest -q -m ""
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check rcmctl perception tests

@@ -23,7 +23,15 @@ from rcmctl.kinematics.rcm import RcmKinematics
 from rcmctl.kinematics.robot import Robot, load_robot
 from rcmctl.kinematics.tool import Laparoscope
 
-PROBLEMS_DIR = Path(__file__).resolve().parent.parent / "problems"
+
+def _problems_dir() -> Path:
+    """The bundled problem files: inside the installed wheel (rcmctl/_problems, mapped from
+    the top-level problems/ at build time) or, in a source checkout, problems/ itself."""
+    installed = Path(__file__).resolve().parent / "_problems"
+    return installed if installed.is_dir() else Path(__file__).resolve().parent.parent / "problems"
+
+
+PROBLEMS_DIR = _problems_dir()
 
 _REQUIRED = object()
 

@@ -16,6 +16,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--width", type=int, default=320, help="video width [px]")
     p.add_argument("--height", type=int, default=240, help="video height [px]")
     p.add_argument("--log", default=None, help="also save the episode log (.npz)")
+    p.add_argument(
+        "--snapshot", default=None, metavar="PNG", help="also save the last video frame as an image"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -60,6 +63,8 @@ def run(args: argparse.Namespace) -> int:
             camera_rate=args.camera_rate,
             on_frame=video,
         )
+        if args.snapshot:
+            video.save_last_frame(args.snapshot)
     if args.log:
         log.save(args.log)
     s = episode_summary(log, scene.kin)

@@ -61,6 +61,7 @@ class VideoRecorder:
             self.renderer.close()
             raise SimError(f"cannot open {str(self.path)!r} for writing an mp4v video")
         self.frames = 0
+        self.last_frame: np.ndarray | None = None  # (h, w, 3) BGR, as written
 
     def __call__(self, scene: Scene, world: WorldState, obs: Observation, frame: int) -> None:
         cv2 = self._cv2
@@ -104,7 +105,19 @@ class VideoRecorder:
             text += f" [{obs.reason}]"
         cv2.putText(img, text, (4, h - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.33, white, 1, cv2.LINE_AA)
         self._writer.write(img)
+        self.last_frame = img
         self.frames += 1
+
+    def save_last_frame(self, path: str | Path) -> None:
+        """Write the last frame as an image (PNG, JPEG, ... by suffix): to a temporary name
+        beside `path`, then renamed, so an existing file is replaced only by a whole one."""
+        if self.last_frame is None:
+            raise SimError("no frame was recorded: nothing to save")
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
+        if not self._cv2.imwrite(str(tmp), self.last_frame):
+            raise SimError(f"cannot write an image to {str(path)!r} (suffix {path.suffix!r})")
+        tmp.replace(path)
 
     def close(self) -> None:
         self._writer.release()

@@ -1,0 +1,1 @@
+"""Training and evaluation data: synthetic videos, the SurgAtt layout, array datasets."""
