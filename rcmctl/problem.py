@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from rcmctl.errors import ProblemError
+from rcmctl.errors import InfeasibleProblem, ProblemError
 from rcmctl.kinematics.camera import Intrinsics
 from rcmctl.kinematics.obstacles import SHAPE_SIZES, Obstacle
 from rcmctl.kinematics.rcm import RcmKinematics
@@ -34,6 +34,9 @@ def _problems_dir() -> Path:
 PROBLEMS_DIR = _problems_dir()
 
 _REQUIRED = object()
+# [rad or m] |q0_i| beyond this is no joint value (sin/cos of 1e300 are noise), whatever the
+# joint's limits: refused at load, before any kinematics is evaluated
+MAX_JOINT_VALUE = 1e3
 
 
 def _number(v: Any) -> bool:
@@ -203,6 +206,15 @@ class Problem:
                 f"{where}scope.angle_deg: expected |angle| < 90, "
                 f"got {sections['scope']['angle_deg']}"
             )
+        hfov = sections["camera"]["hfov_deg"]
+        if not 0.0 < hfov < 180.0:
+            raise ProblemError(f"{where}camera.hfov_deg: expected a number in (0, 180), got {hfov}")
+        for i, x in enumerate(sections["initial"]["q0"]):
+            if abs(x) > MAX_JOINT_VALUE:
+                raise ProblemError(
+                    f"{where}initial.q0[{i}]: expected a joint value within "
+                    f"+-{MAX_JOINT_VALUE:g} (rad or m), got {x!r}"
+                )
         obstacles = tuple(_obstacle(where, i, o) for i, o in enumerate(_obstacle_list(where, data)))
         return cls(
             name=sections[""]["name"],
@@ -258,6 +270,26 @@ class Problem:
 
     def q0_configuration(self, robot: Robot) -> np.ndarray:
         return robot.configuration(self.q0)
+
+    def q0_limit_violations(self, robot: Robot) -> list[str]:
+        """The joints whose q0 lies outside their position limits, as readable strings."""
+        return [str(v) for v in robot.limit_violations(self.q0_configuration(robot))]
+
+    def check_insertion(self, kin: RcmKinematics) -> None:
+        """Refuse (`InfeasibleProblem`) a q0 whose shaft meets the trocar outside the
+        insertion range [lambda_min, lambda_max]: no controller can start from there (e.g. a
+        scope so long that the trocar lies at its base). A q0 whose shaft misses the trocar
+        is left to the solver's own check, which names the distance."""
+        at = kin.lambda_at(self.q0_configuration(kin.robot), self.p_trocar)
+        if at.distance > 1e-3 or not np.isfinite(at.lam):
+            return
+        if not self.lambda_min <= at.lam <= self.lambda_max:
+            where = f"{self.source}: " if self.source else ""
+            raise InfeasibleProblem(
+                f"{where}at q0 the trocar meets the shaft at lambda = {at.lam:.6f} (insertion "
+                f"depth {at.insertion_depth * 1e3:.1f} mm of a {kin.scope.length:g} m scope), "
+                f"outside the insertion range [{self.lambda_min}, {self.lambda_max}]"
+            )
 
     def intrinsics(self) -> Intrinsics:
         c = self.camera_spec

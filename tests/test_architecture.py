@@ -19,6 +19,8 @@ LAYERS: dict[str, float] = {
     "errors": 0,
     "_validate": 0.5,  # imports errors
     "_json": 0.5,
+    "_io": 0.5,
+    "_progress": 0.5,
     "kinematics": 1,
     "control": 2,
     "initconf": 2,

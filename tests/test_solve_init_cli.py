@@ -123,7 +123,8 @@ def test_flags_override_the_problem_file(tmp_path: Path) -> None:
 
 def test_bad_input_exits_2_naming_the_value(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["solve-init", "--problem", "panda", "--q0", "0", "1"]) == EXIT_BAD_INPUT
-    assert "initial.q0 has 2 values" in capsys.readouterr().err
+    err = capsys.readouterr().err  # the flag is blamed, not the problem file's key
+    assert "--q0 has 2 values" in err and "panda.toml" not in err
     assert main(["solve-init", "--urdf", "panda", "--mount-frame", "tool0"]) == EXIT_BAD_INPUT
     assert "'tool0' not found" in capsys.readouterr().err
     assert main(["solve-init"]) == EXIT_BAD_INPUT

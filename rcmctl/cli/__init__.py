@@ -1,19 +1,21 @@
 """`rcmctl` command-line entry point.
 
-Exit codes: 0 success, 2 bad input (the message names the bad value), 3 no
-feasible result.
+Exit codes: 0 success, 2 bad input (the message names the bad value), 3 a well-formed
+problem with no feasible result, 130 interrupted (Ctrl-C; what was completed is kept),
+1 an internal error (a defect: one line, the traceback with RCMCTL_DEBUG=1).
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
 from rcmctl.errors import InfeasibleProblem, RcmctlError
 
-EXIT_OK, EXIT_BAD_INPUT, EXIT_INFEASIBLE = 0, 2, 3
+EXIT_OK, EXIT_INTERNAL, EXIT_BAD_INPUT, EXIT_INFEASIBLE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 
 # command -> (module in rcmctl.cli, help, description); a module has add_arguments(p) and
@@ -60,19 +62,35 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
-    func = args.func
+    args = parser.parse_args(argv)  # a bad flag value: argparse's message and exit 2
     try:
-        return func(args)
+        return args.func(args)
     except InfeasibleProblem as exc:
         print(f"rcmctl: infeasible: {exc}", file=sys.stderr)
         return EXIT_INFEASIBLE
     except RcmctlError as exc:
         print(f"rcmctl: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("rcmctl: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except BrokenPipeError:  # output piped into `head` and the like: not an error
         sys.stderr.close()
         return EXIT_OK
+    except OSError as exc:  # a file the library opened: disk full, permissions
+        where = f" {exc.filename!r}" if exc.filename else ""
+        print(f"rcmctl: error: cannot access{where}: {exc.strerror or exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except Exception as exc:
+        # a defect, not a user error: one line, and the traceback on request
+        if os.environ.get("RCMCTL_DEBUG"):
+            raise
+        print(
+            f"rcmctl: internal error ({type(exc).__name__}: {exc}); please report it, "
+            "with RCMCTL_DEBUG=1 set for the traceback",
+            file=sys.stderr,
+        )
+        return EXIT_INTERNAL
 
 
 if __name__ == "__main__":

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import platform
 
+from rcmctl.cli._types import int_at_least
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
@@ -13,7 +15,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--problem", default="panda", help="problem TOML file or bundled name")
     p.add_argument(
         "--repeat",
-        type=int,
+        type=int_at_least(1),
         default=None,
         help="timed runs (default 20000 kinematics, 5 solve-init, 5000 control ticks)",
     )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from rcmctl.cli._types import float_in, int_at_least, nonnegative_float, positive_float
 from rcmctl.errors import SimError
 
 SCENARIO_NAMES = (
@@ -15,10 +16,12 @@ SCENARIO_NAMES = (
 def add_episode_arguments(p: argparse.ArgumentParser, duration_help: str, rate_help: str) -> None:
     """The flags `compare` and `track` share: problem, seed, duration, rates, limits."""
     p.add_argument("--problem", default="panda", help="problem TOML file or bundled name")
-    p.add_argument("--seed", type=int, default=0, help="scenario and perception seed")
-    p.add_argument("--duration", type=float, default=10.0, help=duration_help)
-    p.add_argument("--camera-rate", type=float, default=30.0, help=rate_help)
-    p.add_argument("--servo-bandwidth", type=float, default=20.0, help="joint servo bandwidth [Hz]")
+    p.add_argument("--seed", type=int_at_least(0), default=0, help="scenario and perception seed")
+    p.add_argument("--duration", type=positive_float, default=10.0, help=duration_help)
+    p.add_argument("--camera-rate", type=positive_float, default=30.0, help=rate_help)
+    p.add_argument(
+        "--servo-bandwidth", type=positive_float, default=20.0, help="joint servo bandwidth [Hz]"
+    )
     p.add_argument(
         "--position-limit",
         action="append",
@@ -33,14 +36,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--methods", default="pinv,hqp,placo", help="comma-separated: pinv, hqp, placo")
     add_episode_arguments(p, "seconds per scenario", "camera frames per second")
     p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--pixel-std", type=float, default=1.5, help="oracle pixel noise std [px]")
     p.add_argument(
-        "--dropout-rate", type=float, default=0.02, help="oracle: P(a dropout burst starts)"
+        "--pixel-std", type=nonnegative_float, default=1.5, help="oracle pixel noise std [px]"
     )
     p.add_argument(
-        "--dropout-length", type=float, default=3.0, help="oracle: mean burst length [frames]"
+        "--dropout-rate",
+        type=float_in(0.0, 1.0),
+        default=0.02,
+        help="oracle: P(a dropout burst starts)",
     )
-    p.add_argument("--latency-frames", type=int, default=0, help="oracle latency [frames]")
+    p.add_argument(
+        "--dropout-length",
+        type=positive_float,
+        default=3.0,
+        help="oracle: mean burst length [frames]",
+    )
+    p.add_argument(
+        "--latency-frames", type=int_at_least(0), default=0, help="oracle latency [frames]"
+    )
 
 
 def run(args: argparse.Namespace) -> int:

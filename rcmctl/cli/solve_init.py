@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 import copy
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from rcmctl._json import dumps, finite
+from rcmctl.cli._types import finite_float, int_at_least, nonnegative_float, positive_float
 from rcmctl.errors import InvalidValue, ProblemError
 
 if TYPE_CHECKING:
@@ -40,11 +42,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="joint to lock, e.g. a gripper finger (repeatable)",
     )
     over.add_argument("--mount-frame", help="frame the scope is clamped to")
-    over.add_argument("--scope-length", type=float, help="shaft length [m] (default 0.35)")
-    over.add_argument("--scope-angle", type=float, help="viewing angle of the optics [deg]")
+    over.add_argument("--scope-length", type=positive_float, help="shaft length [m] (default 0.35)")
+    over.add_argument("--scope-angle", type=finite_float, help="viewing angle of the optics [deg]")
     over.add_argument(
         "--trocar",
-        type=float,
+        type=finite_float,
         nargs=3,
         metavar=("X", "Y", "Z"),
         help="trocar position in the base frame [m]; default with --urdf: on the "
@@ -52,19 +54,28 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     over.add_argument(
         "--q0",
-        type=float,
+        type=finite_float,
         nargs="+",
         metavar="Q",
         help="initial joint values, one per joint [rad or m]; default with --urdf: "
         "the middle of the joint ranges",
     )
     opt = p.add_argument_group("search")
-    opt.add_argument("--grid", type=int, help="seeds per null-space direction (default 9)")
     opt.add_argument(
-        "--radius", type=float, help="seed range r: alpha, beta in [-r, r] (default 2)"
+        "--grid", type=int_at_least(1), help="seeds per null-space direction (default 9)"
     )
-    opt.add_argument("--w-kappa", type=float, help="weight of kappa in the score (default 0.05)")
-    opt.add_argument("--w-m", type=float, help="weight of the joint margin (default 1.0)")
+    opt.add_argument(
+        "--radius", type=positive_float, help="seed range r: alpha, beta in [-r, r] (default 2)"
+    )
+    opt.add_argument(
+        "--w-kappa", type=nonnegative_float, help="weight of kappa in the score (default 0.05)"
+    )
+    opt.add_argument(
+        "--w-m", type=nonnegative_float, help="weight of the joint margin (default 1.0)"
+    )
+    opt.add_argument(
+        "--force", action="store_true", help=f"run a grid of more than {MAX_SEEDS} seeds"
+    )
     out = p.add_argument_group("output")
     out.add_argument("--json", type=Path, metavar="FILE", help="write the full result as JSON")
     out.add_argument(
@@ -119,9 +130,41 @@ def problem_from_args(args: argparse.Namespace) -> Problem:
         weights["w_kappa"] = args.w_kappa
     if args.w_m is not None:
         weights["w_m"] = args.w_m
-    if "initial" not in data or "position" not in data.get("trocar", {}):
-        _fill_defaults(data)
-    return Problem.from_dict(data, source=source)
+    overrides = {
+        key: flag
+        for key, flag, value in (
+            ("scope.length", "--scope-length", args.scope_length),
+            ("scope.angle_deg", "--scope-angle", args.scope_angle),
+            ("scope.mount_frame", "--mount-frame", args.mount_frame),
+            ("initial.q0", "--q0", args.q0),
+            ("trocar.position", "--trocar", args.trocar),
+            ("initconf.grid", "--grid", args.grid),
+            ("initconf.radius", "--radius", args.radius),
+            ("weights.w_kappa", "--w-kappa", args.w_kappa),
+            ("weights.w_m", "--w-m", args.w_m),
+            ("robot.locked_joints", "--locked-joint", args.locked_joint),
+        )
+        if value is not None
+    }
+    try:
+        if "initial" not in data or "position" not in data.get("trocar", {}):
+            _fill_defaults(data)
+        problem = Problem.from_dict(data, source=source)
+        problem.kinematics()  # q0's length against the robot
+    except ProblemError as exc:
+        raise _blame_flags(exc, overrides, source) from exc
+    return problem
+
+
+def _blame_flags(exc: ProblemError, overrides: dict[str, str], source: Path | None) -> Exception:
+    """The error re-worded to name the command-line flag when a flag set the bad value."""
+    msg = str(exc)
+    for key, flag in overrides.items():
+        if key in msg:
+            if source is not None:
+                msg = msg.replace(f"{source}: ", "")
+            return ProblemError(f"{msg.replace(key, flag, 1)} ({flag} sets the problem's {key})")
+    return exc
 
 
 def _fill_defaults(data: dict[str, Any]) -> None:
@@ -269,25 +312,55 @@ def plot_landscape(result: InitResult, path: Path) -> None:
     ax.set_title("null-space search of the initial configuration")
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    fig.savefig(path, format=path.suffix.lstrip(".").lower())
     plt.close(fig)
 
 
+MAX_SEEDS = 10_000  # beyond this solve-init needs --force (about 5 s at 0.5 ms a seed)
+SECONDS_PER_SEED = 5e-4  # [s] one seed's projection on this class of machine (bench solve-init)
+
+
+def _seed_count(grid: int, nv: int) -> int:
+    """Seeds of the null-space grid: grid x grid for nv >= 7, a 1-D grid for nv = 6."""
+    return grid * grid if nv >= 7 else grid
+
+
 def run(args: argparse.Namespace) -> int:
+    from rcmctl._io import atomic_output, check_paths, write_text_atomic
     from rcmctl.initconf import solve_initial_configuration
 
+    check_paths([("--json", args.json), ("--plot", args.plot)])
+    if args.plot is not None and args.plot.suffix.lower() not in (".png", ".pdf", ".svg"):
+        raise InvalidValue(f"--plot {str(args.plot)!r}: expected a .png, .pdf or .svg file name")
     problem = problem_from_args(args)
     kin = problem.kinematics()
+    cfg = config_from_problem(problem)
+    seeds = _seed_count(cfg.grid, kin.robot.nv)
+    estimate = seeds * SECONDS_PER_SEED
+    if seeds > MAX_SEEDS and not args.force:
+        raise InvalidValue(
+            f"--grid {cfg.grid}: {seeds} seeds (about {estimate:.0f} s), more than the cap of "
+            f"{MAX_SEEDS}; pass --force to run it anyway"
+        )
+    outside = problem.q0_limit_violations(kin.robot)
+    if outside:
+        print(
+            "rcmctl: warning: q0 is outside the joint limits (the margin is negative there): "
+            + "; ".join(outside),
+            file=sys.stderr,
+        )
+    problem.check_insertion(kin)
+    if estimate > 1.0:
+        print(f"solve-init: {seeds} seeds, about {estimate:.0f} s", file=sys.stderr)
     result = solve_initial_configuration(
-        kin, problem.q0_configuration(kin.robot), problem.p_trocar, config_from_problem(problem)
+        kin, problem.q0_configuration(kin.robot), problem.p_trocar, cfg
     )
     print(format_result(problem, result, kin.robot))
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(dumps(result_json(problem, result)))
+        write_text_atomic(args.json, dumps(result_json(problem, result)), "--json")
         print(f"wrote {args.json}")
     if args.plot is not None:
-        plot_landscape(result, args.plot)
+        with atomic_output(args.plot, "--plot") as tmp:
+            plot_landscape(result, tmp)
         print(f"wrote {args.plot}")
     return 0

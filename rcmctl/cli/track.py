@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from rcmctl.cli._types import int_at_least
 from rcmctl.cli.compare import SCENARIO_NAMES, add_episode_arguments
 from rcmctl.errors import SimError
 
@@ -13,8 +14,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", default="hqp", choices=["pinv", "hqp", "placo"])
     p.add_argument("--video", required=True, help="output video file (.mp4, mp4v codec)")
     add_episode_arguments(p, "seconds", "camera (and video) fps")
-    p.add_argument("--width", type=int, default=320, help="video width [px]")
-    p.add_argument("--height", type=int, default=240, help="video height [px]")
+    p.add_argument("--width", type=int_at_least(16), default=320, help="video width [px]")
+    p.add_argument("--height", type=int_at_least(16), default=240, help="video height [px]")
     p.add_argument("--log", default=None, help="also save the episode log (.npz)")
     p.add_argument(
         "--snapshot", default=None, metavar="PNG", help="also save the last video frame as an image"

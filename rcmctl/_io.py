@@ -1,0 +1,177 @@
+"""Outputs that never destroy data.
+
+- `check_paths` refuses, before anything is opened, an output that collides with an input
+  or with another output (the same file through a symlink or a hard link included), an
+  output that is a folder, or one whose folder cannot be written.
+- `atomic_output` writes a whole file (JSON, PNG, MP4, NPZ) to a temporary name beside the
+  target and renames it over the target only once it is complete: an existing file is
+  replaced by a whole one or left untouched.
+- `JsonLinesSink` opens its file only when the first line is written, flushes every line
+  and keeps each complete line whatever happens next.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import IO
+
+from rcmctl.errors import InvalidValue
+
+
+def _identity(path: Path) -> tuple[str, object]:
+    """A key equal for two paths that name the same file (symlinks, hard links)."""
+    try:
+        st = path.stat()
+    except OSError:
+        return ("path", os.path.realpath(path))
+    return ("inode", (st.st_dev, st.st_ino))
+
+
+def check_paths(
+    outputs: Sequence[tuple[str, Path | None]], inputs: Sequence[tuple[str, Path | None]] = ()
+) -> None:
+    """Refuse outputs that would overwrite an input or each other, or cannot be written.
+
+    `outputs` and `inputs` are (flag, path) pairs; a None path is skipped. Raises
+    `InvalidValue` naming the flags and the path.
+    """
+    seen: dict[tuple[str, object], str] = {}
+    for flag, path in inputs:
+        if path is not None:
+            seen[_identity(Path(path))] = flag
+    for flag, path in outputs:
+        if path is None:
+            continue
+        path = Path(path)
+        key = _identity(path)
+        if key in seen:
+            raise InvalidValue(
+                f"{flag} {str(path)!r} is the same file as {seen[key]}: refusing to overwrite it"
+            )
+        seen[key] = flag
+        check_writable(flag, path)
+
+
+def check_writable(flag: str, path: Path) -> None:
+    """Refuse an output path that is a folder or lies in a folder that cannot be written."""
+    if path.is_dir():
+        raise InvalidValue(f"{flag} {str(path)!r} is a folder; expected a file name")
+    parent = path.parent
+    while not parent.exists():  # the nearest existing ancestor is the one to write into
+        parent = parent.parent
+    if not parent.is_dir():
+        raise InvalidValue(f"{flag} {str(path)!r}: {str(parent)!r} is not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InvalidValue(f"{flag} {str(path)!r}: folder {str(parent)!r} is not writable")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise InvalidValue(f"{flag} {str(path)!r} exists and is not writable")
+
+
+def _mkdir(flag: str, folder: Path) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InvalidValue(f"{flag}: cannot create folder {str(folder)!r}: {exc.strerror}") from exc
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | Path, flag: str = "output") -> Iterator[Path]:
+    """Yield a temporary path beside `path` (same suffix); on success rename it to `path`.
+
+    On any exception (a full disk, Ctrl-C, a failing writer) the temporary file is removed
+    and `path` keeps what it held. An OSError is re-raised as `InvalidValue` naming `flag`.
+    """
+    path = Path(path)
+    check_writable(flag, path)
+    _mkdir(flag, path.parent)
+    fd, tmp_name = tempfile.mkstemp(
+        prefix=f".{path.name}.", suffix=f".tmp{path.suffix}", dir=path.parent
+    )
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        yield tmp
+        if not tmp.is_file() or tmp.stat().st_size == 0:
+            raise InvalidValue(f"{flag} {str(path)!r}: nothing was written")
+        os.chmod(tmp, _mode_for(path))  # mkstemp makes 0600; give what open() would
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise InvalidValue(f"{flag} {str(path)!r}: cannot write: {exc.strerror or exc}") from exc
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+
+
+def _mode_for(path: Path) -> int:
+    """The existing file's permissions, or those a new file gets under the umask."""
+    try:
+        return path.stat().st_mode & 0o7777
+    except OSError:
+        umask = os.umask(0)
+        os.umask(umask)
+        return 0o666 & ~umask
+
+
+def write_text_atomic(path: str | Path, text: str, flag: str = "output") -> None:
+    """Write a whole text file atomically (see `atomic_output`)."""
+    with atomic_output(path, flag) as tmp:
+        with tmp.open("w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+
+
+class JsonLinesSink:
+    """A JSON-lines output opened at its first line, flushed per line.
+
+    Until `write` is first called the target is untouched (an existing file keeps its
+    content if the run fails before producing a line). Every complete line is on disk once
+    `write` returns, so a failure or Ctrl-C later keeps them all; `count` says how many.
+    """
+
+    def __init__(self, path: str | Path, flag: str = "--out"):
+        self.path = Path(path)
+        self.flag = flag
+        self.count = 0
+        self._file: IO[str] | None = None
+        self._good = 0  # [bytes] end of the last complete line
+
+    def write(self, line: str) -> None:
+        try:
+            if self._file is None:
+                _mkdir(self.flag, self.path.parent)
+                self._file = self.path.open("w")
+            self._file.write(line.rstrip("\n") + "\n")
+            self._file.flush()
+        except OSError as exc:
+            self._drop_partial_line()
+            raise InvalidValue(
+                f"{self.flag} {str(self.path)!r}: cannot write line {self.count + 1} "
+                f"({exc.strerror or exc}); {self.count} complete lines kept"
+            ) from exc
+        self.count += 1
+        self._good = self._file.tell()
+
+    def _drop_partial_line(self) -> None:
+        """Cut a line the disk took only in part, so the file ends with a complete line."""
+        with contextlib.suppress(OSError):
+            if self._file is not None:
+                self._file.close()
+                self._file = None
+            with self.path.open("r+") as f:
+                f.truncate(self._good)
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __enter__(self) -> JsonLinesSink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
