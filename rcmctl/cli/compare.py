@@ -4,9 +4,15 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
+from rcmctl._io import check_writable
+from rcmctl._progress import Progress
 from rcmctl.cli._types import float_in, int_at_least, nonnegative_float, positive_float
-from rcmctl.errors import SimError
+from rcmctl.errors import InvalidValue
+
+if TYPE_CHECKING:
+    from rcmctl.problem import Problem
 
 SCENARIO_NAMES = (
     "trajectory_following, target_reaching, tissue_manipulation, bleeding, depth_change"
@@ -29,6 +35,40 @@ def add_episode_arguments(p: argparse.ArgumentParser, duration_help: str, rate_h
         metavar="JOINT=LO,HI",
         help="override a joint's position limits [rad] (repeatable)",
     )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help=f"run more than {MAX_SIMULATED:g} s simulated per scenario",
+    )
+
+
+MAX_SIMULATED = 600.0  # [s] simulated per scenario beyond which --force is needed
+WALL_PER_SIMULATED = 0.7  # [s] wall time per simulated second and method (docs/cli.md)
+
+
+def load_episode_problem(args: argparse.Namespace, methods: int) -> Problem:
+    """The problem with the --position-limit overrides, refused if a run cannot start from
+    it (q0 outside the joint limits) or would be longer than the cap without --force."""
+    from rcmctl.problem import Problem
+    from rcmctl.sim.compare import with_position_limits
+
+    if args.duration > MAX_SIMULATED and not args.force:
+        raise InvalidValue(
+            f"--duration {args.duration:g} s is more than {MAX_SIMULATED:g} s per scenario "
+            f"(about {args.duration * WALL_PER_SIMULATED * methods / 60:.0f} min of wall time "
+            "per scenario here); pass --force to run it anyway"
+        )
+    problem = with_position_limits(Problem.load(args.problem), args.position_limit)
+    outside = problem.q0_limit_violations(problem.robot())
+    if outside:
+        cause = (
+            " with --position-limit " + " ".join(args.position_limit) if args.position_limit else ""
+        )
+        raise InvalidValue(
+            f"q0 of {problem.name} is outside the joint limits{cause}: {'; '.join(outside)}; "
+            "a closed-loop run must start within them"
+        )
+    return problem
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -58,24 +98,25 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of `rcmctl compare`."""
-    from rcmctl.problem import Problem
     from rcmctl.sim.compare import (
         CompareSettings,
         parse_methods,
         parse_scenarios,
         run_compare,
         summary_table,
-        with_position_limits,
     )
     from rcmctl.sim.oracle import OracleConfig
     from rcmctl.sim.scene import SceneConfig, ServoConfig
 
-    problem = with_position_limits(Problem.load(args.problem), args.position_limit)
-    if not (args.duration > 0):
-        raise SimError(f"--duration must be > 0 [s], got {args.duration}")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InvalidValue(f"--out {args.out!r} is an existing file; expected a folder")
+    check_writable("--out", out / "summary.json")
+    scenarios, methods = parse_scenarios(args.scenario), parse_methods(args.methods)
+    problem = load_episode_problem(args, len(methods))
     settings = CompareSettings(
-        scenarios=parse_scenarios(args.scenario),
-        methods=parse_methods(args.methods),
+        scenarios=scenarios,
+        methods=methods,
         seed=int(args.seed),
         duration=float(args.duration),
         camera_rate=float(args.camera_rate),
@@ -105,7 +146,10 @@ def run(args: argparse.Namespace) -> int:
             f"--out {args.out}",
         ]
     )
-    summary = run_compare(problem, settings, args.out, progress=print, command=command)
+    with Progress(len(scenarios) * len(methods), "compare runs") as bar:
+        summary = run_compare(
+            problem, settings, args.out, progress=lambda line: bar.update(1, line), command=command
+        )
     print(summary_table(summary), end="")
     print(f"wrote {Path(args.out) / 'summary.json'} and {len(summary['plots'])} plots")
     return 0

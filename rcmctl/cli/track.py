@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
+from rcmctl._progress import Progress
 from rcmctl.cli._types import int_at_least
-from rcmctl.cli.compare import SCENARIO_NAMES, add_episode_arguments
-from rcmctl.errors import SimError
+from rcmctl.cli.compare import SCENARIO_NAMES, add_episode_arguments, load_episode_problem
+from rcmctl.errors import InvalidValue, SimError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -24,8 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of `rcmctl track`: one closed-loop run recorded as a video."""
-    from rcmctl.problem import Problem
-    from rcmctl.sim.compare import make_method, with_position_limits
+    from rcmctl._io import atomic_output, check_paths
+    from rcmctl.sim.compare import make_method
     from rcmctl.sim.metrics import episode_summary
     from rcmctl.sim.oracle import OraclePerception
     from rcmctl.sim.runner import run_episode
@@ -33,11 +35,16 @@ def run(args: argparse.Namespace) -> int:
     from rcmctl.sim.scene import Scene, SceneConfig, ServoConfig
     from rcmctl.sim.video import VideoRecorder
 
-    problem = with_position_limits(Problem.load(args.problem), args.position_limit)
     if args.scenario not in SCENARIOS:
         raise SimError(f"unknown scenario {args.scenario!r}; expected one of {list(SCENARIOS)}")
-    if not (args.duration > 0):
-        raise SimError(f"--duration must be > 0 [s], got {args.duration}")
+    video, log_path = Path(args.video), None if args.log is None else Path(args.log)
+    snapshot = None if args.snapshot is None else Path(args.snapshot)
+    if video.suffix.lower() not in (".mp4", ".m4v", ".mov", ".avi"):
+        raise InvalidValue(f"--video {args.video!r}: expected a .mp4, .m4v, .mov or .avi file name")
+    if log_path is not None and log_path.suffix != ".npz":
+        raise InvalidValue(f"--log {args.log!r}: expected a file name ending in .npz")
+    check_paths([("--video", video), ("--log", log_path), ("--snapshot", snapshot)])
+    problem = load_episode_problem(args, 1)
     scene = Scene(problem, SceneConfig(servo=ServoConfig(bandwidth_hz=args.servo_bandwidth)))
     dt = float(scene.model.opt.timestep)
     scenario = make_scenario(
@@ -47,14 +54,18 @@ def run(args: argparse.Namespace) -> int:
     oracle = OraclePerception(
         scene.intrinsics, seed=int(args.seed), working_distance=scene.config.working_distance
     )
-    with VideoRecorder(
-        scene,
-        args.video,
-        fps=args.camera_rate,
-        width=args.width,
-        height=args.height,
-        label=f"{args.method} {args.scenario}",
-    ) as video:
+    with (
+        atomic_output(video, "--video") as tmp_video,
+        VideoRecorder(
+            scene,
+            tmp_video,
+            fps=args.camera_rate,
+            width=args.width,
+            height=args.height,
+            label=f"{args.method} {args.scenario}",
+        ) as recorder,
+        Progress(1, "track run") as bar,
+    ):
         log = run_episode(
             scene,
             scenario,
@@ -62,17 +73,18 @@ def run(args: argparse.Namespace) -> int:
             oracle,
             method_name=args.method,
             camera_rate=args.camera_rate,
-            on_frame=video,
+            on_frame=recorder,
         )
-        if args.snapshot:
-            video.save_last_frame(args.snapshot)
-    if args.log:
-        log.save(args.log)
+        bar.update(1, f"{args.scenario} {args.method}")
+        if snapshot is not None:
+            recorder.save_last_frame(snapshot)
+    if log_path is not None:
+        log.save(log_path)
     s = episode_summary(log, scene.kin)
     print(
         f"{args.scenario} {args.method}: RCM max {s['rcm_max_mm']:.3f} mm, center mean "
         f"{s['center_mean_px']:.1f} px, final {s['center_final_px']:.1f} px, IoU "
         f"{s['iou_mean']:.3f}, smoothness {s['smoothness_mm']:.4f} mm"
     )
-    print(f"wrote {video.frames} frames to {args.video}")
+    print(f"wrote {recorder.frames} frames to {args.video}")
     return 0

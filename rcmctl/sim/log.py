@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from rcmctl._io import atomic_output
 from rcmctl.errors import SimError
 
 CONTROL_FIELDS = (
@@ -119,12 +120,15 @@ class EpisodeLog:
             setattr(self, name, getattr(self, name)[:n_frames])
 
     def save(self, path: str | Path) -> Path:
-        """Write the log as a compressed .npz (meta as JSON); returns the path."""
+        """Write the log as a compressed .npz (meta as JSON), whole or not at all (a temporary
+        file renamed); returns the path. The name must end in .npz (numpy would append it)."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.suffix != ".npz":
+            raise SimError(f"episode log {str(path)!r}: expected a file name ending in .npz")
         arrays = {name: getattr(self, name) for name in (*CONTROL_FIELDS, *FRAME_FIELDS)}
         meta = dict(self.meta, stop_reasons=self.stop_reasons)
-        np.savez_compressed(path, meta=np.array(json.dumps(meta)), **arrays)
+        with atomic_output(path, "episode log") as tmp:
+            np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), **arrays)
         return path
 
     @classmethod

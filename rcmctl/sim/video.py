@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from rcmctl._io import atomic_output
 from rcmctl.errors import PointBehindCamera, SimError
 from rcmctl.kinematics.camera import project
 from rcmctl.sim.metrics import ROI_FRACTION
@@ -113,11 +114,9 @@ class VideoRecorder:
         beside `path`, then renamed, so an existing file is replaced only by a whole one."""
         if self.last_frame is None:
             raise SimError("no frame was recorded: nothing to save")
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
-        if not self._cv2.imwrite(str(tmp), self.last_frame):
-            raise SimError(f"cannot write an image to {str(path)!r} (suffix {path.suffix!r})")
-        tmp.replace(path)
+        with atomic_output(path, "snapshot") as tmp:
+            if not self._cv2.imwrite(str(tmp), self.last_frame):
+                raise SimError(f"cannot write an image to {str(path)!r} (suffix {path.suffix!r})")
 
     def close(self) -> None:
         self._writer.release()
