@@ -9,6 +9,7 @@ and problems/panda.toml for an example.
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -298,6 +299,11 @@ class Problem:
 
 def resolve_problem_path(path: str | Path) -> Path:
     """The file for `path`: an existing file, or problems/<name>.toml for a bundled name."""
+    if not isinstance(path, (str, os.PathLike)) or isinstance(path, bytes):
+        raise ProblemError(
+            f"a problem is a file path or a bundled name (str or path), got {type(path).__name__} "
+            f"{path!r}"
+        )
     p = Path(path)
     if not p.is_file() and p.suffix == "" and (PROBLEMS_DIR / f"{p.name}.toml").is_file():
         p = PROBLEMS_DIR / f"{p.name}.toml"
@@ -314,6 +320,8 @@ def read_problem_file(path: str | Path) -> tuple[dict[str, Any], Path]:
         return tomllib.loads(p.read_text()), p
     except tomllib.TOMLDecodeError as exc:
         raise ProblemError(f"{p}: not valid TOML: {exc}") from exc
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ProblemError(f"{p}: cannot read the problem file: {exc}") from exc
 
 
 def _check_section(
