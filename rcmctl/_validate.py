@@ -54,6 +54,28 @@ def in_range(name: str, value: object, lo: float, hi: float) -> float:
     return out
 
 
+def positive_vector(name: str, value: ArrayLike, size: int) -> NDArray[np.float64]:
+    """Return `value` (a scalar, broadcast, or `size` entries) as a new float64 vector of
+    length `size`, finite, every entry > 0, or raise."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        arr = None  # `vector` names the bad value
+    if arr is not None and arr.size == 1 and arr.ndim <= 1:
+        value = np.full(size, arr.reshape(()))
+    out = vector(name, value, size)
+    if np.any(out <= 0):
+        raise InvalidValue(f"{name} must be > 0 for every entry, got {out.tolist()}")
+    return out
+
+
+def integer(name: str, value: object, minimum: int = 0) -> int:
+    """Return `value` as an int >= `minimum` (an int or numpy integer, not a bool), or raise."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise InvalidValue(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
 def rotation_matrix(name: str, R: ArrayLike) -> NDArray[np.float64]:
     """Return a copy of R (3, 3), finite, orthonormal, det +1, or raise."""
     try:

@@ -14,6 +14,7 @@ J_omega the world-aligned angular Jacobian of the shaft.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +32,13 @@ _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 def skew(v: Vec) -> Vec:
     """[v]x such that [v]x w = v x w."""
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def rcm_error_norm(p_trocar: Vec, p_rcm: Vec) -> float:
+    """||p_trocar - p_rcm|| [m]: the RCM error (what the RCM task drives to zero and the
+    safety monitor bounds), for (3,) arrays the caller has validated."""
+    e = p_trocar - p_rcm
+    return math.sqrt(float(e @ e))
 
 
 @dataclass(frozen=True)
@@ -141,6 +149,11 @@ class RcmKinematics:
         """p_trocar - p_rcm(q, lam) (3,) [m]; the RCM task drives it to zero."""
         p_t = _validate.vector("p_trocar", p_trocar, 3)
         return p_t - self.p_rcm(q, lam)
+
+    def rcm_error_norm(self, q: ArrayLike, lam: float, p_trocar: ArrayLike) -> float:
+        """||p_trocar - p_rcm(q, lam)|| [m] (`rcm_error_norm`), inputs validated."""
+        p_t = _validate.vector("p_trocar", p_trocar, 3)
+        return rcm_error_norm(p_t, self.p_rcm(q, lam))
 
     def lambda_at(self, q: ArrayLike, p_trocar: ArrayLike) -> LambdaAt:
         """lambda of the shaft point closest to p_trocar, its distance and insertion depth."""
