@@ -305,19 +305,20 @@ def test_reanchoring_the_orientation_reference_keeps_it_continuous():
     for _ in range(150):  # the reference is moving
         cmd = ctrl.step(q, lam)
         q, lam = cmd.q_next, cmd.lam_next
-    R_before = ctrl._R_anchor.copy()
-    target_before = np.asarray(pin.exp3(ctrl._r_target)) @ ctrl._R_anchor
-    state = ctrl._smoother.state
-    ref_before = np.asarray(pin.exp3(state.position[-3:])) @ ctrl._R_anchor
-    ctrl._reanchor_orientation()
-    state_after = ctrl._smoother.state
+    gen = ctrl.reference_generator
+    R_before = gen.R_anchor.copy()
+    target_before = np.asarray(pin.exp3(gen.r_target)) @ gen.R_anchor
+    state = gen.smoother.state
+    ref_before = np.asarray(pin.exp3(state.position[-3:])) @ gen.R_anchor
+    gen.reanchor_orientation()
+    state_after = gen.smoother.state
     np.testing.assert_allclose(state_after.position[-3:], 0.0)
     np.testing.assert_allclose(state_after.velocity, state.velocity)
-    np.testing.assert_allclose(ctrl._R_anchor, ref_before, atol=1e-12)
+    np.testing.assert_allclose(gen.R_anchor, ref_before, atol=1e-12)
     np.testing.assert_allclose(
-        np.asarray(pin.exp3(ctrl._r_target)) @ ctrl._R_anchor, target_before, atol=1e-12
+        np.asarray(pin.exp3(gen.r_target)) @ gen.R_anchor, target_before, atol=1e-12
     )
-    assert not np.allclose(ctrl._R_anchor, R_before)
+    assert not np.allclose(gen.R_anchor, R_before)
     for _ in range(600):  # and the loop goes on converging
         cmd = ctrl.step(q, lam)
         q, lam = cmd.q_next, cmd.lam_next
@@ -338,7 +339,7 @@ def test_bench_control_reports_ticks_without_the_reference_shaping():
     lam0 = kin.lambda_at(q0, np.asarray(problem.p_trocar)).lam
     ctrl.track(Target(pixel=(300.0, 200.0)), q0, lam0)
     d = ctrl.step(q0, lam0).diagnostics
-    assert 0.0 < d.reference_time < d.solve_time
+    assert 0.0 < d.reference_time < d.step_time
     lines = bench_control(problem, ticks=300)
     names = ["pinv 2 levels", "pinv 3 levels", "hqp 2 levels", "hqp 3 levels"]
     for name in [*names, "PlaCo (hard RCM task)"]:

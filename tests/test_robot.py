@@ -34,7 +34,7 @@ def test_bundled_robots_load_with_arm_joints_only(name: str, nq: int, nv: int) -
     assert np.all(robot.velocity_limit > 0)
 
 
-def test_bundled_names_cover_the_issue_list() -> None:
+def test_every_robot_the_tests_use_is_bundled() -> None:
     assert set(BUNDLED_NAMES) <= set(BUNDLED)
 
 

@@ -44,7 +44,7 @@ class _Hold:
         self.tracked += 1
 
     def step(self, q: np.ndarray, lam: float) -> SimpleNamespace:
-        diag = SimpleNamespace(rcm_error=0.0, solve_time=1e-6, stopped=False, reason="")
+        diag = SimpleNamespace(rcm_error=0.0, step_time=1e-6, stopped=False, reason="")
         return SimpleNamespace(
             q_next=self.q, qdot=np.zeros(self.q.size), lam_next=lam, diagnostics=diag
         )

@@ -2,14 +2,14 @@
 
 One closed-loop tracking run (targets changing at camera rate, alignment outside the
 timed region) steps every solver once per tick, round-robin, so that all of them see
-the same machine load. A tick (the issue's "state update + tasks + solve") is
-`step(q, lam)` without its reference shaping: state update (FK + Jacobians), tasks,
-every limit (joint position, joint and lambda velocity, insertion range, Coal collision
-distances to the problem's obstacles) and the solve. PlaCo solves the equivalent RCM
-problem (hard position task on a frame carried by a virtual prismatic joint along the
-shaft) fed with the same references, which an rcmctl controller shapes itself (Ruckig
-step, `Diagnostics.reference_time`); the whole step, references included, is reported
-too.
+the same machine load. A tick, the unit the 1 ms budget (p99 < 1 ms at 1 kHz) applies
+to, is `step(q, lam)` without its reference shaping: state update (FK + Jacobians),
+tasks, every limit (joint position, joint and lambda velocity, insertion range, Coal
+collision distances to the problem's obstacles) and the solve. PlaCo solves the
+equivalent RCM problem (hard position task on a frame carried by a virtual prismatic
+joint along the shaft) fed with the same references, which an rcmctl controller shapes
+itself (Ruckig step, `Diagnostics.reference_time`); the whole step
+(`Diagnostics.step_time`), references included, is reported too.
 
 Wall time is what a real-time loop sees; on a shared machine its p99 is dominated by
 the scheduler (another process running for a few ms), so each line also gives the p99
@@ -106,8 +106,8 @@ def _loop(ticks, ctrls, ref_ctrl, peer, states, times, steps, cpu, rcm_max, pixe
             cpu[name][i] = time.thread_time() - c0
             states[name] = (cmd.q_next, cmd.lam_next)
             d = cmd.diagnostics
-            steps[name][i] = d.solve_time
-            times[name][i] = d.solve_time - d.reference_time
+            steps[name][i] = d.step_time
+            times[name][i] = d.step_time - d.reference_time
             rcm_max[name] = max(rcm_max[name], d.rcm_error)
         if peer is not None and ref_ctrl is not None:
             cmd = ref_ctrl.step(*states["_ref"])
@@ -117,7 +117,7 @@ def _loop(ticks, ctrls, ref_ctrl, peer, states, times, steps, cpu, rcm_max, pixe
             pc = peer.step(*states[name], ref_ctrl.references)
             cpu[name][i] = time.thread_time() - c0
             states[name] = (pc.q_next, pc.lam_next)
-            times[name][i] = pc.diagnostics.solve_time
+            times[name][i] = pc.diagnostics.step_time
             rcm_max[name] = max(rcm_max[name], pc.diagnostics.rcm_error)
 
 

@@ -1,14 +1,17 @@
 """`LaparoscopeController`: the embeddable object (initialize / track / step).
 
-Per control tick (`step`, 1 kHz): one state update (FK + Jacobians), the tasks of the
-current mode, the limits (joint position, joint and lambda velocity, insertion range,
-Coal collision distance) and one hierarchical solve (`hqp` or `pinv`), then
-q_next = q (+) v dt (pinocchio.integrate) and lam_next = lam + lambda_dot dt.
+Per control tick (`step`, 1 kHz): the safety monitor admits the input (`safety`), one state
+update (FK + Jacobians), the references of the tick (`references`: Ruckig-shaped), the
+tasks of the current mode at those references, the limits (joint position, joint and
+lambda velocity, insertion range, Coal collision distance) and one hierarchical solve
+(`hqp` or `pinv`), then
+
+    q_next = q (+) v dt   (pinocchio.integrate),   lam_next = lam + lambda_dot dt.
 
 Per camera frame (`track`): back-projection + rotation alignment (IPOPT) -> R_des,
 axial regulation -> lambda_target. IPOPT never runs inside `step`.
 
-Modes and their priority levels (paper Sec. IV-C, highest first):
+Modes and their priority levels (paper Sec. IV-C, highest first; `apply_references`):
 
     hold        [RCM, orientation held] > [insertion held] > [posture held]
     initialize  [RCM, optical axis held (2 rows), insertion held] > [posture -> q*]
@@ -22,10 +25,9 @@ the limits) is the command that leaves `step`.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -38,6 +40,7 @@ if TYPE_CHECKING:
 from rcmctl import _validate
 from rcmctl.control.alignment import AlignmentResult, RotationAligner
 from rcmctl.control.axial import AxialRegulator
+from rcmctl.control.command import Command, Diagnostics
 from rcmctl.control.limits import (
     CollisionChecker,
     CollisionLimit,
@@ -47,17 +50,28 @@ from rcmctl.control.limits import (
     LimitSet,
     VelocityLimit,
 )
-from rcmctl.control.references import RuckigSmoother
-from rcmctl.control.solvers import HqpSolver, PinvSolver, Solution, Solver
+from rcmctl.control.references import ReferenceGenerator, References
+from rcmctl.control.safety import SafetyMonitor, Stop, stop_command
+from rcmctl.control.solvers import Solution, Solver, make_solver
 from rcmctl.control.state import ControlState
 from rcmctl.control.tasks import InsertionTask, OrientationTask, PostureTask, RcmTask, Task
-from rcmctl.errors import InvalidShape, InvalidValue, NonFiniteInput
+from rcmctl.errors import InvalidShape, InvalidValue
 from rcmctl.kinematics.camera import Intrinsics
 from rcmctl.kinematics.obstacles import Obstacle
 from rcmctl.kinematics.rcm import RcmKinematics
+from rcmctl.kinematics.rotation import orientation_angle
+
+# the controller's I/O types, importable from here (rcmctl maps its public names here)
+__all__ = [
+    "Command",
+    "ControllerConfig",
+    "Diagnostics",
+    "LaparoscopeController",
+    "References",
+    "Target",
+]
 
 Vec = NDArray[np.float64]
-_REANCHOR_ANGLE = 2.0  # [rad] |r| beyond which the orientation reference is re-anchored
 
 
 @dataclass(frozen=True)
@@ -140,54 +154,13 @@ class Target:
         )
 
 
-@dataclass(frozen=True)
-class Diagnostics:
-    """What happened in one `step`."""
-
-    mode: str
-    rcm_error: float  # [m] ||p_trocar - p_rcm(q, lam)|| at the input state
-    orientation_error: float  # [rad] camera vs R_des (track), vs the held axis (initialize)
-    active_limits: tuple[str, ...]
-    residuals: tuple[float, ...]  # per level ||J_k xi_dot - v_k||
-    level_status: tuple[str, ...]
-    solve_time: float  # [s] whole step: state update + references + tasks + limits + solve
-    stopped: bool
-    reason: str
-    lambda_target: float
-    min_distance: float | None  # [m] closest robot-obstacle pair within d_influence, or None
-    smoothing_fallback: bool = False
-    # [s] of solve_time spent shaping the references (Ruckig step, q_ref, R_ref): what a
-    # peer solver fed the same references does not pay
-    reference_time: float = 0.0
-
-
-@dataclass(frozen=True)
-class Command:
-    """Joint command of one tick. Always finite."""
-
-    q_next: Vec  # (nq,)
-    qdot: Vec  # (nv,)
-    lam_next: float
-    lam_dot: float
-    diagnostics: Diagnostics
-
-
-@dataclass(frozen=True)
-class References:
-    """The per-tick references of the tasks (what a peer solver needs to solve the same tick)."""
-
-    mode: str
-    R_ref: Vec  # (3, 3) orientation reference of the camera
-    axis_only: bool  # the orientation reference constrains only the optical axis
-    lambda_ref: float
-    q_ref: Vec  # (nq,) posture reference
-    omega_ff: Vec = field(default_factory=lambda: np.zeros(3))  # [rad/s] feedforward
-    lambda_dot_ff: float = 0.0
-    v_ff: Vec | None = None  # (nv,) posture feedforward
-
-
 class LaparoscopeController:
     """RCM-constrained laparoscope controller (see docs/embedding.md).
+
+    Composes a `ReferenceGenerator` (`reference_generator`: anchors and Ruckig shaping
+    of the references), a `SafetyMonitor` (`safety`: latched stops), the tasks, the
+    limits and one `Solver`; it owns the mode and the mode-to-levels policy
+    (`apply_references`).
 
     Args:
         kinematics: `RcmKinematics` (robot + scope).
@@ -216,9 +189,7 @@ class LaparoscopeController:
         self.kinematics = kinematics
         self.robot = kinematics.robot
         self.p_trocar = _validate.vector("p_trocar", p_trocar, 3)
-        self.dt = _validate.scalar("dt", dt)
-        if not 0 < self.dt <= 0.1:
-            raise InvalidValue(f"dt must be in (0, 0.1] [s], got {self.dt}")
+        self.dt = _validate.in_range("dt [s]", dt, 0.0, 0.1)
         self.config = config if config is not None else ControllerConfig()
         if not isinstance(self.config, ControllerConfig):
             raise InvalidValue(f"config must be a ControllerConfig, got {type(config).__name__}")
@@ -231,15 +202,18 @@ class LaparoscopeController:
             raise InvalidValue(
                 f"lambda_range must satisfy 0 <= lambda_min < lambda_max <= 1, got {lambda_range}"
             )
-        if hierarchy == "hqp":
-            self.solver: Solver = HqpSolver(regularization=cfg.regularization)
-        elif hierarchy == "pinv":
-            self.solver = PinvSolver(cfg.damping, cfg.damping_threshold, cfg.pinv_limit_mode)
-        else:
-            raise InvalidValue(f"hierarchy must be 'hqp' or 'pinv', got {hierarchy!r}")
+        solver_options = {
+            "hqp": {"regularization": cfg.regularization},
+            "pinv": {
+                "damping": cfg.damping,
+                "threshold": cfg.damping_threshold,
+                "limit_mode": cfg.pinv_limit_mode,
+            },
+        }
+        options = solver_options.get(hierarchy, {}) if isinstance(hierarchy, str) else {}
+        self.solver: Solver = make_solver(hierarchy, **options)  # names a bad hierarchy
         self.hierarchy = hierarchy
-        if not (np.isfinite(cfg.rcm_stop) and cfg.rcm_stop > 0):
-            raise InvalidValue(f"rcm_stop must be > 0 [m], got {cfg.rcm_stop}")
+        self.safety = SafetyMonitor(kinematics, self.p_trocar, cfg.rcm_stop)
         self.intrinsics = intrinsics
         self.obstacles = tuple(obstacles)
         robot = self.robot
@@ -257,7 +231,7 @@ class LaparoscopeController:
             )
             self.limits.append(self.collision)
         self._limit_set = LimitSet(self.limits)
-        # tasks (targets are set per mode)
+        # tasks (targets are set per tick by `apply_references`)
         self._rcm = RcmTask(self.p_trocar, cfg.k_rcm, cfg.rcm_weight)
         self._orient = OrientationTask(
             np.eye(3), cfg.k_orientation, max_speed=cfg.max_angular_speed
@@ -265,16 +239,19 @@ class LaparoscopeController:
         self._axis = OrientationTask(np.eye(3), cfg.k_orientation, axis_only=True, max_speed=None)
         self._insert = InsertionTask(0.5, cfg.k_insertion)
         self._posture = PostureTask(robot.model, robot.neutral(), cfg.k_posture)
-        # reference shaping
-        # one Ruckig on [x (nv): tangent offset from the anchor q; lambda; r (3): rotation
-        # vector of the orientation reference about the anchor orientation]
-        vmax_ref = cfg.joint_reference_speed * robot.velocity_limit
-        vmax = np.concatenate(
-            [vmax_ref, [0.5 * cfg.lambda_rate], np.full(3, cfg.max_angular_speed)]
+        self.reference_generator = ReferenceGenerator(
+            robot,
+            self.dt,
+            AxialRegulator(self.lambda_min, self.lambda_max, cfg.k_d),
+            joint_speed=cfg.joint_reference_speed,
+            lambda_speed=0.5 * cfg.lambda_rate,
+            angular_speed=cfg.max_angular_speed,
+            max_acceleration=cfg.max_acceleration,
+            max_jerk=cfg.max_jerk,
+            smoothing=cfg.smoothing,
+            track_axis_only=cfg.orientation_axis_only,
         )
-        self._smoother = RuckigSmoother(nv + 4, self.dt, vmax, cfg.max_acceleration, cfg.max_jerk)
         self._aligner: RotationAligner | None = None
-        self._axial = AxialRegulator(self.lambda_min, self.lambda_max, cfg.k_d)
         self.last_alignment: AlignmentResult | None = None
         self.reset()
 
@@ -308,21 +285,10 @@ class LaparoscopeController:
     def reset(self) -> None:
         """Back to mode "hold" (references taken at the next step); clears the safety latch."""
         self.mode = "hold"
-        self._pending = True  # references are anchored at the next step's state
-        self._latched: str | None = None
         self._q_star: Vec | None = None
-        self._q_last: Vec | None = None
-        self._lam_last: float | None = None
-        self._rcm_last = 0.0  # [m] RCM error of the last finite input
-        self._R_des = np.eye(3)
-        self._R_anchor = np.eye(3)
-        self._q_anchor = self.robot.neutral()
-        self._x_target = np.zeros(self.robot.nv + 1)
-        self._x_target_vel = np.zeros(self.robot.nv + 1)
-        self._r_target = np.zeros(3)
-        self._r_target_vel = np.zeros(3)
-        self._last_stamp: float | None = None
         self._refs: References | None = None
+        self.reference_generator.reset()
+        self.safety.reset()
         self.solver.reset()
         if self._aligner is not None:
             self._aligner.reset()
@@ -337,8 +303,8 @@ class LaparoscopeController:
         """
         self._q_star = self.robot.check_q(q_star, "q_star")
         self.mode = "initialize"
-        self._pending = True
-        self._latched = None
+        self.reference_generator.request_anchor()
+        self.safety.clear_latch()
 
     def track(self, target: Target, q: ArrayLike, lam: float) -> AlignmentResult | None:
         """Camera-rate update: alignment (IPOPT) -> R_des, axial regulation -> lambda_target.
@@ -360,9 +326,10 @@ class LaparoscopeController:
             e_d = None
             if target.depth_error is not None:
                 e_d = _validate.scalar("target.depth_error", target.depth_error)
+            stamp = None if target.stamp is None else _validate.scalar("target.stamp", target.stamp)
         if self.mode != "track":
             self.mode = "track"
-            self._anchor(state)
+            self.reference_generator.anchor(state, self._posture_target(state))
         if not target.valid:
             return None
         if self._aligner is None:
@@ -372,26 +339,7 @@ class LaparoscopeController:
             )
         result = self._aligner.align(pixel, depth, state.kinematics.T_cam_world, self.p_trocar)
         self.last_alignment = result
-        stamp = None if target.stamp is None else _validate.scalar("target.stamp", target.stamp)
-        dt_cam = None
-        if stamp is not None and self._last_stamp is not None and stamp > self._last_stamp:
-            dt_cam = stamp - self._last_stamp
-        self._last_stamp = stamp
-        if result.success:
-            self._R_des = result.R_des
-            r_new = np.asarray(pin.log3(result.R_des @ self._R_anchor.T))
-            if np.linalg.norm(r_new) > _REANCHOR_ANGLE:
-                self._reanchor_orientation()
-                r_new = np.asarray(pin.log3(result.R_des @ self._R_anchor.T))
-            self._r_target_vel = (
-                np.zeros(3) if dt_cam is None else (r_new - self._r_target) / dt_cam
-            )
-            self._r_target = r_new
-        if e_d is not None:
-            lam_prev = self._axial.lambda_target
-            lam_t = self._axial.update(e_d)
-            self._x_target[-1] = lam_t
-            self._x_target_vel[-1] = 0.0 if dt_cam is None else (lam_t - lam_prev) / dt_cam
+        self.reference_generator.set_targets(stamp, result.R_des if result.success else None, e_d)
         return result
 
     @property
@@ -403,85 +351,17 @@ class LaparoscopeController:
     def q_star(self) -> Vec | None:
         return None if self._q_star is None else self._q_star.copy()
 
-    # -- internals ----------------------------------------------------------------------------
-    def _anchor(self, state: ControlState) -> None:
-        """Anchor the references at a state (mode entry)."""
-        nv = self.robot.nv
-        self._pending = False
-        self._q_anchor = state.q.copy()
-        self._lam_hold = state.lam
-        self._R_hold = state.kinematics.R_cam_world.copy()
-        self._R_anchor = self._R_hold.copy()
-        self._R_des = self._R_hold.copy()
-        self._r_target = np.zeros(3)
-        self._r_target_vel = np.zeros(3)
-        self._x_target = np.zeros(nv + 1)
-        self._x_target[-1] = state.lam
-        self._x_target_vel = np.zeros(nv + 1)
-        self._axial.reset(state.lam)
-        q_post = state.q
-        if self.mode == "initialize" and self._q_star is not None:
-            q_post = self._q_star
-        elif self.mode == "track" and self._q_star is not None:
-            q_post = self._q_star
-        self._x_target[:nv] = pin.difference(self.robot.model, self._q_anchor, q_post)
-        self._smoother.reset(np.concatenate([np.zeros(nv), [state.lam], np.zeros(3)]))
-        self._axis.set_target(self._R_hold)
+    # -- the mode-to-levels policy --------------------------------------------------------
+    def _posture_target(self, state: ControlState) -> Vec:
+        """The posture reference's target at a mode's anchor: q* (initialize, and track
+        after an initialize), else the anchor configuration itself."""
+        if self.mode in ("initialize", "track") and self._q_star is not None:
+            return self._q_star
+        return state.q
 
-    def _reanchor_orientation(self) -> None:
-        """Move the orientation reference's anchor to the current reference.
-
-        The orientation reference is R_ref = exp(r) R_anchor with r shaped by Ruckig; the
-        rotation vector wraps at pi, so before |r| gets there the anchor becomes the
-        current R_ref, r restarts at 0 and the previous target is re-expressed about the
-        new anchor. Velocity and acceleration of r are kept (exact at r = 0 up to the
-        right Jacobian, which is the identity there).
-        """
-        nv = self.robot.nv
-        st = self._smoother.state
-        r = st.position[nv + 1 :]
-        R_ref = np.asarray(pin.exp3(r)) @ self._R_anchor
-        R_prev_target = np.asarray(pin.exp3(self._r_target)) @ self._R_anchor
-        self._R_anchor = R_ref
-        self._r_target = np.asarray(pin.log3(R_prev_target @ R_ref.T))
-        pos = st.position.copy()
-        pos[nv + 1 :] = 0.0
-        self._smoother.reset(pos, st.velocity, st.acceleration)
-
-    def _advance_references(self) -> tuple[References, bool]:
-        nv = self.robot.nv
-        if self.config.smoothing:
-            sm = self._smoother.step(  # targets built here from validated inputs
-                np.concatenate([self._x_target, self._r_target]),
-                np.concatenate([self._x_target_vel, self._r_target_vel]),
-                validate=False,
-            )
-            x, x_dot = sm.position[: nv + 1], sm.velocity[: nv + 1]
-            r, r_dot = sm.position[nv + 1 :], sm.velocity[nv + 1 :]
-            fallback = sm.fallback
-        else:
-            x, x_dot = self._x_target, np.zeros(nv + 1)
-            r, r_dot = self._r_target, np.zeros(3)
-            fallback = False
-        q_ref = pin.integrate(self.robot.model, self._q_anchor, x[:nv])
-        if self.mode == "track":
-            E = np.asarray(pin.exp3(r))
-            R_ref = E @ self._R_anchor
-            omega_ff = E @ np.asarray(pin.Jexp3(r)) @ r_dot
-            axis_only = self.config.orientation_axis_only
-            lam_ref, lam_ff = float(x[-1]), float(x_dot[-1])
-        else:
-            R_ref = self._R_hold
-            omega_ff = np.zeros(3)
-            axis_only = self.mode == "initialize"
-            lam_ref, lam_ff = self._lam_hold, 0.0
-        refs = References(
-            self.mode, R_ref, axis_only, lam_ref, np.asarray(q_ref), omega_ff, lam_ff, x_dot[:nv]
-        )
-        return refs, fallback
-
-    def levels(self, refs: References) -> list[list[Task]]:
-        """The priority levels of the current mode with the tasks set to `refs`."""
+    def apply_references(self, refs: References) -> list[list[Task]]:
+        """Set the tasks' targets and feedforward to `refs` and return the priority levels
+        of `refs.mode` (highest first; see the module docstring). Mutates the tasks."""
         # references are built by the controller from validated inputs: no re-validation
         self._insert.set_target(refs.lambda_ref, validate=False)
         self._insert.feedforward = np.array([refs.lambda_dot_ff])
@@ -499,22 +379,17 @@ class LaparoscopeController:
             levels.append([self._posture])
         return levels
 
-    def _stop(self, q: Vec, lam: float, reason: str, t0: float, rcm_error: float) -> Command:
-        nv = self.robot.nv
-        diag = Diagnostics(
+    def _stop(self, stop: Stop, t0: float) -> Command:
+        return stop_command(
+            stop.q,
+            stop.lam,
+            self.robot.nv,
             mode=self.mode,
-            rcm_error=rcm_error,
-            orientation_error=0.0,
-            active_limits=(),
-            residuals=(),
-            level_status=(),
-            solve_time=time.perf_counter() - t0,
-            stopped=True,
-            reason=reason,
-            lambda_target=float(self._x_target[-1]),
-            min_distance=None,
+            reason=stop.reason,
+            rcm_error=stop.rcm_error,
+            step_time=time.perf_counter() - t0,
+            lambda_target=self.reference_generator.lambda_target,
         )
-        return Command(q.copy(), np.zeros(nv), float(lam), 0.0, diag)
 
     # -- the control tick ---------------------------------------------------------------------
     def step(self, q: ArrayLike, lam: float) -> Command:
@@ -531,66 +406,48 @@ class LaparoscopeController:
             lam_f = float(lam)  # type: ignore[arg-type]
         except (TypeError, ValueError):
             raise InvalidValue(f"lam must be a number, got {lam!r}") from None
-        try:
-            state = ControlState(self.kinematics, q, lam_f)  # validates shape and finiteness
-        except NonFiniteInput:
-            if self._q_last is None or self._lam_last is None:
-                raise
-            self._latched = "non-finite input (q or lam)"
-            return self._stop(self._q_last, self._lam_last, self._latched, t0, self._rcm_last)
-        self._q_last, self._lam_last = state.q.copy(), lam_f
-        e_rcm = self.p_trocar - state.p_rcm
-        rcm_error = math.sqrt(e_rcm @ e_rcm)
-        self._rcm_last = rcm_error
-        if self._latched is not None:
-            return self._stop(state.q, lam_f, self._latched, t0, rcm_error)
-        if rcm_error > self.config.rcm_stop:
-            self._latched = (
-                f"RCM error {rcm_error * 1e3:.3f} mm > rcm_stop {self.config.rcm_stop * 1e3:.3f} mm"
-            )
-            return self._stop(state.q, lam_f, self._latched, t0, rcm_error)
-        if self._pending:
-            self._anchor(state)
+        admitted = self.safety.check_input(q, lam_f)
+        if isinstance(admitted, Stop):
+            return self._stop(admitted, t0)
+        state = admitted
+        gen = self.reference_generator
+        if gen.pending:
+            gen.anchor(state, self._posture_target(state))
         t_ref = time.perf_counter()
-        refs, fallback = self._advance_references()
+        refs, fallback = gen.advance(self.mode)
         t_ref = time.perf_counter() - t_ref
         self._refs = refs
-        levels = self.levels(refs)
+        levels = self.apply_references(refs)
         sol: Solution = self.solver.solve(levels, self._limit_set, state)
         xi = sol.xi_dot
-        if not math.isfinite(xi.sum()):
-            self._latched = "solver returned a non-finite velocity"
-            return self._stop(state.q, lam_f, self._latched, t0, rcm_error)
+        stop = self.safety.check_velocity(state, xi)
+        if stop is not None:
+            return self._stop(stop, t0)
         nv = self.robot.nv
         v = xi[:nv].copy()
         q_next = np.asarray(pin.integrate(self.robot.model, state.q, v * self.dt))
         lam_dot = float(xi[nv])
+        R_cam = state.kinematics.R_cam_world
         if self.mode == "track":
-            orient_err = _angle(state.kinematics.R_cam_world, self._R_des, refs.axis_only)
+            orient_err = orientation_angle(R_cam, gen.R_des, refs.axis_only)
         else:
-            orient_err = _angle(state.kinematics.R_cam_world, self._R_hold, axis_only=True)
+            orient_err = orientation_angle(R_cam, gen.R_hold, axis_only=True)
         min_d = None
         if self.collision is not None and self.collision.last_distances:
             min_d = float(self.collision.last_distances[0].distance)
         diag = Diagnostics(
             mode=self.mode,
-            rcm_error=rcm_error,
+            rcm_error=self.safety.rcm_error,
             orientation_error=orient_err,
             active_limits=sol.active_limits,
             residuals=sol.residuals,
             level_status=sol.status,
-            solve_time=time.perf_counter() - t0,
+            step_time=time.perf_counter() - t0,
             stopped=False,
             reason="",
-            lambda_target=float(self._x_target[-1]),
+            lambda_target=gen.lambda_target,
             min_distance=min_d,
             smoothing_fallback=fallback,
             reference_time=t_ref,
         )
         return Command(q_next, v, lam_f + lam_dot * self.dt, lam_dot, diag)
-
-
-def _angle(R: Vec, R_goal: Vec, axis_only: bool) -> float:
-    if axis_only:
-        return float(np.arccos(np.clip(R[:, 2] @ R_goal[:, 2], -1.0, 1.0)))
-    return float(np.linalg.norm(pin.log3(R_goal @ R.T)))

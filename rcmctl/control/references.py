@@ -1,43 +1,55 @@
-"""Streaming jerk-limited smoothing of setpoints with Ruckig (online trajectory generation).
+"""Reference shaping: the per-tick task references, streamed through Ruckig.
 
-Each control tick the smoother receives the latest target position *and* target velocity
-(streamed: a moving target is followed without stopping at every setpoint, the known
-stop-and-go of zero-velocity streaming) and returns the next state of a trajectory that
-respects the velocity, acceleration and jerk limits. Its own output is fed back as the
-next current state (`OutputParameter.pass_to_input`), so the profile is continuous
-whatever the measured state does.
+Two objects:
 
-Coordinates are not time-synchronised (each follows its own target). At rest on an
-unchanged target the smoother returns its state without calling Ruckig, so a settled
-reference costs nothing.
+- `RuckigSmoother`: streaming jerk-limited smoothing of setpoints (online trajectory
+  generation). Each control tick it receives the latest target position *and* target
+  velocity (streamed: a moving target is followed without stopping at every setpoint,
+  the known stop-and-go of zero-velocity streaming) and returns the next state of a
+  trajectory that respects the velocity, acceleration and jerk limits. Its own output
+  is fed back as the next current state (`OutputParameter.pass_to_input`), so the
+  profile is continuous whatever the measured state does. Coordinates are not
+  time-synchronised (each follows its own target). At rest on an unchanged target it
+  returns its state without calling Ruckig, so a settled reference costs nothing.
+  Fallback: if Ruckig rejects the input or fails (`RuckigError`, a `Result.Error*`), the
+  step is a rate-limited move toward the target, |p_next - p| <= v_max dt, with zero
+  acceleration, and `fallback` is flagged; Ruckig restarts from that state next tick.
 
-Fallback: if Ruckig rejects the input or fails (`RuckigError`, a `Result.Error*`), the
-step is a rate-limited move toward the target, |p_next - p| <= v_max dt, with zero
-acceleration, and `fallback` is flagged; Ruckig restarts from that state next tick.
+- `ReferenceGenerator`: the controller's references (`References`: R_ref, lambda_ref,
+  q_ref and their feedforward rates) from the camera-rate targets (R_des from the
+  alignment, lambda_target from the axial regulation) and the mode's anchor. One
+  `RuckigSmoother` shapes s = [x; lambda; r] (nv + 4 coordinates) with
+
+      q_ref = q_anchor (+) x            (pinocchio.integrate; x: tangent offset, (nv,))
+      R_ref = exp(r) R_anchor           (r: rotation vector about the anchor orientation)
+      omega_ff = exp(r) Jexp(r) r_dot   (world angular velocity of R_ref)
+
+  Targets arrive with a velocity estimated from consecutive camera stamps,
+  (target_k - target_{k-1}) / (stamp_k - stamp_{k-1}), so the streamed reference follows a
+  moving target without lag.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
+import pinocchio as pin
 import ruckig
 from numpy.typing import ArrayLike, NDArray
 
 from rcmctl import _validate
+from rcmctl.control.axial import AxialRegulator
+from rcmctl.control.state import ControlState
 from rcmctl.errors import InvalidValue
+from rcmctl.kinematics.robot import Robot
 
 Vec = NDArray[np.float64]
 _RUCKIG_OK = (ruckig.Result.Working, ruckig.Result.Finished)
-
-
-def _limits(name: str, value: ArrayLike, dofs: int) -> Vec:
-    arr = np.broadcast_to(np.asarray(value, dtype=float), (dofs,)).copy()
-    arr = _validate.vector(name, arr, dofs)
-    if np.any(arr <= 0):
-        raise InvalidValue(f"{name} must be > 0 for every DoF, got {arr.tolist()}")
-    return arr
+# [rad] |r| beyond which the orientation reference is re-anchored: the rotation vector
+# wraps at pi, so the anchor moves well before (see `ReferenceGenerator.reanchor_orientation`)
+REANCHOR_ANGLE = 2.0
 
 
 @dataclass(frozen=True)
@@ -68,15 +80,13 @@ class RuckigSmoother:
         max_acceleration: ArrayLike,
         max_jerk: ArrayLike,
     ):
-        if int(dofs) != dofs or dofs < 1:
-            raise InvalidValue(f"dofs must be a positive integer, got {dofs}")
-        self.dofs = int(dofs)
-        self.dt = _validate.scalar("dt", dt)
-        if self.dt <= 0:
-            raise InvalidValue(f"dt must be > 0 [s], got {self.dt}")
-        self.max_velocity = _limits("max_velocity", max_velocity, self.dofs)
-        self.max_acceleration = _limits("max_acceleration", max_acceleration, self.dofs)
-        self.max_jerk = _limits("max_jerk", max_jerk, self.dofs)
+        self.dofs = _validate.integer("dofs", dofs, 1)
+        self.dt = _validate.positive("dt [s]", dt)
+        self.max_velocity = _validate.positive_vector("max_velocity", max_velocity, self.dofs)
+        self.max_acceleration = _validate.positive_vector(
+            "max_acceleration", max_acceleration, self.dofs
+        )
+        self.max_jerk = _validate.positive_vector("max_jerk", max_jerk, self.dofs)
         self._v_target_max = 0.99 * self.max_velocity
         self._otg = ruckig.Ruckig(self.dofs, self.dt)
         self._inp = ruckig.InputParameter(self.dofs)
@@ -189,3 +199,205 @@ class RuckigSmoother:
         self._finished = ok and name == "Finished" and not v_t.any()
         # p, v, a are fresh arrays, replaced (never modified) by the next step: no copies
         return SmoothedState(p, v, a, not ok, name)
+
+
+@dataclass(frozen=True)
+class References:
+    """The per-tick references of the tasks (what a peer solver needs to solve the same tick)."""
+
+    mode: str
+    R_ref: Vec  # (3, 3) orientation reference of the camera
+    axis_only: bool  # the orientation reference constrains only the optical axis
+    lambda_ref: float
+    q_ref: Vec  # (nq,) posture reference
+    omega_ff: Vec = field(default_factory=lambda: np.zeros(3))  # [rad/s] feedforward
+    lambda_dot_ff: float = 0.0
+    v_ff: Vec | None = None  # (nv,) posture feedforward
+
+
+class ReferenceGenerator:
+    """The controller's reference-shaping state machine (see the module docstring).
+
+    Lifecycle: `reset()` (or construction) leaves it `pending`; `anchor(state, q_posture)`
+    takes the mode's anchor at a measured state; `set_targets` (camera rate) moves the
+    targets; `advance(mode)` (every tick) returns the tick's `References`.
+
+    Per mode, `advance` gives
+
+        track       R_ref = exp(r) R_anchor, lambda_ref = shaped lambda_target, q_ref shaped
+        initialize  R_ref = R_hold (optical axis only), lambda_ref = lambda_hold, q_ref -> q*
+        hold        R_ref = R_hold, lambda_ref = lambda_hold, q_ref -> the anchor q
+
+    with R_hold, lambda_hold the camera orientation and lambda at the anchor.
+
+    Args:
+        robot: the controlled robot (its model integrates q_ref; its velocity limits scale
+            the posture reference's speed).
+        dt: control period [s].
+        axial: the axial regulation turning depth errors into lambda_target (owned: reset
+            at every anchor).
+        joint_speed: posture reference speed, fraction of the URDF velocity limits.
+        lambda_speed: [1/s] speed limit of lambda_ref.
+        angular_speed: [rad/s] speed limit of each component of r.
+        max_acceleration: [rad/s^2], [1/s^2] for lambda.
+        max_jerk: [rad/s^3], [1/s^3] for lambda.
+        smoothing: False: the references are their targets (no Ruckig, no feedforward).
+        track_axis_only: in track, reference only the optical axis (roll left free).
+    """
+
+    def __init__(
+        self,
+        robot: Robot,
+        dt: float,
+        axial: AxialRegulator,
+        *,
+        joint_speed: float,
+        lambda_speed: float,
+        angular_speed: float,
+        max_acceleration: float,
+        max_jerk: float,
+        smoothing: bool = True,
+        track_axis_only: bool = False,
+    ):
+        self.robot = robot
+        self.axial = axial
+        self.smoothing = bool(smoothing)
+        self.track_axis_only = bool(track_axis_only)
+        nv = robot.nv
+        # one Ruckig on [x (nv): tangent offset from the anchor q; lambda; r (3): rotation
+        # vector of the orientation reference about the anchor orientation]
+        vmax = np.concatenate(
+            [joint_speed * robot.velocity_limit, [lambda_speed], np.full(3, angular_speed)]
+        )
+        self.smoother = RuckigSmoother(nv + 4, dt, vmax, max_acceleration, max_jerk)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the anchor and the targets; the next tick anchors (`pending`)."""
+        nv = self.robot.nv
+        self.pending = True
+        self.R_des = np.eye(3)  # the latest camera-rate orientation target
+        self.R_anchor = np.eye(3)
+        self.R_hold = np.eye(3)
+        self.lambda_hold = 0.0
+        self.q_anchor = self.robot.neutral()
+        self._x_target = np.zeros(nv + 1)  # [x; lambda] targets
+        self._x_target_vel = np.zeros(nv + 1)
+        self.r_target = np.zeros(3)
+        self._r_target_vel = np.zeros(3)
+        self._last_stamp: float | None = None
+
+    def request_anchor(self) -> None:
+        """Anchor again at the next tick's state (a new mode was commanded)."""
+        self.pending = True
+
+    @property
+    def lambda_target(self) -> float:
+        """lambda_target, the insertion target lambda_ref is shaped toward."""
+        return float(self._x_target[-1])
+
+    def anchor(self, state: ControlState, q_posture: Vec) -> None:
+        """Anchor the references at `state` (mode entry), the posture target at q_posture.
+
+        R_hold = R_anchor = R_des = the camera orientation, lambda_hold = lambda_target =
+        lambda, r = 0, x_target = q_posture (-) q (pinocchio.difference); the smoother
+        restarts at rest on [0; lambda; 0].
+        """
+        nv = self.robot.nv
+        self.pending = False
+        self.q_anchor = state.q.copy()
+        self.lambda_hold = state.lam
+        self.R_hold = state.kinematics.R_cam_world.copy()
+        self.R_anchor = self.R_hold.copy()
+        self.R_des = self.R_hold.copy()
+        self.r_target = np.zeros(3)
+        self._r_target_vel = np.zeros(3)
+        self._x_target = np.zeros(nv + 1)
+        self._x_target[-1] = state.lam
+        self._x_target_vel = np.zeros(nv + 1)
+        self.axial.reset(state.lam)
+        self._x_target[:nv] = pin.difference(self.robot.model, self.q_anchor, q_posture)
+        self.smoother.reset(np.concatenate([np.zeros(nv), [state.lam], np.zeros(3)]))
+
+    def set_targets(
+        self, stamp: float | None, R_des: Vec | None, depth_error: float | None
+    ) -> None:
+        """Camera-rate update from one valid target frame (inputs already validated).
+
+        stamp [s]: with the previous frame's, gives dt_cam and the target velocities
+        (target_k - target_{k-1}) / dt_cam (zero without two increasing stamps).
+        R_des: the alignment's orientation (None: the alignment failed, keep the target);
+        r_target = log(R_des R_anchor^T), re-anchoring first when |r_target| would exceed
+        REANCHOR_ANGLE. depth_error e_d (None: no axial update): lambda_target from the
+        axial regulation.
+        """
+        dt_cam = None
+        if stamp is not None and self._last_stamp is not None and stamp > self._last_stamp:
+            dt_cam = stamp - self._last_stamp
+        self._last_stamp = stamp
+        if R_des is not None:
+            self.R_des = R_des
+            r_new = np.asarray(pin.log3(R_des @ self.R_anchor.T))
+            if np.linalg.norm(r_new) > REANCHOR_ANGLE:
+                self.reanchor_orientation()
+                r_new = np.asarray(pin.log3(R_des @ self.R_anchor.T))
+            self._r_target_vel = np.zeros(3) if dt_cam is None else (r_new - self.r_target) / dt_cam
+            self.r_target = r_new
+        if depth_error is not None:
+            lam_prev = self.axial.lambda_target
+            lam_t = self.axial.update(depth_error)
+            self._x_target[-1] = lam_t
+            self._x_target_vel[-1] = 0.0 if dt_cam is None else (lam_t - lam_prev) / dt_cam
+
+    def reanchor_orientation(self) -> None:
+        """Move the orientation reference's anchor to the current reference.
+
+        The orientation reference is R_ref = exp(r) R_anchor with r shaped by Ruckig; the
+        rotation vector wraps at pi, so before |r| gets there the anchor becomes the
+        current R_ref, r restarts at 0 and the previous target is re-expressed about the
+        new anchor. Velocity and acceleration of r are kept (exact at r = 0 up to the
+        right Jacobian, which is the identity there).
+        """
+        nv = self.robot.nv
+        st = self.smoother.state
+        r = st.position[nv + 1 :]
+        R_ref = np.asarray(pin.exp3(r)) @ self.R_anchor
+        R_prev_target = np.asarray(pin.exp3(self.r_target)) @ self.R_anchor
+        self.R_anchor = R_ref
+        self.r_target = np.asarray(pin.log3(R_prev_target @ R_ref.T))
+        pos = st.position.copy()
+        pos[nv + 1 :] = 0.0
+        self.smoother.reset(pos, st.velocity, st.acceleration)
+
+    def advance(self, mode: str) -> tuple[References, bool]:
+        """One tick of shaping: (the references of `mode`, whether Ruckig fell back)."""
+        nv = self.robot.nv
+        if self.smoothing:
+            sm = self.smoother.step(  # targets built here from validated inputs
+                np.concatenate([self._x_target, self.r_target]),
+                np.concatenate([self._x_target_vel, self._r_target_vel]),
+                validate=False,
+            )
+            x, x_dot = sm.position[: nv + 1], sm.velocity[: nv + 1]
+            r, r_dot = sm.position[nv + 1 :], sm.velocity[nv + 1 :]
+            fallback = sm.fallback
+        else:
+            x, x_dot = self._x_target, np.zeros(nv + 1)
+            r, r_dot = self.r_target, np.zeros(3)
+            fallback = False
+        q_ref = pin.integrate(self.robot.model, self.q_anchor, x[:nv])
+        if mode == "track":
+            E = np.asarray(pin.exp3(r))
+            R_ref = E @ self.R_anchor
+            omega_ff = E @ np.asarray(pin.Jexp3(r)) @ r_dot
+            axis_only = self.track_axis_only
+            lam_ref, lam_ff = float(x[-1]), float(x_dot[-1])
+        else:
+            R_ref = self.R_hold
+            omega_ff = np.zeros(3)
+            axis_only = mode == "initialize"
+            lam_ref, lam_ff = self.lambda_hold, 0.0
+        refs = References(
+            mode, R_ref, axis_only, lam_ref, np.asarray(q_ref), omega_ff, lam_ff, x_dot[:nv]
+        )
+        return refs, fallback

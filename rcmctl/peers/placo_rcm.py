@@ -27,9 +27,11 @@ import placo
 from numpy.typing import ArrayLike
 
 from rcmctl import _validate
-from rcmctl.control.controller import Command, Diagnostics, References
+from rcmctl.control.command import Command, Diagnostics
+from rcmctl.control.references import References
 from rcmctl.errors import InvalidValue
-from rcmctl.kinematics.rcm import RcmKinematics
+from rcmctl.kinematics.rcm import RcmKinematics, rcm_error_norm
+from rcmctl.kinematics.rotation import rotation_angle
 
 SLIDE_JOINT = "rcm_slide"
 RCM_FRAME = "rcm_point"
@@ -191,21 +193,16 @@ class PlacoRcmSolver:
         ok = bool(np.all(np.isfinite(q_next)) and np.isfinite(lam_next))
         # the clock stops here: what follows (rcmctl's own FK for the diagnostics) is not
         # part of PlaCo's tick and must not weigh on the comparison
-        solve_time = time.perf_counter() - t0
+        step_time = time.perf_counter() - t0
         state = self.kin.state(q)
-        rcm = float(np.linalg.norm(self.p_trocar - state.p_rcm(lam)))
         diag = Diagnostics(
             mode=references.mode,
-            rcm_error=rcm,
-            orientation_error=float(
-                np.arccos(
-                    np.clip((np.trace(references.R_ref.T @ state.R_cam_world) - 1) / 2, -1, 1)
-                )
-            ),
+            rcm_error=rcm_error_norm(self.p_trocar, state.p_rcm(lam)),
+            orientation_error=rotation_angle(state.R_cam_world, references.R_ref),
             active_limits=(),
             residuals=(),
             level_status=("solved" if ok else "failed",),
-            solve_time=solve_time,
+            step_time=step_time,
             stopped=not ok,
             reason="" if ok else "PlaCo returned a non-finite configuration",
             lambda_target=references.lambda_ref,

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from rcmctl._json import dumps
+from rcmctl.control.safety import stop_command
 from rcmctl.errors import SimError
 from rcmctl.problem import Problem
 from rcmctl.sim.log import EpisodeLog
@@ -59,40 +60,20 @@ COLUMNS = (
 )
 
 
-@dataclass(frozen=True)
-class StopDiagnostics:
-    """What the loop records of a tick on which a peer solver failed."""
-
-    rcm_error: float  # [m] at the measured state
-    solve_time: float  # [s]
-    reason: str
-    stopped: bool = True
-
-
-@dataclass(frozen=True)
-class StopCommand:
-    """Zero-velocity command holding the measured state (the controller's stop semantics)."""
-
-    q_next: np.ndarray
-    qdot: np.ndarray
-    lam_next: float
-    lam_dot: float
-    diagnostics: StopDiagnostics
-
-
 class PeerMethod:
     """A peer solver driven through the controller's references.
 
     The controller turns each target into references (`track`, camera rate) and
     shapes them per tick inside its `step`, which is the only public way to advance
     them; its command is discarded and the peer solves `step(q, lam, references)`
-    for the same tick. The peer's own `diagnostics.solve_time` is its tick time
+    for the same tick. The peer's own `diagnostics.step_time` is its tick time
     (the summary's tick columns); the loop's wall time (`loop_median_us`) also
     contains the reference controller's step.
 
     If the peer raises (e.g. PlaCo reporting an infeasible QP), the tick and every later
-    one is a stop holding the measured state, with the peer's message as the reason, so
-    that a comparison records the failure instead of aborting.
+    one is a stop holding the measured state (`rcmctl.control.safety.stop_command`, the
+    controller's own stop), with the peer's message as the reason, so that a comparison
+    records the failure instead of aborting.
     """
 
     def __init__(self, controller: Any, peer: Any):
@@ -113,9 +94,17 @@ class PeerMethod:
                 self.failure = f"peer {type(self.peer).__name__} failed: {exc}"
         kin = self.controller.kinematics
         q_arr = kin.robot.check_q(q)
-        rcm = float(np.linalg.norm(kin.rcm_error(q_arr, lam, self.controller.p_trocar)))
-        diag = StopDiagnostics(rcm, time.perf_counter() - t0, self.failure)
-        return StopCommand(q_arr, np.zeros(kin.robot.nv), float(lam), 0.0, diag)
+        refs = self.controller.references
+        return stop_command(
+            q_arr,
+            float(lam),
+            kin.robot.nv,
+            mode=self.controller.mode,
+            reason=str(self.failure),
+            rcm_error=kin.rcm_error_norm(q_arr, lam, self.controller.p_trocar),
+            step_time=time.perf_counter() - t0,
+            lambda_target=float(lam) if refs is None else refs.lambda_ref,
+        )
 
 
 def make_method(name: str, problem: Problem, dt: float) -> ClosedLoopMethod:
@@ -348,7 +337,7 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         "violations: control ticks with a measured joint more than 0.1 mrad beyond its "
         "position limits; limit excess: the largest such excursion. Min dist: "
         "robot links (scope excluded) to the obstacles. Tick: the method's own time for one "
-        "control step (diagnostics.solve_time: state update + tasks + limits + solve).",
+        "control step (diagnostics.step_time: state update + tasks + limits + solve).",
         "",
         summary_table(summary),
         "Plots: " + ", ".join(f"[{p}]({p})" for p in summary["plots"]),

@@ -76,9 +76,7 @@ def rcm_errors(kin: RcmKinematics, q: ArrayLike, lam: ArrayLike, p_trocar: Array
     L = np.asarray(lam, dtype=float).reshape(-1)
     if Q.ndim != 2 or Q.shape[0] != L.shape[0]:
         raise InvalidShape("q", f"(n = {L.shape[0]}, nq)", Q.shape)
-    return np.array(
-        [np.linalg.norm(kin.rcm_error(qk, lk, p_trocar)) for qk, lk in zip(Q, L, strict=True)]
-    )
+    return np.array([kin.rcm_error_norm(qk, lk, p_trocar) for qk, lk in zip(Q, L, strict=True)])
 
 
 def shaft_distances(kin: RcmKinematics, q: ArrayLike, p_trocar: ArrayLike) -> Vec:
@@ -103,7 +101,7 @@ def episode_summary(log: EpisodeLog, kin: RcmKinematics) -> dict[str, float]:
     center_mean_px, center_final_px, iou_mean, smoothness_mm, limit_violations (ticks
     with a joint more than LIMIT_TOLERANCE beyond its limits), limit_excess_mrad (the
     largest excursion beyond a limit), min_distance_mm, tick_median_us,
-    tick_p99_us (the method's own step time, diagnostics.solve_time), loop_median_us
+    tick_p99_us (the method's own step time, diagnostics.step_time), loop_median_us
     (wall time of the step call in the loop), track_median_ms, valid_fraction,
     stopped_ticks, depth_error_mean_mm (|camera-frame target depth - working distance|).
     """

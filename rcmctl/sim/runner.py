@@ -173,7 +173,7 @@ def run_episode(
         log.t[k], log.q[k], log.lam[k] = t, q, lam
         log.q_cmd[k], log.qdot_cmd[k], log.lam_cmd[k] = cmd.q_next, cmd.qdot, cmd.lam_next
         log.rcm_error_ctrl[k] = d.rcm_error
-        log.solve_time[k] = d.solve_time
+        log.solve_time[k] = d.step_time  # the log keeps its column name
         log.stopped[k] = d.stopped
         if d.stopped and d.reason != last_reason:
             log.stop_reasons.append(f"t={t:.3f}s: {d.reason}")

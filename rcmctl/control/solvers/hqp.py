@@ -14,8 +14,10 @@ from rcmctl.control.limits import LimitRows, active_rows
 from rcmctl.control.solvers.base import HierarchyProblem, Solution, Solver, level_residuals
 from rcmctl.control.solvers.linalg import null_basis, qp_1d, qp_2d, scatter_table, solve_small
 from rcmctl.errors import InvalidValue
+from rcmctl.kinematics.tolerances import ROW_RTOL
 
 Vec = NDArray[np.float64]
+_ROW_RTOL2 = ROW_RTOL**2  # == 1e-24 exactly
 _PQP = proxsuite.proxqp
 _STATUS = {
     _PQP.PROXQP_SOLVED: "solved",
@@ -232,7 +234,7 @@ class HqpSolver(Solver):
         CZ = G @ Z
         d = np.maximum(rows.h - G @ x, 0.0)  # x* feasible: rows violated at x* get no worse
         # rows constant on the feasible set (G_i Z = 0, e.g. padding) cannot change
-        live = np.square(CZ).sum(axis=1) > 1e-24 * (1.0 + np.square(G).sum(axis=1))
+        live = np.square(CZ).sum(axis=1) > _ROW_RTOL2 * (1.0 + np.square(G).sum(axis=1))
         CZ, d = CZ[live], d[live]
         if r == 1:
             y = qp_1d(H, g, CZ, d)

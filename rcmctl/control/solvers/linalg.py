@@ -6,6 +6,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import lapack
 
+from rcmctl.kinematics.tolerances import GRAM_RANK_RTOL
+
 Vec = NDArray[np.float64]
 
 
@@ -18,12 +20,15 @@ def eigh(M: Vec) -> tuple[Vec, Vec]:
     return w, U
 
 
-def damped_pinv(A: Vec, damping: float, threshold: float, rank_tol: float = 1e-7):
+def damped_pinv(
+    A: Vec, damping: float, threshold: float, rank_tol: float = GRAM_RANK_RTOL
+) -> tuple[Vec, Vec]:
     """Damped pseudo-inverse A^# (n, m) and an orthonormal basis V_r (n, r) of A's row space.
 
     Singular-value-dependent damping (Maciejewski & Klein): with A = U S V^T,
     A^# = V diag(s / (s^2 + mu^2)) U^T, mu^2 = damping^2 (1 - (s / threshold)^2) for
-    s < threshold, 0 above; singular values below rank_tol * max(1, s_max) are dropped.
+    s < threshold, 0 above; singular values below rank_tol * max(1, s_max) are dropped
+    (`GRAM_RANK_RTOL`: they come from eigenvalues of A A^T).
     Computed from the symmetric eigen-decomposition A A^T = U S^2 U^T (`eigh`; m <= 7
     rows: cheaper than an SVD), with V_r = A^T U_r / s_r and
     A^# = A^T U diag(1 / (s^2 + mu^2)) U^T.
@@ -50,7 +55,7 @@ def damped_pinv(A: Vec, damping: float, threshold: float, rank_tol: float = 1e-7
     return (AtU * inv) @ U.T, AtU[:, keep] / np.sqrt(s2[keep])
 
 
-def null_basis(J: Vec, Z: Vec | None, n: int, rank_tol: float = 1e-7) -> Vec:
+def null_basis(J: Vec, Z: Vec | None, n: int, rank_tol: float = GRAM_RANK_RTOL) -> Vec:
     """Orthonormal basis (n, r) of the null space of J within span(Z) (Z None: R^n).
 
     From the eigen-decomposition of (J Z)^T (J Z); directions whose singular value is

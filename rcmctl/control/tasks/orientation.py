@@ -10,6 +10,7 @@ from rcmctl import _validate
 from rcmctl.control.state import ControlState
 from rcmctl.control.tasks.base import Task
 from rcmctl.kinematics.rcm import skew
+from rcmctl.kinematics.rotation import orientation_angle
 
 Vec = NDArray[np.float64]
 
@@ -46,7 +47,8 @@ class OrientationTask(Task):
         self._cache = None
 
     @property
-    def rows(self) -> int:
+    def n_rows(self) -> int:
+        """Number of rows of the task: 2 (axis only) or 3."""
         return 2 if self.axis_only else 3
 
     def _log(self, state: ControlState) -> tuple[Vec, Vec]:
@@ -76,9 +78,6 @@ class OrientationTask(Task):
         return J
 
     def angle(self, state: ControlState) -> float:
-        """Rotation angle [rad] from the camera orientation to R_des (axis angle if axis_only)."""
-        R = state.kinematics.R_cam_world
-        if self.axis_only:
-            c = float(np.clip(R[:, 2] @ self.R_des[:, 2], -1.0, 1.0))
-            return float(np.arccos(c))
-        return float(np.linalg.norm(self._log(state)[1]))
+        """Angle [rad] from the camera orientation to R_des (`orientation_angle`: the
+        optical axes' angle if axis_only)."""
+        return orientation_angle(state.kinematics.R_cam_world, self.R_des, self.axis_only)
