@@ -35,8 +35,8 @@ test-all: $(STAMP)
 	TORCH="$(TORCH)" $(PY) -m pytest -q -m ""
 
 lint: $(STAMP)
-	$(VENV)/bin/ruff check rcmctl perception tests
-	$(VENV)/bin/ruff format --check rcmctl perception tests
+	$(VENV)/bin/ruff check rcmctl perception tests examples setup.py
+	$(VENV)/bin/ruff format --check rcmctl perception tests examples setup.py
 
 bench: $(STAMP)
 	$(VENV)/bin/rcmctl bench kinematics
