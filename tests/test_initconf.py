@@ -152,8 +152,8 @@ def test_singular_candidates_are_infeasible() -> None:
     ("kwargs", "message"),
     [
         ({"grid": 2.5}, "grid must be an integer"),
-        ({"grid": 0}, "grid and projection_iters must be >= 1"),
-        ({"projection_iters": 0}, "grid and projection_iters must be >= 1"),
+        ({"grid": 0}, "grid must be an integer >= 1"),
+        ({"projection_iters": 0}, "projection_iters must be an integer >= 1"),
         ({"w_kappa": float("nan")}, "w_kappa must be finite"),
         ({"radius": -1.0}, "radius must be > 0"),
         ({"ipopt_max_iter": -1}, "ipopt_max_iter must be an integer >= 0"),
