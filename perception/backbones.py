@@ -4,19 +4,25 @@ Every encoder takes RGB images as float tensors in [0, 1], shape (B, 3, H, W),
 and returns dense patch tokens (B, h * w, D) in row-major grid order
 (index = row * w + col). Resizing to the encoder's input size and any
 normalisation happen inside the encoder.
+
+`build_encoder(spec)` builds one from a `perception.config.EncoderSpec`, `encoder_spec`
+gives a built encoder's spec, and `fit_model_config` takes a SurgLAT config's input
+size, grid and width from a spec without building the encoder.
 """
 
 from __future__ import annotations
 
 import os
 from abc import ABC, abstractmethod
+from dataclasses import replace
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from perception.config import EncoderSpec, SurgLATConfig
 from perception.errors import InvalidConfig, InvalidShape, WeightsNotFound
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -120,26 +126,14 @@ class DINOv3Encoder(_EncoderModule):
 
     FROZEN = True
 
-    def __init__(self, weights_dir: str | os.PathLike[str], input_size: int = 512):
+    def __init__(
+        self, weights_dir: str | os.PathLike[str], input_size: int = EncoderSpec.input_size
+    ):
         super().__init__()
         path = Path(weights_dir)
-        config_file = path / "config.json"
-        weight_files = [path / "model.safetensors", path / "pytorch_model.bin"]
-        looked_for = f"{config_file} and one of {[str(p) for p in weight_files]}"
-        if not path.is_dir() or not config_file.is_file():
-            raise WeightsNotFound(path, looked_for)
-        if not any(p.is_file() for p in weight_files) and not any(path.glob("*.safetensors")):
-            raise WeightsNotFound(path, looked_for)
-        from transformers import DINOv3ViTConfig, DINOv3ViTModel
+        _dinov3_config(path, need_weights=True)
+        from transformers import DINOv3ViTModel
 
-        try:
-            config = DINOv3ViTConfig.from_pretrained(path, local_files_only=True)
-        except (OSError, ValueError, KeyError) as exc:
-            raise WeightsNotFound(path, f"a DINOv3ViTConfig in {config_file} ({exc})") from exc
-        if getattr(config, "model_type", None) != "dinov3_vit":
-            raise WeightsNotFound(
-                path, f"model_type 'dinov3_vit' in {config_file}, got {config.model_type!r}"
-            )
         try:
             model = DINOv3ViTModel.from_pretrained(path, local_files_only=True)
         except (OSError, ValueError, RuntimeError) as exc:
@@ -147,7 +141,9 @@ class DINOv3Encoder(_EncoderModule):
         self._wrap(model, input_size)
 
     @classmethod
-    def from_model(cls, model: nn.Module, input_size: int = 512) -> DINOv3Encoder:
+    def from_model(
+        cls, model: nn.Module, input_size: int = EncoderSpec.input_size
+    ) -> DINOv3Encoder:
         """Wrap an already built `DINOv3ViTModel` (e.g. a random-init one for timing)."""
         self = cls.__new__(cls)
         nn.Module.__init__(self)
@@ -156,15 +152,13 @@ class DINOv3Encoder(_EncoderModule):
 
     def _wrap(self, model: nn.Module, input_size: int) -> None:
         config = model.config
-        patch = int(config.patch_size)
-        if input_size % patch != 0:
-            raise InvalidConfig("input_size", input_size, f"a multiple of the patch size {patch}")
+        side = _vit_grid(input_size, int(config.patch_size))
         self.model = model
         self.model.eval()
         for p in self.model.parameters():
             p.requires_grad_(False)
         self.num_prefix_tokens = 1 + int(config.num_register_tokens)
-        self._init_geometry(input_size, input_size // patch, int(config.hidden_size))
+        self._init_geometry(input_size, side, int(config.hidden_size))
 
     def train(self, mode: bool = True) -> DINOv3Encoder:
         super().train(mode)
@@ -189,10 +183,15 @@ class CNNEncoder(_EncoderModule):
     input_size / 2**depth must be an integer; it is the grid side.
     """
 
-    def __init__(self, input_size: int = 128, embed_dim: int = 64, depth: int = 3, width: int = 32):
+    def __init__(
+        self,
+        input_size: int = EncoderSpec.input_size,
+        embed_dim: int = EncoderSpec.embed_dim,
+        depth: int = EncoderSpec.depth,
+        width: int = EncoderSpec.width,
+    ):
         super().__init__()
-        if input_size % (2**depth) != 0:
-            raise InvalidConfig("input_size", input_size, f"a multiple of 2**depth = {2**depth}")
+        side = _cnn_grid(input_size, depth)
         layers: list[nn.Module] = []
         c_in = 3
         for i in range(depth):
@@ -208,7 +207,7 @@ class CNNEncoder(_EncoderModule):
             c_in = c_out
         layers.append(nn.Conv2d(c_in, embed_dim, 3, padding=1))
         self.net = nn.Sequential(*layers)
-        self._init_geometry(input_size, input_size // (2**depth), embed_dim)
+        self._init_geometry(input_size, side, embed_dim)
         self.depth = depth
         self.width = width
 
@@ -217,3 +216,84 @@ class CNNEncoder(_EncoderModule):
         x = self._normalised(images)
         feat = self.net(x)  # (B, D, h, w)
         return feat.flatten(2).transpose(1, 2)
+
+
+def _cnn_grid(input_size: int, depth: int) -> int:
+    if input_size % (2**depth) != 0:
+        raise InvalidConfig("input_size", input_size, f"a multiple of 2**depth = {2**depth}")
+    return input_size // 2**depth
+
+
+def _vit_grid(input_size: int, patch: int) -> int:
+    if input_size % patch != 0:
+        raise InvalidConfig("input_size", input_size, f"a multiple of the patch size {patch}")
+    return input_size // patch
+
+
+def _dinov3_config(path: Path, need_weights: bool) -> Any:
+    """The `DINOv3ViTConfig` in directory `path` (offline); WeightsNotFound if the directory
+    lacks it (or, with `need_weights`, the weights) or holds another model type."""
+    config_file = path / "config.json"
+    weight_files = [path / "model.safetensors", path / "pytorch_model.bin"]
+    looked_for = str(config_file)
+    if need_weights:
+        looked_for += f" and one of {[str(p) for p in weight_files]}"
+    if not path.is_dir() or not config_file.is_file():
+        raise WeightsNotFound(path, looked_for)
+    has_weights = any(p.is_file() for p in weight_files) or any(path.glob("*.safetensors"))
+    if need_weights and not has_weights:
+        raise WeightsNotFound(path, looked_for)
+    from transformers import DINOv3ViTConfig
+
+    try:
+        config = DINOv3ViTConfig.from_pretrained(path, local_files_only=True)
+    except (OSError, ValueError, KeyError) as exc:
+        raise WeightsNotFound(path, f"a DINOv3ViTConfig in {config_file} ({exc})") from exc
+    if getattr(config, "model_type", None) != "dinov3_vit":
+        raise WeightsNotFound(
+            path, f"model_type 'dinov3_vit' in {config_file}, got {config.model_type!r}"
+        )
+    return config
+
+
+def _weights_dir(spec: EncoderSpec) -> Path:
+    if not spec.weights_dir:
+        raise WeightsNotFound("", "a DINOv3 directory in encoder.weights_dir (--dinov3-dir)")
+    return Path(spec.weights_dir)
+
+
+def build_encoder(spec: EncoderSpec) -> CNNEncoder | DINOv3Encoder:
+    """The encoder `spec` describes (a DINOv3 one loads its weights from spec.weights_dir)."""
+    if spec.kind == "cnn":
+        return CNNEncoder(spec.input_size, spec.embed_dim, spec.depth, spec.width)
+    return DINOv3Encoder(_weights_dir(spec), input_size=spec.input_size)
+
+
+def encoder_spec(encoder: nn.Module) -> EncoderSpec:
+    """The spec that rebuilds `encoder` (its weights aside)."""
+    if isinstance(encoder, CNNEncoder):
+        return EncoderSpec(
+            kind="cnn",
+            input_size=encoder.input_size,
+            embed_dim=encoder.embed_dim,
+            depth=encoder.depth,
+            width=encoder.width,
+        )
+    if isinstance(encoder, DINOv3Encoder):
+        return EncoderSpec(
+            kind="dinov3",
+            input_size=encoder.input_size,
+            weights_dir=str(encoder.model.name_or_path),
+        )
+    raise InvalidConfig("encoder", type(encoder).__name__, "CNNEncoder or DINOv3Encoder")
+
+
+def fit_model_config(model: SurgLATConfig, spec: EncoderSpec) -> SurgLATConfig:
+    """`model` with input_size, grid and embed_dim of the encoder `spec` describes (a DINOv3
+    spec reads its config.json, not its weights)."""
+    if spec.kind == "cnn":
+        side, width = _cnn_grid(spec.input_size, spec.depth), spec.embed_dim
+    else:
+        config = _dinov3_config(_weights_dir(spec), need_weights=False)
+        side, width = _vit_grid(spec.input_size, int(config.patch_size)), int(config.hidden_size)
+    return replace(model, input_size=spec.input_size, grid=side, embed_dim=width)

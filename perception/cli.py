@@ -1,4 +1,15 @@
-"""`python -m perception {generate,train,evaluate}`."""
+"""`python -m perception {generate,train,evaluate}`.
+
+The flags of `train` (and the data flags of `generate`) are generated from the config
+dataclasses (`perception.config`, `perception.data.synthetic.SyntheticConfig`): names,
+types, defaults and help all come from the fields. A training config is resolved as
+
+    defaults  <  --config FILE (or, with --resume, the config stored in OUT/last.pt)  <  flags
+
+then `--ablation` is applied and the model's input size, grid and width are taken from the
+encoder. The run writes the result to OUT/config.json, so `--config OUT/config.json`
+replays it and further flags override single fields.
+"""
 
 from __future__ import annotations
 
@@ -7,68 +18,72 @@ import json
 import os
 import sys
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
-from perception.config import CENTER_DECODINGS, LossWeights, SurgLATConfig
-from perception.errors import PerceptionError
+from perception.config import SurgLATConfig, TrainConfig
+from perception.data.synthetic import SyntheticConfig
+from perception.errors import ConfigFileError, PerceptionError
+from perception.flags import ConfigFlag, add_config_flags, apply_flags, missing_flags
 from perception.runtime import keep_freed_memory
 
+ABLATIONS = ("none", "no-prior-no-memory")
 
-def _add_generate(sub: argparse._SubParsersAction) -> None:
+
+@dataclass(frozen=True)
+class _Parsers:
+    """The parser, the train subparser and the generated flags of both config commands."""
+
+    main: argparse.ArgumentParser
+    train: argparse.ArgumentParser
+    train_flags: list[ConfigFlag]
+    generate_flags: list[ConfigFlag]
+
+
+def _add_generate(sub: argparse._SubParsersAction) -> list[ConfigFlag]:
     p = sub.add_parser("generate", help="write a synthetic data set in the SurgAtt-1.16M layout")
     p.add_argument("--out", required=True, help="data set root (images/ and labels/ are created)")
-    p.add_argument("--train-videos", type=int, default=24)
-    p.add_argument("--val-videos", type=int, default=6)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--width", type=int, default=320)
-    p.add_argument("--height", type=int, default=256)
-    p.add_argument("--frames-min", type=int, default=160)
-    p.add_argument("--frames-max", type=int, default=260)
-
-
-def _add_train(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train", help="two-stage SurgLAT training (paper defaults, overridable)")
-    p.add_argument("--data", required=True, help="SurgAtt-format data set root")
-    p.add_argument("--out", required=True, help="run directory (train.log, last.pt, model.pt)")
-    p.add_argument("--split", default="train")
-    p.add_argument("--max-videos", type=int, default=0)
-    p.add_argument("--encoder", choices=("cnn", "dinov3"), default="dinov3")
     p.add_argument(
-        "--dinov3-dir", default="", help="local DINOv3 directory (config.json + weights)"
+        "--train-videos",
+        type=int,
+        default=24,
+        help="videos of the train split (default: %(default)s)",
     )
-    p.add_argument("--input-size", type=int, default=512)
-    p.add_argument("--cnn-embed-dim", type=int, default=64)
-    p.add_argument("--cnn-depth", type=int, default=3)
-    p.add_argument("--cnn-width", type=int, default=16)
-    p.add_argument("--hidden-dim", type=int, default=256)
-    p.add_argument("--num-heads", type=int, default=8)
-    p.add_argument("--heatmap-size", type=int, default=32)
-    p.add_argument("--center-decoding", choices=CENTER_DECODINGS, default="axis")
-    p.add_argument("--no-prior", action="store_true")
-    p.add_argument("--no-short-memory", action="store_true")
-    p.add_argument("--no-long-memory", action="store_true")
-    p.add_argument("--ablation", choices=("none", "no-prior-no-memory"), default="none")
-    p.add_argument("--stage1-epochs", type=int, default=5)
-    p.add_argument("--stage2-epochs", type=int, default=5)
-    p.add_argument("--clip-len", type=int, default=32)
-    p.add_argument("--seg-len", type=int, default=64)
-    p.add_argument("--lr1", type=float, default=2e-5)
-    p.add_argument("--lr2", type=float, default=1e-5)
-    p.add_argument("--weight-decay", type=float, default=1e-4)
-    p.add_argument("--batch-size", type=int, default=4)
-    p.add_argument("--stage1-max-steps", type=int, default=0)
-    p.add_argument("--stage2-max-steps", type=int, default=0)
-    p.add_argument("--w-hm", type=float, default=1.0)
-    p.add_argument("--w-center", type=float, default=1.0)
-    p.add_argument("--w-scale", type=float, default=1.0)
-    p.add_argument("--w-temp", type=float, default=1.0)
-    p.add_argument("--no-cache-tokens", action="store_true")
-    p.add_argument("--no-flip", action="store_true")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=0)
-    p.add_argument("--checkpoint-every", type=int, default=50)
-    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument(
+        "--val-videos", type=int, default=6, help="videos of the val split (default: %(default)s)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="generator seed (default: %(default)s)")
+    return add_config_flags(p, SyntheticConfig)
+
+
+def _add_train(sub: argparse._SubParsersAction) -> tuple[argparse.ArgumentParser, list[ConfigFlag]]:
+    p = sub.add_parser(
+        "train",
+        help="two-stage SurgLAT training (paper defaults, overridable)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--config",
+        default="",
+        help="JSON of TrainConfig fields to start from (e.g. a run's config.json); "
+        "missing fields take their defaults, flags override",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from OUT/last.pt; its stored config is the base (unless --config), "
+        "and a config that differs from it is refused",
+    )
+    p.add_argument(
+        "--ablation",
+        choices=ABLATIONS,
+        default="none",
+        help="no-prior-no-memory: SurgLATConfig.no_prior_no_memory (the paper's first "
+        "ablation row: prior, both caches and the recurrent state off)",
+    )
+    return p, add_config_flags(p, TrainConfig)
 
 
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
@@ -92,95 +107,83 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", default="", help="also write the results to this JSON file")
 
 
-def _train(args: argparse.Namespace) -> None:
+def _parsers() -> _Parsers:
+    parser = argparse.ArgumentParser(prog="python -m perception", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    generate_flags = _add_generate(sub)
+    train_parser, train_flags = _add_train(sub)
+    _add_evaluate(sub)
+    return _Parsers(parser, train_parser, train_flags, generate_flags)
+
+
+def _read_config_file(path: str) -> dict[str, Any]:
+    try:
+        data = json.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ConfigFileError(path, f"cannot be read ({exc.strerror})") from exc
+    except json.JSONDecodeError as exc:
+        raise ConfigFileError(path, f"is not JSON ({exc})") from exc
+    if not isinstance(data, dict):
+        raise ConfigFileError(path, f"holds a JSON {type(data).__name__}, not an object")
+    return data
+
+
+def _resolve_train(args: argparse.Namespace, parsers: _Parsers) -> TrainConfig:
+    """The training config of parsed `train` arguments (see the module docstring)."""
+    from perception.backbones import fit_model_config
+
+    flags = parsers.train_flags
+    base = _read_config_file(args.config) if args.config else {}
+    out_dir = apply_flags(base, args, flags).get("out_dir")
+    if args.resume and not args.config and out_dir is not None:
+        from perception.train import read_resume
+
+        base = read_resume(Path(out_dir) / "last.pt").config.to_dict()
+    merged = apply_flags(base, args, flags)
+    missing = missing_flags(merged, flags)
+    if missing:
+        parsers.train.error(
+            f"the following arguments are required: {', '.join(missing)} (or --config)"
+        )
+    cfg = TrainConfig.from_dict(merged)
+    if args.ablation == "no-prior-no-memory":
+        cfg = replace(cfg, model=SurgLATConfig.no_prior_no_memory(**cfg.model.to_dict()))
+    return replace(cfg, model=fit_model_config(cfg.model, cfg.encoder))
+
+
+def train_config(argv: Sequence[str]) -> TrainConfig:
+    """The config `python -m perception train ARGV` would train with (nothing is run)."""
+    parsers = _parsers()
+    return _resolve_train(parsers.main.parse_args(["train", *argv]), parsers)
+
+
+def _train(cfg: TrainConfig, resume: bool) -> None:
     import torch.distributed as dist
 
-    from perception.train import STAGE1, STAGE2, TrainConfig, train
+    from perception.train import train
 
-    if args.encoder == "cnn":
-        encoder = {
-            "type": "cnn",
-            "input_size": args.input_size,
-            "embed_dim": args.cnn_embed_dim,
-            "depth": args.cnn_depth,
-            "width": args.cnn_width,
-        }
-        grid, embed = args.input_size // 2**args.cnn_depth, args.cnn_embed_dim
-    else:
-        from transformers import DINOv3ViTConfig
-
-        from perception.errors import WeightsNotFound
-
-        cfg_file = Path(args.dinov3_dir) / "config.json"
-        if not cfg_file.is_file():
-            raise WeightsNotFound(args.dinov3_dir, f"{cfg_file} (pass --dinov3-dir)")
-        dcfg = DINOv3ViTConfig.from_pretrained(args.dinov3_dir, local_files_only=True)
-        encoder = {"type": "dinov3", "weights_dir": args.dinov3_dir, "input_size": args.input_size}
-        grid, embed = args.input_size // dcfg.patch_size, dcfg.hidden_size
-    model = SurgLATConfig(
-        input_size=args.input_size,
-        grid=grid,
-        embed_dim=embed,
-        hidden_dim=args.hidden_dim,
-        num_heads=args.num_heads,
-        heatmap_size=args.heatmap_size,
-        center_decoding=args.center_decoding,
-        use_prior=not args.no_prior,
-        use_short_memory=not args.no_short_memory,
-        use_long_memory=not args.no_long_memory,
-    )
-    if args.ablation == "no-prior-no-memory":
-        model = replace(
-            model,
-            use_prior=False,
-            use_short_memory=False,
-            use_long_memory=False,
-            recurrent_state=False,
-        )
-    cfg = TrainConfig(
-        data_root=args.data,
-        out_dir=args.out,
-        model=model,
-        encoder=encoder,
-        loss=LossWeights(hm=args.w_hm, center=args.w_center, scale=args.w_scale, temp=args.w_temp),
-        stage1=replace(
-            STAGE1,
-            epochs=args.stage1_epochs,
-            seq_len=args.clip_len,
-            lr=args.lr1,
-            weight_decay=args.weight_decay,
-            batch_size=args.batch_size,
-            max_steps=args.stage1_max_steps,
-        ),
-        stage2=replace(
-            STAGE2,
-            epochs=args.stage2_epochs,
-            seq_len=args.seg_len,
-            lr=args.lr2,
-            weight_decay=args.weight_decay,
-            batch_size=args.batch_size,
-            max_steps=args.stage2_max_steps,
-        ),
-        seed=args.seed,
-        split=args.split,
-        max_videos=args.max_videos,
-        cache_tokens=not args.no_cache_tokens,
-        flip=not args.no_flip,
-        checkpoint_every=args.checkpoint_every,
-        num_threads=args.threads,
-    )
     distributed = "RANK" in os.environ and "WORLD_SIZE" in os.environ
     if distributed and not dist.is_initialized():
         import torch
 
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
     try:
-        path = train(cfg, resume=args.resume)
+        path = train(cfg, resume=resume)
     finally:
         if distributed and dist.is_initialized():
             dist.destroy_process_group()
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"model written to {path}")
+
+
+def _generate(args: argparse.Namespace, flags: list[ConfigFlag]) -> None:
+    from perception.data.synthetic import write_split
+
+    cfg = SyntheticConfig.from_dict(apply_flags({}, args, flags))
+    for split, n in (("train", args.train_videos), ("val", args.val_videos)):
+        if n > 0:
+            names = write_split(args.out, split, n, args.seed, cfg)
+            print(f"{split}: {len(names)} videos -> {Path(args.out) / 'images' / split}")
 
 
 def _evaluate(args: argparse.Namespace) -> None:
@@ -200,29 +203,14 @@ def _evaluate(args: argparse.Namespace) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m perception", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
-    _add_generate(sub)
-    _add_train(sub)
-    _add_evaluate(sub)
-    args = parser.parse_args(argv)
+    parsers = _parsers()
+    args = parsers.main.parse_args(argv)
     keep_freed_memory()  # per-frame temporaries stay mapped (perception.runtime)
     try:
         if args.command == "generate":
-            from perception.data.synthetic import SyntheticConfig, write_split
-
-            cfg = SyntheticConfig(
-                width=args.width,
-                height=args.height,
-                frames_min=args.frames_min,
-                frames_max=args.frames_max,
-            )
-            for split, n in (("train", args.train_videos), ("val", args.val_videos)):
-                if n > 0:
-                    names = write_split(args.out, split, n, args.seed, cfg)
-                    print(f"{split}: {len(names)} videos -> {Path(args.out) / 'images' / split}")
+            _generate(args, parsers.generate_flags)
         elif args.command == "train":
-            _train(args)
+            _train(_resolve_train(args, parsers), args.resume)
         else:
             _evaluate(args)
     except PerceptionError as exc:

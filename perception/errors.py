@@ -42,6 +42,28 @@ class InvalidConfig(PerceptionError, ValueError):
         super().__init__(f"config field {field!r} = {value!r}: expected {expected}")
 
 
+class ConfigMismatch(PerceptionError, ValueError):
+    """A config differs from the one a run was started with (resuming `last.pt`)."""
+
+    def __init__(self, field: str, stored: object, given: object):
+        self.field = field
+        self.stored = stored
+        self.given = given
+        super().__init__(
+            f"config field {field!r} differs from the run being resumed: "
+            f"stored {stored!r}, given {given!r}"
+        )
+
+
+class ConfigFileError(PerceptionError, ValueError):
+    """A config file (`--config`) cannot be read or is not a JSON object."""
+
+    def __init__(self, path: object, reason: str):
+        self.path = path
+        self.reason = reason
+        super().__init__(f"config file {str(path)!r}: {reason}")
+
+
 class WeightsNotFound(PerceptionError, FileNotFoundError):
     """A local weights directory or checkpoint is missing or unreadable."""
 

@@ -4,13 +4,16 @@ Stage 1 ("clips"): random clips of T = 32 frames, memory reset at each clip, Ada
 lr 2e-5, weight decay 1e-4. Stage 2 ("streaming"): groups of B videos are processed
 chronologically in consecutive segments of T = 64 frames; the latent memory is carried
 (detached) across segment boundaries and reset only when the group changes; lr 1e-5.
-Every default is overridable (CLI: `python -m perception train --help`).
+Every default is a field of `perception.config.TrainConfig` (CLI: `python -m perception
+train --help`).
 
 Runs single-process or under `torchrun` (DistributedDataParallel, gloo on CPU, nccl on
 GPU). Each rank trains on a disjoint shard with the same number of steps. A frozen
-encoder's tokens can be computed once and cached (`cache_tokens`). Checkpoints
-(`last.pt`) are written every `checkpoint_every` steps and at each epoch end; `resume`
-continues from the last one. Progress goes to tqdm and to `out_dir/train.log`.
+encoder's tokens can be computed once and cached (`cache_tokens`). The resolved config is
+written to `out_dir/config.json`; the resume file `last.pt` (a checkpoint with the
+optimiser state, `perception.checkpoint`) every `checkpoint_every` steps and at each epoch
+end; `resume` continues from it when the config matches the stored one. Progress goes to
+tqdm and to `out_dir/train.log`; the final model is `out_dir/model.pt`.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import logging
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -30,76 +33,23 @@ import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from perception.checkpoint import build_encoder, save_model
-from perception.config import LossWeights, SurgLATConfig
+from perception.backbones import build_encoder
+from perception.checkpoint import Checkpoint, load_weights, read_checkpoint, save_model
+from perception.config import StageConfig, TrainConfig
 from perception.data.arrays import VideoArrays, load_split
 from perception.data.surgatt import clip_starts
-from perception.errors import DatasetError, InvalidConfig, WeightsNotFound
+from perception.errors import ConfigMismatch, DatasetError, WeightsNotFound
 from perception.losses import surglat_loss
 from perception.model import MemoryState, SurgLAT
+from perception.schema import config_differences
 
 LOG = logging.getLogger("perception.train")
 
 
-@dataclass(frozen=True)
-class StageConfig:
-    name: str
-    epochs: int  # paper: 5 per stage
-    seq_len: int  # paper: T = 32 (clips), 64 (streaming segments)
-    lr: float  # paper: 2e-5 (clips), 1e-5 (streaming)
-    weight_decay: float = 1e-4  # paper: AdamW weight decay 1e-4
-    batch_size: int = 4  # [project] clips (stage 1) or parallel videos (stage 2) per step
-    clip_stride: int = 0  # [project] stage-1 clip start spacing; 0 = seq_len // 2
-    max_steps: int = 0  # [project] cap on optimiser steps in this stage; 0 = no cap
-    warmup_steps: int = 20  # [project] linear warm-up, then cosine decay to 10 % of lr
-
-    def __post_init__(self) -> None:
-        for name in ("epochs", "max_steps", "warmup_steps", "clip_stride"):
-            if getattr(self, name) < 0:
-                raise InvalidConfig(
-                    f"{self.name}.{name}", getattr(self, name), "a non-negative integer"
-                )
-        for name in ("seq_len", "batch_size"):
-            if getattr(self, name) < 1:
-                raise InvalidConfig(
-                    f"{self.name}.{name}", getattr(self, name), "a positive integer"
-                )
-        if not self.lr > 0:
-            raise InvalidConfig(f"{self.name}.lr", self.lr, "a positive float")
-
-
-STAGE1 = StageConfig("clips", epochs=5, seq_len=32, lr=2e-5)
-STAGE2 = StageConfig("streaming", epochs=5, seq_len=64, lr=1e-5)
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    data_root: str
-    out_dir: str
-    model: SurgLATConfig = field(default_factory=SurgLATConfig)
-    encoder: dict[str, Any] = field(
-        default_factory=lambda: {"type": "dinov3", "weights_dir": "", "input_size": 512}
-    )
-    loss: LossWeights = field(default_factory=LossWeights)
-    stage1: StageConfig = STAGE1
-    stage2: StageConfig = STAGE2
-    seed: int = 0
-    split: str = "train"
-    max_videos: int = 0  # 0 = all videos of the split
-    cache_tokens: bool = True  # frozen encoder only: encode every frame once
-    flip: bool = True  # horizontal-flip augmentation (not with cached tokens)
-    grad_clip: float = 1.0
-    checkpoint_every: int = 50
-    num_threads: int = 0  # torch intra-op threads per process; 0 = cores / world size
-
-    def to_json(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["model"] = self.model.to_dict()
-        return d
-
-
 @dataclass
 class Progress:
+    """Position of a run in its schedule (stored in the resume file)."""
+
     stage: int = 0
     epoch: int = 0
     batch: int = 0  # next batch (stage 1) or video group (stage 2) of the epoch
@@ -237,22 +187,75 @@ def _cache_tokens(model: SurgLAT, videos: list[VideoArrays], chunk: int = 16) ->
     return out
 
 
-def _save_last(
-    path: Path, model: SurgLAT, opt: torch.optim.Optimizer, progress: Progress, cfg: TrainConfig
-) -> None:
-    payload = {
-        "model": model.state_dict(),
-        "optimizer": opt.state_dict(),
-        "progress": asdict(progress),
-        "config": cfg.to_json(),
-    }
-    tmp = path.with_suffix(".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+@dataclass
+class _Run:
+    """What the steps of one training run share."""
+
+    cfg: TrainConfig
+    out_dir: Path
+    rank: int
+    world: int
+    model: SurgLAT
+    net: torch.nn.Module  # the model, or its DistributedDataParallel wrapper
+    params: list[torch.nn.Parameter]
+    data: _Data
+    cached: bool  # data holds encoder tokens, not images
+    flip: bool
+    progress: Progress
+    t_start: float
+    last_saved: int  # global step of the last periodic resume file
+
+
+@dataclass
+class _Stage:
+    """One stage being trained: its config, optimiser, step budget and progress bar."""
+
+    index: int
+    config: StageConfig
+    opt: torch.optim.Optimizer
+    total: int
+    bar: tqdm
 
 
 def train(cfg: TrainConfig, resume: bool = False) -> Path:
-    """Run both stages; returns the path of the final model (`out_dir/model.pt`)."""
+    """Run both stages; returns the path of the final model (`out_dir/model.pt`).
+
+    With `resume`, continues from `out_dir/last.pt` (weights, optimiser, position); its
+    stored config must equal `cfg` except in the fields free on resume, else
+    `ConfigMismatch` names the first field that differs.
+    """
+    out_dir, rank, world = _start(cfg)
+    model = build_model(cfg)
+    restored = _restore(cfg, model) if resume else None
+    data, cached = build_data(cfg, model)
+    progress = restored.progress if restored else Progress()
+    run = _Run(
+        cfg=cfg,
+        out_dir=out_dir,
+        rank=rank,
+        world=world,
+        model=model,
+        net=DistributedDataParallel(model, find_unused_parameters=True) if world > 1 else model,
+        params=[p for p in model.parameters() if p.requires_grad],
+        data=data,
+        cached=cached,
+        flip=cfg.flip and not cached,
+        progress=progress,
+        t_start=time.perf_counter() - progress.elapsed_s,
+        last_saved=progress.global_step,
+    )
+    _record_start(run, resumed=restored is not None)
+    opt_state = restored.optimizer if restored else None
+    for si, stage in enumerate((cfg.stage1, cfg.stage2)):
+        if si < run.progress.stage or stage.epochs == 0:
+            continue
+        _run_stage(run, si, stage, opt_state if si == run.progress.stage else None)
+        opt_state = None
+    return _finish(run)
+
+
+def _start(cfg: TrainConfig) -> tuple[Path, int, int]:
+    """Run directory, log file, threads and seed; returns (out_dir, rank, world size)."""
     out_dir = Path(cfg.out_dir)
     rank, world = _dist_info()
     if rank == 0:
@@ -262,162 +265,235 @@ def train(cfg: TrainConfig, resume: bool = False) -> Path:
     _setup_logging(out_dir, rank)
     torch.set_num_threads(cfg.num_threads or max(1, (os.cpu_count() or 1) // world))
     torch.manual_seed(cfg.seed)
-    model = SurgLAT(build_encoder(cfg.encoder), cfg.model)
+    return out_dir, rank, world
+
+
+def build_model(cfg: TrainConfig) -> SurgLAT:
+    """The encoder and the heads of `cfg`, initialised from the torch RNG."""
+    return SurgLAT(build_encoder(cfg.encoder), cfg.model)
+
+
+def build_data(cfg: TrainConfig, model: SurgLAT) -> tuple[_Data, bool]:
+    """The training split in memory; with a frozen encoder and `cache_tokens`, its tokens
+    instead of the images. Returns the data and whether it holds tokens."""
     videos, _ = load_split(cfg.data_root, cfg.split, cfg.model.input_size, cfg.max_videos or None)
     if not videos:
         raise DatasetError(f"no readable frames in split {cfg.split!r} of {cfg.data_root!r}")
     cached = cfg.cache_tokens and model.encoder.frozen
-    data = _Data(videos, _cache_tokens(model, videos) if cached else None)
-    flip = cfg.flip and not cached
-    n_frames = sum(len(v) for v in videos)
-    if rank == 0:
-        LOG.info("config %s", json.dumps(cfg.to_json()))
-        LOG.info(
-            "data: %d videos, %d frames, world size %d, cached tokens %s",
-            len(videos),
-            n_frames,
-            world,
-            cached,
-        )
+    return _Data(videos, _cache_tokens(model, videos) if cached else None), cached
 
-    progress = Progress()
-    last = out_dir / "last.pt"
-    opt_state = None
-    if resume:
-        if not last.is_file():
-            raise WeightsNotFound(last, "a training checkpoint last.pt to resume from")
-        payload = torch.load(last, map_location="cpu", weights_only=False)
-        model.load_state_dict(payload["model"])
-        progress = Progress(**payload["progress"])
-        opt_state = payload["optimizer"]
-        LOG.info("resumed at %s", payload["progress"])
-    net: torch.nn.Module = (
-        DistributedDataParallel(model, find_unused_parameters=True) if world > 1 else model
+
+@dataclass(frozen=True)
+class ResumeFile:
+    """A run's resume file (last.pt): the checkpoint, and from it the run's config, the
+    optimiser state and the position in the schedule."""
+
+    checkpoint: Checkpoint
+    config: TrainConfig
+    optimizer: dict[str, Any]
+    progress: Progress
+
+
+def read_resume(path: str | os.PathLike[str]) -> ResumeFile:
+    """The resume file `path`; WeightsNotFound if it is missing or not a resume file."""
+    last = Path(path)
+    if not last.is_file():
+        raise WeightsNotFound(last, "a training checkpoint last.pt to resume from")
+    checkpoint = read_checkpoint(last)
+    if checkpoint.train is None or checkpoint.resume is None:
+        raise WeightsNotFound(last, "a resume file written by perception.train")
+    return ResumeFile(
+        checkpoint,
+        checkpoint.train,
+        checkpoint.resume["optimizer"],
+        Progress(**checkpoint.resume["progress"]),
     )
-    params = [p for p in model.parameters() if p.requires_grad]
-    t_start = time.perf_counter() - progress.elapsed_s
-    last_saved = progress.global_step
 
-    for si, stage in enumerate((cfg.stage1, cfg.stage2)):
-        if si < progress.stage or stage.epochs == 0:
-            continue
-        opt = torch.optim.AdamW(params, lr=stage.lr, weight_decay=stage.weight_decay)
-        if opt_state is not None and si == progress.stage:
-            opt.load_state_dict(opt_state)
-        per_epoch = _steps_per_epoch(data, stage, si, cfg.seed, rank, world, flip)
-        total = per_epoch * stage.epochs
-        if stage.max_steps:
-            total = min(total, stage.max_steps)
-        bar = tqdm(
-            total=total,
-            initial=progress.step,
-            desc=f"stage {si + 1} ({stage.name})",
-            disable=rank != 0,
+
+def _restore(cfg: TrainConfig, model: SurgLAT) -> ResumeFile:
+    """out_dir/last.pt, its config checked against `cfg`, its weights loaded into `model`."""
+    last = Path(cfg.out_dir) / "last.pt"
+    stored = read_resume(last)
+    differences = config_differences(stored.config, cfg, skip_free_on_resume=True)
+    if differences:
+        raise ConfigMismatch(*differences[0])
+    load_weights(model, stored.checkpoint, last)
+    return stored
+
+
+def _record_start(run: _Run, resumed: bool) -> None:
+    """config.json and the first log lines (rank 0)."""
+    if run.rank != 0:
+        return
+    config = run.cfg.to_dict()
+    (run.out_dir / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+    LOG.info("config %s", json.dumps(config))
+    LOG.info(
+        "data: %d videos, %d frames, world size %d, cached tokens %s",
+        len(run.data.videos),
+        sum(len(v) for v in run.data.videos),
+        run.world,
+        run.cached,
+    )
+    if resumed:
+        LOG.info("resumed at %s", asdict(run.progress))
+
+
+def _run_stage(
+    run: _Run, index: int, config: StageConfig, opt_state: dict[str, Any] | None
+) -> None:
+    """Stage `index` from run.progress on: optimiser, schedule, epochs, resume files."""
+    progress = run.progress
+    opt = torch.optim.AdamW(run.params, lr=config.lr, weight_decay=config.weight_decay)
+    if opt_state is not None:
+        opt.load_state_dict(opt_state)
+    per_epoch = _steps_per_epoch(
+        run.data, config, index, run.cfg.seed, run.rank, run.world, run.flip
+    )
+    total = per_epoch * config.epochs
+    if config.max_steps:
+        total = min(total, config.max_steps)
+    bar = tqdm(
+        total=total,
+        initial=progress.step,
+        desc=f"stage {index + 1} ({config.name})",
+        disable=run.rank != 0,
+    )
+    stage = _Stage(index, config, opt, total, bar)
+    for epoch in range(progress.epoch if index == progress.stage else 0, config.epochs):
+        progress.epoch = epoch
+        if not _run_epoch(run, stage, epoch):
+            break
+        progress.batch = 0
+        if run.rank == 0:
+            _save_last(run, opt, replace(progress, epoch=epoch + 1))
+    bar.close()
+    run.progress = replace(progress, stage=index + 1, epoch=0, batch=0, step=0)
+    if run.rank == 0:
+        _save_last(run, opt, run.progress)
+
+
+def _run_epoch(run: _Run, stage: _Stage, epoch: int) -> bool:
+    """One epoch from run.progress.batch on; False when the stage's max_steps ended it."""
+    cfg, progress = run.cfg, run.progress
+    if stage.index == 0:
+        units: list[Any] = _stage1_batches(
+            run.data, stage.config, cfg.seed, epoch, run.rank, run.world, run.flip
         )
+    else:
+        units = _stage2_groups(run.data, stage.config, cfg.seed, epoch, run.rank, run.world)
+    for bi in range(progress.batch, len(units)):
+        if _capped(stage.config, progress):
+            return False
+        if stage.index == 0:
+            shown = _train_clips(run, stage, units[bi])
+        else:
+            shown = _train_group(run, stage, units[bi])
+        progress.batch = bi + 1
+        progress.elapsed_s = time.perf_counter() - run.t_start
+        if run.rank == 0:
+            _report(run, stage, epoch, shown)
+    return True
 
-        def optimise(
-            loss: torch.Tensor,
-            progress: Progress,
-            stage: StageConfig = stage,
-            total: int = total,
-            opt: torch.optim.Optimizer = opt,
-            bar: tqdm = bar,
-        ) -> None:
-            for g in opt.param_groups:
-                g["lr"] = stage.lr * _lr_factor(progress.step, total, stage.warmup_steps)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-            opt.step()
-            progress.step += 1
-            progress.global_step += 1
-            bar.update(1)
 
-        done = False
-        for epoch in range(progress.epoch if si == progress.stage else 0, stage.epochs):
-            progress.epoch = epoch
-            if si == 0:
-                units: list[Any] = _stage1_batches(data, stage, cfg.seed, epoch, rank, world, flip)
-            else:
-                units = _stage2_groups(data, stage, cfg.seed, epoch, rank, world)
-            for bi in range(progress.batch, len(units)):
-                if stage.max_steps and progress.step >= stage.max_steps:
-                    done = True
-                    break
-                if si == 0:
-                    batch = data.gather(units[bi])
-                    out, _ = net(batch["x"], None, cached)
-                    terms = surglat_loss(
-                        out, batch["center"], batch["size"], batch["valid"], cfg.loss
-                    )
-                    optimise(terms.total, progress)
-                else:
-                    group = units[bi]
-                    longest = max(len(v) for v in data.videos)
-                    state: MemoryState | None = None
-                    seg_terms: list[dict[str, float]] = []
-                    for s in range(
-                        0, math.ceil(longest / stage.seq_len) * stage.seq_len, stage.seq_len
-                    ):
-                        if stage.max_steps and progress.step >= stage.max_steps:
-                            break
-                        idx = np.arange(s, s + stage.seq_len)
-                        batch = data.gather([(vi, idx, False) for vi in group])
-                        out, state = net(batch["x"], state, cached)
-                        terms = surglat_loss(
-                            out, batch["center"], batch["size"], batch["valid"], cfg.loss
-                        )
-                        optimise(terms.total, progress)
-                        state = state.detach()
-                        if bool(batch["valid"].any()):
-                            seg_terms.append(terms.as_floats())
-                progress.batch = bi + 1
-                progress.elapsed_s = time.perf_counter() - t_start
-                if rank == 0:
-                    # stage 2: mean over the group's segments that hold labelled frames
-                    shown = (
-                        terms.as_floats()
-                        if si == 0
-                        else {k: float(np.mean([t[k] for t in seg_terms])) for k in seg_terms[0]}
-                        if seg_terms
-                        else terms.as_floats()
-                    )
-                    bar.set_postfix(loss=f"{shown['total']:.3f}")
-                    if progress.global_step % 10 == 0 or si == 1:
-                        LOG.info(
-                            "stage %d epoch %d step %d %s",
-                            si + 1,
-                            epoch,
-                            progress.step,
-                            json.dumps({k: round(v, 4) for k, v in shown.items()}),
-                        )
-                    if progress.global_step - last_saved >= cfg.checkpoint_every:
-                        _save_last(last, model, opt, progress, cfg)
-                        last_saved = progress.global_step
-            if done:
-                break
-            progress.batch = 0
-            if rank == 0:
-                _save_last(last, model, opt, replace(progress, epoch=epoch + 1), cfg)
-        bar.close()
-        progress = replace(progress, stage=si + 1, epoch=0, batch=0, step=0)
-        opt_state = None
-        if rank == 0:
-            _save_last(last, model, opt, progress, cfg)
+def _capped(config: StageConfig, progress: Progress) -> bool:
+    return bool(config.max_steps) and progress.step >= config.max_steps
 
-    elapsed = time.perf_counter() - t_start
-    final = out_dir / "model.pt"
-    if rank == 0:
-        meta = {
-            "train_config": cfg.to_json(),
-            "train_time_s": round(elapsed, 1),
-            "videos": len(videos),
-            "frames": n_frames,
-            "world_size": world,
-            "global_steps": progress.global_step,
-        }
-        save_model(final, model, extra=meta)
-        LOG.info("done in %.1f s, %d steps -> %s", elapsed, progress.global_step, final)
-    if world > 1:
+
+def _train_clips(
+    run: _Run, stage: _Stage, items: list[tuple[int, np.ndarray, bool]]
+) -> dict[str, float]:
+    """Stage 1: one step on a batch of clips, each from a fresh memory; its loss terms."""
+    batch = run.data.gather(items)
+    out, _ = run.net(batch["x"], None, run.cached)
+    terms = surglat_loss(out, batch["center"], batch["size"], batch["valid"], run.cfg.loss)
+    _optimise(run, stage, terms.total)
+    return terms.as_floats()
+
+
+def _train_group(run: _Run, stage: _Stage, group: list[int]) -> dict[str, float]:
+    """Stage 2: the group's videos side by side, one step per segment, the memory carried
+    (detached) across segments. Returns the loss terms averaged over the segments that hold
+    labelled frames (the last segment's if none does)."""
+    seq_len = stage.config.seq_len
+    longest = max(len(v) for v in run.data.videos)
+    state: MemoryState | None = None
+    seg_terms: list[dict[str, float]] = []
+    for s in range(0, math.ceil(longest / seq_len) * seq_len, seq_len):
+        if _capped(stage.config, run.progress):
+            break
+        idx = np.arange(s, s + seq_len)
+        batch = run.data.gather([(vi, idx, False) for vi in group])
+        out, state = run.net(batch["x"], state, run.cached)
+        terms = surglat_loss(out, batch["center"], batch["size"], batch["valid"], run.cfg.loss)
+        _optimise(run, stage, terms.total)
+        state = state.detach()
+        if bool(batch["valid"].any()):
+            seg_terms.append(terms.as_floats())
+    if not seg_terms:
+        return terms.as_floats()
+    return {k: float(np.mean([t[k] for t in seg_terms])) for k in seg_terms[0]}
+
+
+def _optimise(run: _Run, stage: _Stage, loss: torch.Tensor) -> None:
+    """One optimiser step on `loss` at the scheduled learning rate, gradients clipped."""
+    progress, config = run.progress, stage.config
+    for g in stage.opt.param_groups:
+        g["lr"] = config.lr * _lr_factor(progress.step, stage.total, config.warmup_steps)
+    stage.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(run.params, run.cfg.grad_clip)
+    stage.opt.step()
+    progress.step += 1
+    progress.global_step += 1
+    stage.bar.update(1)
+
+
+def _report(run: _Run, stage: _Stage, epoch: int, shown: dict[str, float]) -> None:
+    """After a batch (rank 0): progress bar, log line, periodic resume file."""
+    progress = run.progress
+    stage.bar.set_postfix(loss=f"{shown['total']:.3f}")
+    if progress.global_step % 10 == 0 or stage.index == 1:
+        LOG.info(
+            "stage %d epoch %d step %d %s",
+            stage.index + 1,
+            epoch,
+            progress.step,
+            json.dumps({k: round(v, 4) for k, v in shown.items()}),
+        )
+    if progress.global_step - run.last_saved >= run.cfg.checkpoint_every:
+        _save_last(run, stage.opt, progress)
+        run.last_saved = progress.global_step
+
+
+def _metadata(run: _Run, elapsed_s: float) -> dict[str, Any]:
+    return {
+        "train_time_s": round(elapsed_s, 1),
+        "videos": len(run.data.videos),
+        "frames": sum(len(v) for v in run.data.videos),
+        "world_size": run.world,
+        "global_steps": run.progress.global_step,
+    }
+
+
+def _save_last(run: _Run, opt: torch.optim.Optimizer, progress: Progress) -> None:
+    """The resume file out_dir/last.pt: the model checkpoint plus optimiser and `progress`."""
+    save_model(
+        run.out_dir / "last.pt",
+        run.model,
+        run.cfg,
+        _metadata(run, progress.elapsed_s),
+        resume={"optimizer": opt.state_dict(), "progress": asdict(progress)},
+    )
+
+
+def _finish(run: _Run) -> Path:
+    """The final model out_dir/model.pt (rank 0) with the run's metadata."""
+    elapsed = time.perf_counter() - run.t_start
+    final = run.out_dir / "model.pt"
+    if run.rank == 0:
+        save_model(final, run.model, run.cfg, _metadata(run, elapsed))
+        LOG.info("done in %.1f s, %d steps -> %s", elapsed, run.progress.global_step, final)
+    if run.world > 1:
         dist.barrier()
     return final

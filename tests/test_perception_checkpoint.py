@@ -2,21 +2,33 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
+import pytest
 import torch
 
 from perception.baselines import CenterBoxBaseline
-from perception.checkpoint import SHIPPED_CHECKPOINT, load_model, read_checkpoint
+from perception.checkpoint import (
+    SHIPPED_CHECKPOINT,
+    Checkpoint,
+    load_model,
+    read_checkpoint,
+    save_model,
+)
+from perception.config import EncoderSpec, SurgLATConfig
 from perception.data.synthetic import SyntheticConfig, render_video
+from perception.errors import InvalidConfig
 from perception.metrics import box_iou
 from perception.tracker import SurgLATTracker
 
 
 def test_shipped_checkpoint_is_small_and_documented():
     assert SHIPPED_CHECKPOINT.stat().st_size <= 10 * 1024 * 1024
-    extra = read_checkpoint(SHIPPED_CHECKPOINT)["extra"]
+    checkpoint = read_checkpoint(SHIPPED_CHECKPOINT)
+    extra = checkpoint.metadata
     assert extra["train_time_s"] > 0 and extra["frames"] > 0
-    assert extra["train_config"]["encoder"]["type"] == "cnn"
+    assert checkpoint.train.encoder.kind == "cnn"
 
 
 def test_shipped_checkpoint_tracks_unseen_video():
@@ -46,3 +58,53 @@ def _track_unseen():
     assert iou_model > box_iou(base, gt).mean() + 0.2
     err = np.linalg.norm((pred[:, :2] + pred[:, 2:]) / 2 - (gt[:, :2] + gt[:, 2:]) / 2, axis=1)
     assert np.median(err) < 0.1 * np.hypot(w, h)
+
+
+def test_shipped_checkpoint_reads_as_a_typed_checkpoint():
+    checkpoint = read_checkpoint(SHIPPED_CHECKPOINT)  # written in the format-1 layout
+    assert checkpoint.encoder == EncoderSpec(
+        kind="cnn", input_size=128, embed_dim=64, depth=3, width=16
+    )
+    assert checkpoint.model == replace(
+        SurgLATConfig(), input_size=128, grid=16, embed_dim=64, hidden_dim=64, num_heads=4
+    )
+    train = checkpoint.train
+    assert train.model == checkpoint.model and train.encoder == checkpoint.encoder
+    assert (train.stage1.lr, train.stage2.lr, train.stage2.epochs, train.num_threads) == (
+        1e-3,
+        3e-4,
+        3,
+        1,
+    )
+    assert checkpoint.resume is None and "train_config" not in checkpoint.metadata
+    assert checkpoint.metadata["global_steps"] == 465
+    assert load_model(SHIPPED_CHECKPOINT).config == checkpoint.model
+
+
+def test_saved_checkpoint_round_trips(tmp_path):
+    shipped = read_checkpoint(SHIPPED_CHECKPOINT)
+    model = load_model(SHIPPED_CHECKPOINT)
+    path = tmp_path / "copy.pt"
+    save_model(path, model, shipped.train, {"note": "copy"})
+    raw = torch.load(path, map_location="cpu", weights_only=False)
+    assert raw["format"] == 2 and raw["resume"] is None
+    again = read_checkpoint(path)
+    assert (again.model, again.encoder, again.train) == (
+        shipped.model,
+        shipped.encoder,
+        shipped.train,
+    )
+    assert again.metadata == {"note": "copy"} and again.resume is None
+    assert again.state_dict.keys() == shipped.state_dict.keys()
+    for k, v in shipped.state_dict.items():
+        assert torch.equal(again.state_dict[k], v), k
+    x = torch.rand(1, 3, 3, 128, 128)
+    with torch.no_grad():
+        torch.testing.assert_close(load_model(path)(x)[0].heatmap, model(x)[0].heatmap)
+
+
+def test_checkpoint_refuses_a_train_config_of_another_model():
+    shipped = read_checkpoint(SHIPPED_CHECKPOINT)
+    with pytest.raises(InvalidConfig) as info:
+        Checkpoint(replace(shipped.model, hidden_dim=32), shipped.encoder, {}, shipped.train)
+    assert info.value.field == "train.model"

@@ -14,11 +14,11 @@ import pytest
 import torch
 
 from perception.checkpoint import load_model, read_checkpoint
-from perception.config import LossWeights, SurgLATConfig
+from perception.config import STAGE1, STAGE2, EncoderSpec, LossWeights, SurgLATConfig, TrainConfig
 from perception.data.arrays import load_split
 from perception.data.synthetic import SyntheticConfig, write_split
 from perception.losses import surglat_loss
-from perception.train import STAGE1, STAGE2, TrainConfig, train
+from perception.train import train
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL = SurgLATConfig(
@@ -34,7 +34,7 @@ MODEL = SurgLATConfig(
     num_prototypes=2,
     heatmap_size=8,
 )
-ENCODER = {"type": "cnn", "input_size": 32, "embed_dim": 16, "depth": 2, "width": 8}
+ENCODER = EncoderSpec(kind="cnn", input_size=32, embed_dim=16, depth=2, width=8)
 
 
 @pytest.fixture(scope="module")
@@ -80,23 +80,23 @@ def test_training_reduces_loss_and_writes_artifacts(data, tmp_path):
     assert "stage 2 epoch 0" in log and "done in" in log
     trained = load_model(path)
     torch.manual_seed(cfg.seed)
-    from perception.checkpoint import build_encoder
+    from perception.backbones import build_encoder
     from perception.model import SurgLAT
 
     initial = SurgLAT(build_encoder(ENCODER), MODEL)  # same seed -> the run's initial weights
     assert _clip_loss(trained, data) < 0.8 * _clip_loss(initial, data)
-    meta = read_checkpoint(path)["extra"]
+    meta = read_checkpoint(path).metadata
     assert meta["global_steps"] == 33 and meta["videos"] == 3 and meta["train_time_s"] > 0
 
 
 def test_resume_continues_from_last_checkpoint(data, tmp_path):
     out = tmp_path / "run"
     train(_cfg(data, out, epochs=1, max_steps=4))
-    first = read_checkpoint(out / "model.pt")["extra"]["global_steps"]
+    first = read_checkpoint(out / "model.pt").metadata["global_steps"]
     assert first == 4 + 3
     # a longer stage 1 resumed from last.pt (which recorded the end of both stages)
     resumed = train(_cfg(data, out, epochs=1, max_steps=4), resume=True)
-    assert read_checkpoint(resumed)["extra"]["global_steps"] == first
+    assert read_checkpoint(resumed).metadata["global_steps"] == first
     assert "resumed at" in (out / "train.log").read_text()
 
 
@@ -165,7 +165,7 @@ def test_ddp_two_gloo_processes(data, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     log = (out / "train.log").read_text()
     assert "world size 2" in log
-    meta = read_checkpoint(out / "model.pt")["extra"]
+    meta = read_checkpoint(out / "model.pt").metadata
     assert meta["world_size"] == 2 and meta["global_steps"] == 5
     assert np.isfinite(_clip_loss(load_model(out / "model.pt"), data))
 
@@ -226,7 +226,7 @@ def test_cli_frozen_dinov3_with_cached_tokens(data, tmp_path):
     )
     assert rc == 0
     payload = read_checkpoint(out / "model.pt")
-    assert not any(k.startswith("encoder.") for k in payload["state_dict"])  # frozen: not stored
+    assert not any(k.startswith("encoder.") for k in payload.state_dict)  # frozen: not stored
     assert "cached tokens True" in (out / "train.log").read_text()
     model = load_model(out / "model.pt")
     assert model.encoder.frozen and model.config.grid == 4
@@ -258,3 +258,57 @@ def test_config_round_trip_in_log(data, tmp_path):
     )
     logged = json.loads(line.split(" config ", 1)[1])
     assert SurgLATConfig.from_dict(logged["model"]) == MODEL
+
+
+def test_run_writes_a_config_that_replays(data, tmp_path):
+    from perception.cli import train_config
+
+    cfg = _cfg(data, tmp_path / "r", epochs=1, max_steps=1)
+    train(cfg)
+    written = tmp_path / "r" / "config.json"
+    assert TrainConfig.from_dict(json.loads(written.read_text())) == cfg
+    assert train_config(["--config", str(written)]) == cfg
+    assert train_config(["--config", str(written), "--seed", "5"]) == replace(cfg, seed=5)
+
+
+def test_resume_refuses_a_different_config_naming_the_field(data, tmp_path):
+    from perception.errors import ConfigMismatch
+
+    cfg = _cfg(data, tmp_path / "run", epochs=1, max_steps=2)
+    train(cfg)
+    changed = replace(cfg, stage1=replace(cfg.stage1, lr=1e-2))
+    with pytest.raises(ConfigMismatch) as info:
+        train(changed, resume=True)
+    assert (info.value.field, info.value.stored, info.value.given) == ("stage1.lr", 3e-3, 1e-2)
+    assert "stage1.lr" in str(info.value) and "0.003" in str(info.value)
+    with pytest.raises(ConfigMismatch, match="model.use_prior"):
+        train(replace(cfg, model=replace(MODEL, use_prior=False)), resume=True)
+    # fields that change nothing that is trained may differ
+    train(replace(cfg, num_threads=2, checkpoint_every=7), resume=True)
+
+
+def test_cli_resume_restores_the_stored_config(data, tmp_path, capsys):
+    from perception.cli import main, train_config
+
+    out = tmp_path / "run"
+    cfg = _cfg(data, out, epochs=1, max_steps=2)
+    train(cfg)
+    assert train_config(["--out", str(out), "--resume"]) == cfg
+    assert main(["train", "--out", str(out), "--resume", "--lr2", "0.5"]) == 2
+    err = capsys.readouterr().err
+    assert "stage2.lr" in err and "0.001" in err and "0.5" in err
+    assert main(["train", "--out", str(out), "--resume"]) == 0  # nothing left to train
+
+
+def test_resume_file_and_model_share_one_format(data, tmp_path):
+    out = tmp_path / "run"
+    cfg = _cfg(data, out, epochs=1, max_steps=2)
+    train(cfg)
+    last, final = read_checkpoint(out / "last.pt"), read_checkpoint(out / "model.pt")
+    assert last.train == final.train == cfg and last.model == final.model == MODEL
+    assert final.resume is None  # the optimiser state only in the resume file
+    assert set(last.resume) == {"optimizer", "progress"} and last.resume["optimizer"]["state"]
+    assert last.metadata["global_steps"] == final.metadata["global_steps"] == 2 + 3
+    for k, v in final.state_dict.items():
+        torch.testing.assert_close(last.state_dict[k], v)
+    assert np.isfinite(_clip_loss(load_model(out / "last.pt"), data))

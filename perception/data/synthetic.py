@@ -16,22 +16,29 @@ Everything is vectorised numpy / cv2; a 320 x 256 frame takes about 5 ms on one 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from perception.errors import InvalidConfig
+from perception.schema import Config, doc
 
 
 @dataclass(frozen=True)
-class SyntheticConfig:
-    width: int = 320  # [px]; non-square on purpose (exercises letterboxing)
-    height: int = 256  # [px]
-    frames_min: int = 160  # frames per video, drawn uniformly in [frames_min, frames_max]
-    frames_max: int = 260
-    jpeg_quality: int = 90
+class SyntheticConfig(Config):
+    """Frame size, video length and encoding of the synthetic videos (`generate` flags)."""
+
+    width: int = field(
+        default=320, metadata=doc("frame width [px]; non-square on purpose (letterboxing)")
+    )
+    height: int = field(default=256, metadata=doc("frame height [px]"))
+    frames_min: int = field(
+        default=160, metadata=doc("frames per video, drawn uniformly in [frames_min, frames_max]")
+    )
+    frames_max: int = field(default=260, metadata=doc("most frames per video"))
+    jpeg_quality: int = field(default=90, metadata=doc("JPEG quality of the written frames"))
 
     def __post_init__(self) -> None:
         if self.width < 32 or self.height < 32:
