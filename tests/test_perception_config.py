@@ -1,16 +1,20 @@
 """Configs: flags generated from the dataclasses, --config replay, typed validation, the
-documented command lines."""
+documented command lines, the public API."""
 
 from __future__ import annotations
 
+import importlib
 import json
 import shlex
+import subprocess
+import sys
 from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Literal
 
 import pytest
 
+import perception
 from perception.backbones import fit_model_config
 from perception.checkpoint import SHIPPED_CHECKPOINT, read_checkpoint
 from perception.cli import _parsers, main, train_config
@@ -247,3 +251,33 @@ def test_generate_flags_come_from_synthetic_config(tmp_path):
     import cv2
 
     assert cv2.imread(str(frames[0])).shape == (32, 40, 3)
+
+
+def test_public_api_imports_from_perception():
+    from perception import (  # noqa: F401  (the names the package promises)
+        AttentionTargetPipeline,
+        CNNEncoder,
+        DINOv3Encoder,
+        EncoderSpec,
+        LossWeights,
+        StageConfig,
+        SurgLATConfig,
+        SurgLATTracker,
+        Target,
+        TrainConfig,
+        load_model,
+    )
+
+    assert set(perception.__all__) == set(perception._MODULE_OF)
+    for name in perception.__all__:
+        module = importlib.import_module(perception._MODULE_OF[name])
+        assert getattr(perception, name) is getattr(module, name), name
+    assert perception.SurgLATTracker is importlib.import_module("perception.tracker").SurgLATTracker
+    with pytest.raises(AttributeError, match="no_such_name"):
+        perception.no_such_name  # noqa: B018
+
+
+def test_import_perception_loads_no_torch():
+    code = "import sys, perception, perception.config; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO)
+    assert out.stdout.strip() == "False", out.stderr
