@@ -46,6 +46,7 @@ SCOPE_BODY = "laparoscope_scope"
 TISSUE_BODY = "tissue"
 OBSTACLE_GROUP = 3  # geom group of distance-only obstacles; the renderer shows groups 0-2
 _CV_TO_MJ = np.diag([1.0, -1.0, -1.0])  # OpenCV camera axes -> MuJoCo camera axes
+_CAVITY_RGBA = [0.55, 0.25, 0.25, 1.0]  # abdominal wall and cavity sides
 
 
 def _quat(R: ArrayLike) -> Vec:
@@ -325,9 +326,18 @@ class Scene:
         )
 
     def _add_environment(self, spec: mujoco.MjSpec) -> None:
-        cfg, an = self.config, self.anatomy
+        """Everything but the arm and the scope, in this order (the model's geom order)."""
         world = spec.worldbody
-        # the operating room's light; no shadows (they would project the port hole on tissue)
+        self._add_room(world)
+        self._add_obstacles(world)
+        self._add_cavity(world)
+        self._add_trocar(world)
+        self._add_tissue(spec, world)
+        self._add_instruments(world)
+
+    def _add_room(self, world: mujoco.MjsBody) -> None:
+        """The operating room's light and floor."""
+        # no shadows: they would project the port hole on the tissue
         world.add_light(
             name="room", pos=[0.5, 0.0, 2.0], dir=[0, 0, -1], diffuse=[0.3] * 3, castshadow=False
         )
@@ -338,6 +348,10 @@ class Scene:
             rgba=[0.3, 0.32, 0.35, 1],
             group=2,
         )
+
+    def _add_obstacles(self, world: mujoco.MjsBody) -> None:
+        """The problem's obstacles (table, patient) as distance-only geoms (OBSTACLE_GROUP,
+        not rendered): `min_collision_distance` measures against them."""
         for ob in self.problem.obstacles:
             kind = {
                 "box": mujoco.mjtGeom.mjGEOM_BOX,
@@ -355,11 +369,14 @@ class Scene:
                 rgba=[0.6, 0.6, 0.6, 0.3],
                 group=OBSTACLE_GROUP,
             )
-        # abdominal cavity: wall at the trocar's height with a hole, side walls, tissue floor
-        hx, hy = cfg.tissue_half_size
+
+    def _add_cavity(self, world: mujoco.MjsBody) -> None:
+        """The abdominal cavity: a wall at the trocar's height with a 4 cm square hole
+        around the laparoscope's port (four slabs), and side walls down to the tissue."""
+        an = self.anatomy
+        hx, hy = self.config.tissue_half_size
         c = an.view_center
         z_wall, z_t = float(an.p_trocar[2]), an.tissue_z
-        cavity = [0.55, 0.25, 0.25, 1.0]
         wall_t = 0.01
         hole = 0.02
         px, py = float(an.p_trocar[0]), float(an.p_trocar[1])
@@ -377,7 +394,7 @@ class Scene:
                     type=mujoco.mjtGeom.mjGEOM_BOX,
                     size=[0.5 * (b - a), 0.5 * (e - d), 0.5 * wall_t],
                     pos=[0.5 * (a + b), 0.5 * (d + e), z_wall - 0.5 * wall_t],
-                    rgba=cavity,
+                    rgba=_CAVITY_RGBA,
                     group=1,
                 )
         depth = z_wall - z_t
@@ -394,9 +411,13 @@ class Scene:
                 type=mujoco.mjtGeom.mjGEOM_BOX,
                 size=size,
                 pos=pos,
-                rgba=cavity,
+                rgba=_CAVITY_RGBA,
                 group=1,
             )
+
+    def _add_trocar(self, world: mujoco.MjsBody) -> None:
+        """The trocar: a short cylinder along the shaft at q0, and the site `trocar`."""
+        an = self.anatomy
         trocar_axis = an.p_trocar - self.kin.state(self.q0).p_ee
         world.add_geom(
             name="trocar",
@@ -409,6 +430,12 @@ class Scene:
         )
         world.add_site(name="trocar", pos=an.p_trocar, size=[0.003, 0, 0], rgba=[1, 0.5, 0, 1])
 
+    def _add_tissue(self, spec: mujoco.MjSpec, world: mujoco.MjsBody) -> None:
+        """The textured tissue slab (mocap body TISSUE_BODY, so a scenario can move it) with
+        its hidden bleeding discs (`set_bleeding` sizes and shows them)."""
+        cfg, an = self.config, self.anatomy
+        hx, hy = cfg.tissue_half_size
+        c = an.view_center
         tex = spec.add_texture(
             name="tissue",
             type=mujoco.mjtTexture.mjTEXTURE_2D,
@@ -425,7 +452,7 @@ class Scene:
             specular=0.3,
             shininess=0.4,
         )
-        tissue = world.add_body(name=TISSUE_BODY, pos=[c[0], c[1], z_t], mocap=True)
+        tissue = world.add_body(name=TISSUE_BODY, pos=[c[0], c[1], an.tissue_z], mocap=True)
         tissue.add_geom(
             name="tissue",
             type=mujoco.mjtGeom.mjGEOM_BOX,
@@ -443,7 +470,10 @@ class Scene:
                 rgba=[0.45, 0.0, 0.02, 0.0],
                 group=1,
             )
-        for i in range(cfg.n_instruments):
+
+    def _add_instruments(self, world: mujoco.MjsBody) -> None:
+        """The mocap instruments (shaft + two jaws each), posed by `set_instrument`."""
+        for i in range(self.config.n_instruments):
             body = world.add_body(name=f"instrument_{i}", mocap=True)
             shaft_len = 0.32
             body.add_geom(
