@@ -76,6 +76,43 @@ def integer(name: str, value: object, minimum: int = 0) -> int:
     return int(value)
 
 
+def interval(
+    lo_name: str,
+    lo: object,
+    hi_name: str,
+    hi: object,
+    within: tuple[float, float] | None = None,
+    label: str = "",
+) -> tuple[float, float]:
+    """Return (lo, hi) as finite floats with lo < hi (and within[0] <= lo, hi <= within[1]
+    when `within` is given), or raise; `label` prefixes the message (e.g. the argument)."""
+    a = scalar(lo_name, lo)
+    b = scalar(hi_name, hi)
+    ok = a < b and (within is None or (within[0] <= a and b <= within[1]))
+    if not ok:
+        rule = f"{lo_name} < {hi_name}"
+        if within is not None:
+            rule = f"{within[0]} <= {rule} <= {within[1]}"
+        prefix = f"{label}: " if label else ""
+        raise InvalidValue(f"{prefix}expected {rule}, got ({a}, {b})")
+    return a, b
+
+
+def point_rows(name: str, value: ArrayLike, dim: int) -> NDArray[np.float64]:
+    """Return `value` as a float64 array (n, dim) of points, one per row (a single (dim,)
+    point becomes (1, dim)); NaN entries are kept (a point not seen), or raise."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        got = np.shape(value) if _has_shape(value) else ()
+        raise InvalidShape(name, f"(n, {dim})", got) from exc
+    if arr.shape == (dim,):
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != dim:
+        raise InvalidShape(name, f"(n, {dim})", arr.shape)
+    return arr
+
+
 def rotation_matrix(name: str, R: ArrayLike) -> NDArray[np.float64]:
     """Return a copy of R (3, 3), finite, orthonormal, det +1, or raise."""
     try:

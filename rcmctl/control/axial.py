@@ -34,10 +34,7 @@ class AxialRegulator:
         lambda_target: float | None = None,
         deadband: float = 0.0,
     ):
-        lo = _validate.scalar("lambda_min", lambda_min)
-        hi = _validate.scalar("lambda_max", lambda_max)
-        if not lo < hi:
-            raise InvalidValue(f"expected lambda_min < lambda_max, got ({lo}, {hi})")
+        lo, hi = _validate.interval("lambda_min", lambda_min, "lambda_max", lambda_max)
         k_d = _validate.scalar("k_d", k_d)
         if k_d >= 0:
             raise InvalidValue(

@@ -196,12 +196,9 @@ class LaparoscopeController:
         cfg = self.config
         if len(lambda_range) != 2:
             raise InvalidShape("lambda_range", (2,), np.shape(lambda_range))
-        self.lambda_min = _validate.scalar("lambda_min", lambda_range[0])
-        self.lambda_max = _validate.scalar("lambda_max", lambda_range[1])
-        if not 0.0 <= self.lambda_min < self.lambda_max <= 1.0:
-            raise InvalidValue(
-                f"lambda_range must satisfy 0 <= lambda_min < lambda_max <= 1, got {lambda_range}"
-            )
+        self.lambda_min, self.lambda_max = _validate.interval(
+            "lambda_min", lambda_range[0], "lambda_max", lambda_range[1], (0.0, 1.0), "lambda_range"
+        )
         solver_options = {
             "hqp": {"regularization": cfg.regularization},
             "pinv": {

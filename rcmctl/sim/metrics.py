@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from rcmctl import _validate
 from rcmctl.errors import InvalidShape, InvalidValue
 from rcmctl.kinematics.camera import Intrinsics
 from rcmctl.kinematics.rcm import RcmKinematics
@@ -31,18 +32,10 @@ ROI_FRACTION = 1.0 / 3.0  # ROI box side as a fraction of the image width / heig
 LIMIT_TOLERANCE = 1e-4
 
 
-def _pixels(pixels: ArrayLike) -> Vec:
-    arr = np.asarray(pixels, dtype=float)
-    if arr.ndim == 1 and arr.shape == (2,):
-        arr = arr[None, :]
-    if arr.ndim != 2 or arr.shape[1] != 2:
-        raise InvalidShape("pixels", "(n, 2)", arr.shape)
-    return arr
-
-
 def centering_error(pixels: ArrayLike, intrinsics: Intrinsics) -> Vec:
     """||(u, v) - (cx, cy)|| [px] per row of `pixels` (n, 2)."""
-    return np.linalg.norm(_pixels(pixels) - intrinsics.center[None, :], axis=1)
+    uv = _validate.point_rows("pixels", pixels, 2)
+    return np.linalg.norm(uv - intrinsics.center[None, :], axis=1)
 
 
 def center_reference_iou(
@@ -51,7 +44,7 @@ def center_reference_iou(
     """Center-reference IoU per row of `pixels` (n, 2); NaN rows give NaN."""
     if not 0.0 < roi_fraction <= 1.0:
         raise InvalidValue(f"roi_fraction must be in (0, 1], got {roi_fraction}")
-    d = np.abs(_pixels(pixels) - intrinsics.center[None, :])
+    d = np.abs(_validate.point_rows("pixels", pixels, 2) - intrinsics.center[None, :])
     w, h = roi_fraction * intrinsics.width, roi_fraction * intrinsics.height
     inter = np.clip(w - d[:, 0], 0.0, None) * np.clip(h - d[:, 1], 0.0, None)
     return inter / (2.0 * w * h - inter)

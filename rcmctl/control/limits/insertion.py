@@ -8,7 +8,6 @@ from numpy.typing import NDArray
 from rcmctl import _validate
 from rcmctl.control.limits.base import Limit, LimitRows
 from rcmctl.control.state import ControlState
-from rcmctl.errors import InvalidValue
 
 Vec = NDArray[np.float64]
 
@@ -19,10 +18,7 @@ class InsertionLimit(Limit):
     name = "insertion"
 
     def __init__(self, lambda_min: float, lambda_max: float, nv: int, dt: float, gain: float = 0.5):
-        lo = _validate.scalar("lambda_min", lambda_min)
-        hi = _validate.scalar("lambda_max", lambda_max)
-        if not lo < hi:
-            raise InvalidValue(f"expected lambda_min < lambda_max, got ({lo}, {hi})")
+        lo, hi = _validate.interval("lambda_min", lambda_min, "lambda_max", lambda_max)
         self.lambda_min, self.lambda_max = lo, hi
         self.dt = _validate.in_range("dt", dt, 0.0, 1.0)
         self.gain = _validate.in_range("insertion gain", gain, 0.0, 1.0)
