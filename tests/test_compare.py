@@ -214,3 +214,13 @@ def test_a_failing_peer_becomes_a_recorded_stop_not_a_crash() -> None:
     # a stop holds the measured state with zero velocity
     np.testing.assert_array_equal(log.q_cmd[60], log.q[60])
     assert np.all(log.qdot_cmd[50:] == 0.0)
+    # the controller's own stop command (rcmctl.control.safety.stop_command)
+    from rcmctl.control.command import Command
+
+    cmd = method.step(log.q[-1], float(log.lam[-1]))
+    assert (
+        isinstance(cmd, Command) and cmd.diagnostics.stopped and cmd.diagnostics.mode == ctrl.mode
+    )
+    assert cmd.diagnostics.rcm_error == pytest.approx(
+        scene.kin.rcm_error_norm(log.q[-1], float(log.lam[-1]), scene.problem.p_trocar)
+    )

@@ -345,3 +345,137 @@ def test_bench_control_reports_ticks_without_the_reference_shaping():
     for name in [*names, "PlaCo (hard RCM task)"]:
         assert sum(line.lstrip().startswith(name) for line in lines) == 2, name
     assert sum(line.startswith("goal ") for line in lines) == len(names)
+
+
+def test_safety_monitor_latches_and_holds_the_state():
+    from rcmctl.control.safety import NON_FINITE_INPUT, SafetyMonitor, Stop
+
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    q, lam = _start(problem, kin)
+    mon = SafetyMonitor(kin, problem.p_trocar, rcm_stop=2e-3)
+    bad = q.copy()
+    bad[0] = np.inf
+    with pytest.raises(NonFiniteInput):
+        mon.check_input(bad, lam)  # no finite input seen yet: nothing to hold
+    state = mon.check_input(q, lam)
+    assert isinstance(state, ControlState) and mon.rcm_error < 1e-3
+    stop = mon.check_input(bad, lam)
+    assert isinstance(stop, Stop) and stop.reason == NON_FINITE_INPUT
+    np.testing.assert_array_equal(stop.q, q)  # the last finite input
+    q2 = kin.robot.integrate(q, np.full(kin.nv, 1e-4))
+    held = mon.check_input(q2, lam)  # latched: a finite input is held, not admitted
+    assert isinstance(held, Stop) and held.reason == NON_FINITE_INPUT
+    np.testing.assert_array_equal(held.q, q2)
+    mon.clear_latch()
+    assert isinstance(mon.check_input(q, lam), ControlState)
+    far = kin.robot.integrate(q, np.full(kin.nv, 0.01))
+    stop = mon.check_input(far, lam)
+    assert isinstance(stop, Stop) and "rcm_stop 2.000 mm" in stop.reason
+    assert stop.rcm_error == pytest.approx(kin.rcm_error_norm(far, lam, problem.p_trocar))
+    mon.reset()
+    state = mon.check_input(q, lam)
+    assert mon.check_velocity(state, np.zeros(kin.nv + 1)) is None
+    stop = mon.check_velocity(state, np.full(kin.nv + 1, np.nan))
+    assert isinstance(stop, Stop) and "non-finite velocity" in stop.reason
+    assert mon.latched == stop.reason
+    for bad_stop in (np.nan, -1.0):
+        with pytest.raises(InvalidValue, match="rcm_stop"):
+            SafetyMonitor(kin, problem.p_trocar, bad_stop)
+
+
+def test_stop_command_holds_the_state_with_zero_velocity():
+    from rcmctl.control.command import Command
+    from rcmctl.control.safety import stop_command
+
+    robot = load_robot("kinova")  # continuous joints: nq != nv
+    q = robot.neutral()
+    cmd = stop_command(
+        q,
+        0.4,
+        robot.nv,
+        mode="track",
+        reason="why",
+        rcm_error=1e-3,
+        step_time=2e-6,
+        lambda_target=0.5,
+    )
+    assert isinstance(cmd, Command) and cmd.q_next is not q
+    np.testing.assert_array_equal(cmd.q_next, q)
+    assert cmd.qdot.shape == (robot.nv,) and not cmd.qdot.any()
+    assert (cmd.lam_next, cmd.lam_dot) == (0.4, 0.0)
+    d = cmd.diagnostics
+    assert d.stopped and d.reason == "why" and d.step_time == 2e-6 and d.mode == "track"
+    assert d.lambda_target == 0.5 and d.rcm_error == 1e-3 and d.min_distance is None
+
+
+def test_reference_generator_anchors_holds_and_streams_target_velocities():
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    ctrl = LaparoscopeController.from_problem(problem, kinematics=kin)
+    gen = ctrl.reference_generator
+    q, lam = _start(problem, kin)
+    assert gen.pending
+    state = ControlState(kin, q, lam)
+    gen.anchor(state, q)
+    assert not gen.pending and gen.lambda_target == lam
+    refs, fallback = gen.advance("hold")
+    assert not fallback and refs.mode == "hold" and not refs.axis_only
+    np.testing.assert_array_equal(refs.R_ref, state.kinematics.R_cam_world)
+    assert refs.lambda_ref == lam and not refs.omega_ff.any()
+    np.testing.assert_allclose(kin.robot.difference(q, refs.q_ref), 0.0, atol=1e-15)
+    assert gen.advance("initialize")[0].axis_only  # initialize holds only the optical axis
+    # two frames 0.1 s apart: lambda_target moves by k_d e_d, streamed with that rate
+    gen.set_targets(0.0, None, 0.5)
+    lt1 = gen.lambda_target
+    assert lt1 == pytest.approx(lam + ctrl.config.k_d * 0.5)
+    gen.set_targets(0.1, None, 0.5)
+    assert gen._x_target_vel[-1] == pytest.approx((gen.lambda_target - lt1) / 0.1)
+    gen.set_targets(None, None, 0.5)  # no stamp: no rate
+    assert gen._x_target_vel[-1] == 0.0
+    # a rotation target beyond REANCHOR_ANGLE from the anchor re-anchors first
+    from rcmctl.control.references import REANCHOR_ANGLE
+
+    R0 = gen.R_anchor.copy()
+    gen.set_targets(0.2, np.asarray(pin.exp3(np.array([0.0, 0.0, 1.5]))) @ R0, None)
+    np.testing.assert_allclose(gen.R_anchor, R0)  # |r| = 1.5 < REANCHOR_ANGLE: no re-anchor
+    for _ in range(3000):  # the shaped r moves toward the target
+        refs, _ = gen.advance("track")
+    R_far = np.asarray(pin.exp3(np.array([0.0, 0.0, 2.5]))) @ R0
+    gen.set_targets(0.3, R_far, None)  # |log(R_far R_anchor^T)| = 2.5 > REANCHOR_ANGLE
+    np.testing.assert_allclose(gen.R_anchor, refs.R_ref, atol=1e-12)  # anchor = current R_ref
+    assert np.linalg.norm(gen.r_target) < REANCHOR_ANGLE
+    np.testing.assert_allclose(np.asarray(pin.exp3(gen.r_target)) @ gen.R_anchor, R_far, atol=1e-12)
+    gen.request_anchor()
+    assert gen.pending
+
+
+def levels_task(ctrl, name):
+    return next(
+        t for level in ctrl.apply_references(ctrl.references) for t in level if t.name == name
+    )
+
+
+def test_apply_references_sets_the_tasks_and_returns_the_levels_of_the_mode():
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    ctrl = LaparoscopeController.from_problem(problem, kinematics=kin)
+    q, lam = _start(problem, kin)
+    ctrl.step(q, lam)
+    refs = ctrl.references
+    names = [[t.name for t in level] for level in ctrl.apply_references(refs)]
+    assert names == [["rcm", "orientation"], ["insertion"], ["posture"]]
+    assert levels_task(ctrl, "insertion").lambda_target == refs.lambda_ref
+    from dataclasses import replace as dc_replace
+
+    init = ctrl.apply_references(dc_replace(refs, mode="initialize", axis_only=True))
+    assert [[t.name for t in level] for level in init] == [
+        ["rcm", "orientation", "insertion"],
+        ["posture"],
+    ]
+    assert init[0][1].axis_only and init[0][1].n_rows == 2
+    no_posture = LaparoscopeController.from_problem(
+        problem, kinematics=kin, config=ControllerConfig(track_posture=False)
+    )
+    levels = no_posture.apply_references(dc_replace(refs, mode="track"))
+    assert [[t.name for t in level] for level in levels] == [["rcm", "orientation"], ["insertion"]]

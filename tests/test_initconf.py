@@ -207,3 +207,44 @@ def test_unreachable_pose_within_limits_is_infeasible() -> None:
     q0 = Problem.load("panda").q0_configuration(robot)  # joint1 = 0.895: outside
     with pytest.raises(InfeasibleProblem, match="none of the 81 seeds"):
         solve_initial_configuration(kin, q0, Problem.load("panda").p_trocar)
+
+
+def test_the_config_module_imports_without_casadi() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, rcmctl.initconf.config as c; c.InitConfig(); "
+        "from rcmctl.initconf import InitConfig, InitResult; "
+        "print('casadi' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def test_the_steps_compose_to_the_solve() -> None:
+    """seed_grid -> project_seeds -> select_best -> solve_nlp -> accept gives the solve's q*,
+    and accept keeps the best seed when IPOPT reports a failure."""
+    from rcmctl.initconf.nlp import IpoptOutcome, solve_nlp
+    from rcmctl.initconf.solve import accept, project_seeds, seed_grid, select_best
+
+    problem = Problem.load("xarm7")
+    kin = problem.kinematics()
+    q0 = problem.q0_configuration(kin.robot)
+    cfg = InitConfig(grid=3)
+    prob = InitConfProblem(kin, q0, problem.p_trocar, cfg)
+    basis = prob.null_basis()
+    alphas, betas = seed_grid(cfg, basis)
+    np.testing.assert_allclose(alphas, [-2.0, 0.0, 2.0])
+    seeds = project_seeds(prob, basis, alphas, betas)
+    assert seeds.total == 9 and len(seeds.feasible) + seeds.failed == 9
+    best = select_best(prob, seeds, prob.metrics(prob.theta0))
+    assert best.metrics.score == max(s for s, *_ in seeds.feasible)
+    outcome = solve_nlp(prob, prob.nlp(), np.asarray(best.angles))
+    star, used = accept(prob, basis, best, outcome)
+    r = solve_initial_configuration(kin, q0, problem.p_trocar, cfg)
+    assert (star, used) == (r.q_star, r.used) and best == r.best_seed
+    failed = IpoptOutcome(outcome.theta, "Infeasible_Problem_Detected", False, 3)
+    assert accept(prob, basis, best, failed) == (best, "best_seed")
+    assert seed_grid(InitConfig(grid=1), basis)[0].tolist() == [0.0]
+    assert seed_grid(cfg, basis[:, :1])[1].tolist() == [0.0]  # 1-D null space: beta = 0

@@ -120,3 +120,64 @@ def _panda() -> RcmKinematics:
     if not _PANDA:
         _PANDA.append(make_kinematics("panda"))
     return _PANDA[0]
+
+
+def test_rcm_error_norm_is_the_norm_of_the_rcm_error() -> None:
+    from rcmctl.kinematics.rcm import rcm_error_norm
+
+    kin = make_kinematics("panda")
+    for q in random_configurations(kin, 3, seed=11):
+        p_t = np.array([0.4, 0.1, 0.3])
+        e = kin.rcm_error(q, 0.6, p_t)
+        assert kin.rcm_error_norm(q, 0.6, p_t) == pytest.approx(np.linalg.norm(e), rel=1e-15)
+        assert rcm_error_norm(p_t, kin.p_rcm(q, 0.6)) == kin.rcm_error_norm(q, 0.6, p_t)
+    with pytest.raises(InvalidShape, match="p_trocar"):
+        kin.rcm_error_norm(q, 0.6, [0.0, 0.0])
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3),
+    st.floats(1e-9, 3.0),
+    st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3),
+)
+def test_rotation_angle_is_the_angle_of_the_relative_rotation(axis, angle, base) -> None:
+    import pinocchio as pin
+
+    from rcmctl.kinematics.rotation import axis_angle, orientation_angle, rotation_angle
+
+    a = np.asarray(axis)
+    if np.linalg.norm(a) < 1e-3:
+        a = np.array([0.0, 0.0, 1.0])
+    w = angle * a / np.linalg.norm(a)
+    R = np.asarray(pin.exp3(np.asarray(base)))
+    R_goal = np.asarray(pin.exp3(w)) @ R  # world-frame rotation by w takes R to R_goal
+    assert rotation_angle(R, R_goal) == pytest.approx(angle, rel=1e-9, abs=1e-15)
+    assert orientation_angle(R, R_goal) == rotation_angle(R, R_goal)
+    assert orientation_angle(R, R_goal, axis_only=True) == axis_angle(R[:, 2], R_goal[:, 2])
+    assert 0.0 <= axis_angle(R[:, 2], R_goal[:, 2]) <= rotation_angle(R, R_goal) + 1e-12
+
+
+def test_rotation_angles_keep_their_digits_near_zero() -> None:
+    """The arccos forms read a 1e-8 rad rotation as 0; the rotation vector and atan2 do not."""
+    import pinocchio as pin
+
+    from rcmctl.kinematics.rotation import axis_angle, rotation_angle
+
+    w = np.array([1e-8, 0.0, 0.0])
+    R_goal = np.asarray(pin.exp3(w))
+    trace = float(np.arccos(np.clip((np.trace(R_goal) - 1) / 2, -1, 1)))
+    dot = float(np.arccos(np.clip(R_goal[:, 2] @ np.array([0.0, 0.0, 1.0]), -1, 1)))
+    assert trace == 0.0 and dot == 0.0
+    assert rotation_angle(np.eye(3), R_goal) == pytest.approx(1e-8, rel=1e-9)
+    assert axis_angle(np.array([0.0, 0.0, 1.0]), R_goal[:, 2]) == pytest.approx(1e-8, rel=1e-9)
+
+
+def test_numerical_rank_counts_singular_values_above_the_relative_cutoff() -> None:
+    from rcmctl.kinematics.tolerances import GRAM_RANK_RTOL, numerical_rank
+
+    assert numerical_rank(np.array([2.0, 1.0, 1e-15]), GRAM_RANK_RTOL) == 2
+    # relative to max(1, s_max): tiny matrices are not declared full rank on noise
+    assert numerical_rank(np.array([1e-8, 1e-9]), GRAM_RANK_RTOL) == 0
+    assert numerical_rank(np.array([1e3, 1e-5]), GRAM_RANK_RTOL) == 1
+    assert numerical_rank(np.zeros(0), GRAM_RANK_RTOL) == 0

@@ -7,7 +7,7 @@ import pytest
 import ruckig
 
 from rcmctl.control.references import RuckigSmoother
-from rcmctl.errors import InvalidValue, NonFiniteInput
+from rcmctl.errors import InvalidShape, InvalidValue, NonFiniteInput
 
 
 def _run(sm, targets, velocities=None):
@@ -80,3 +80,18 @@ def test_bad_inputs():
     sm.reset([0.0, 0.0])
     with pytest.raises(NonFiniteInput, match="target_position"):
         sm.step([np.nan, 0.0])
+
+
+def test_limits_broadcast_a_scalar_and_name_a_bad_shape_or_count():
+    sm = RuckigSmoother(3, 1e-3, 2.0, [1.0, 2.0, 3.0], np.array([5.0]))
+    np.testing.assert_array_equal(sm.max_velocity, [2.0, 2.0, 2.0])
+    np.testing.assert_array_equal(sm.max_jerk, [5.0, 5.0, 5.0])
+    with pytest.raises(InvalidShape, match="max_acceleration"):
+        RuckigSmoother(3, 1e-3, 1.0, [1.0, 2.0], 1.0)
+    with pytest.raises(NonFiniteInput, match="max_jerk"):
+        RuckigSmoother(2, 1e-3, 1.0, 1.0, [1.0, np.inf])
+    for dofs in (0, 2.0, True):
+        with pytest.raises(InvalidValue, match="dofs must be an integer >= 1"):
+            RuckigSmoother(dofs, 1e-3, 1.0, 1.0, 1.0)
+    with pytest.raises(InvalidValue, match="dt"):
+        RuckigSmoother(2, 0.0, 1.0, 1.0, 1.0)

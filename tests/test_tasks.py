@@ -68,6 +68,8 @@ def test_orientation_error_is_zero_at_target_and_has_the_right_angle(kin):
     task.set_target(pin.exp3(w) @ R)
     np.testing.assert_allclose(task.error(state), w, atol=1e-12)
     assert task.angle(state) == pytest.approx(np.linalg.norm(w))
+    assert task.n_rows == 3 and OrientationTask(R, axis_only=True).n_rows == 2
+    assert task.jacobian(state).shape == (task.n_rows, kin.nv + 1)
 
 
 def test_velocity_is_saturated():

@@ -1,4 +1,5 @@
-"""Kinematics layer: robot (URDF), laparoscope, virtual-axis RCM, camera, obstacles.
+"""Kinematics layer: robot (URDF), laparoscope, virtual-axis RCM, camera, obstacles, the
+rotation-angle errors (`rotation`) and the numerical-rank tolerances (`tolerances`).
 
 `symbolic` (CasADi expressions for the optimisation layers) is imported on its own:
 `from rcmctl.kinematics.symbolic import SymbolicKinematics`.

@@ -2,16 +2,18 @@
 
 Between two orientations R and R_goal (3, 3):
 
-    full:       angle = ||log(R_goal R^T)||            (rotation vector of the world-frame
-                                                        rotation taking R to R_goal) [rad]
-    axis only:  angle = arccos(clip(a . a_goal, -1, 1))  a = R e_z, a_goal = R_goal e_z [rad]
+    full:       angle = ||log(R_goal R^T)||              (rotation vector of the world-frame
+                                                          rotation taking R to R_goal) [rad]
+    axis only:  angle = atan2(||a x a_goal||, a . a_goal)  a = R e_z, a_goal = R_goal e_z [rad]
 
-The full angle is read from the rotation vector (pinocchio's log3), never from the trace
-(arccos((tr(R_goal^T R) - 1) / 2)): near 0 the arccos of the trace loses half the digits
-(an angle of 1e-8 rad reads as 0 or 1.5e-8).
+Both keep their digits near 0, unlike the arccos forms (arccos((tr(R_goal^T R) - 1) / 2),
+arccos(a . a_goal)): the arccos of a number within eps of 1 is sqrt(2 eps) ~ 2e-8, so a
+1e-8 rad error reads as 0 or 2e-8.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pinocchio as pin
@@ -26,8 +28,9 @@ def rotation_angle(R: Vec, R_goal: Vec) -> float:
 
 
 def axis_angle(a: Vec, a_goal: Vec) -> float:
-    """arccos(clip(a . a_goal, -1, 1)) [rad] between two unit vectors, in [0, pi]."""
-    return float(np.arccos(np.clip(a @ a_goal, -1.0, 1.0)))
+    """atan2(||a x a_goal||, a . a_goal) [rad] between two unit vectors, in [0, pi]."""
+    c = np.cross(a, a_goal)
+    return math.atan2(math.sqrt(float(c @ c)), float(a @ a_goal))
 
 
 def orientation_angle(R: Vec, R_goal: Vec, axis_only: bool = False) -> float:
