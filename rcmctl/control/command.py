@@ -16,7 +16,7 @@ class Diagnostics:
 
     mode: str
     rcm_error: float  # [m] ||p_trocar - p_rcm(q, lam)|| at the input state
-    orientation_error: float  # [rad] camera vs R_des (track), vs the held axis (initialize)
+    orientation_error: float  # [rad] camera vs R_des (track), vs the held optical axis (else)
     active_limits: tuple[str, ...]
     residuals: tuple[float, ...]  # per level ||J_k xi_dot - v_k||
     level_status: tuple[str, ...]
