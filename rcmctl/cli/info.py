@@ -21,6 +21,8 @@ def _fmt(v: np.ndarray, digits: int = 4) -> str:
 
 def kinematic_summary(problem: Problem) -> str:
     """A human-readable summary of a problem's kinematics at q0."""
+    from rcmctl.kinematics.tolerances import SVD_RANK_RTOL, numerical_rank
+
     kin = problem.kinematics()
     robot = kin.robot
     q0 = problem.q0_configuration(robot)
@@ -29,7 +31,7 @@ def kinematic_summary(problem: Problem) -> str:
     at = state.lambda_at(p_t)
     J = state.jacobian(at.lam)
     sv = np.linalg.svd(J, compute_uv=False)
-    rank = int(np.sum(sv > 1e-9 * max(sv[0], 1.0)))
+    rank = numerical_rank(sv, SVD_RANK_RTOL)
     viol = robot.limit_violations(q0)
     scope = kin.scope
     lines = [

@@ -100,7 +100,7 @@ def plot_joints(logs: Mapping[str, EpisodeLog], kin: RcmKinematics, path: Path, 
 
 
 def plot_tick_times(logs: Mapping[str, list[EpisodeLog]], path: Path, title: str) -> Path:
-    """Histogram of each method's own tick time (diagnostics.solve_time), scenarios pooled."""
+    """Histogram of each method's own tick time (diagnostics.step_time), scenarios pooled."""
     fig = Figure(figsize=(8, 4.5), layout="constrained")
     ax = fig.subplots()
     pooled = {m: 1e6 * np.concatenate([lg.solve_time for lg in v]) for m, v in logs.items()}
