@@ -5,8 +5,8 @@ Control-rate arrays (one row per tick k, before the physics step of tick k):
     the lambda fed to the controller, q_cmd (N, nq), qdot_cmd (N, nv), lam_cmd (N,),
     rcm_error_ctrl (N,) [m] the controller's own diagnostic, tick_time (N,) [s] wall time
     of the method's step call as the loop sees it, solve_time (N,) [s] the method's own
-    measure of its step (diagnostics.step_time: state update + tasks + limits + solve; the column keeps
-    its saved name),
+    measure of its step (diagnostics.step_time: state update + tasks + limits + solve;
+    the column keeps its saved name),
     stopped (N,) bool.
 Camera-rate arrays (one row per frame f):
     frame_t (F,) [s], target_world (F, 3), pixel_gt (F, 2) [px] ground-truth projection,
