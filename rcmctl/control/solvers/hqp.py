@@ -6,11 +6,11 @@ import math
 import time
 
 import numpy as np
-import proxsuite
 from numpy.typing import NDArray
 from scipy.linalg import lapack
 
 from rcmctl.control.limits import LimitRows, active_rows
+from rcmctl.control.solvers._proxqp import proxqp
 from rcmctl.control.solvers.base import HierarchyProblem, Solution, Solver, level_residuals
 from rcmctl.control.solvers.linalg import null_basis, qp_1d, qp_2d, scatter_table, solve_small
 from rcmctl.errors import InvalidValue
@@ -18,7 +18,7 @@ from rcmctl.kinematics.tolerances import ROW_RTOL
 
 Vec = NDArray[np.float64]
 _ROW_RTOL2 = ROW_RTOL**2  # == 1e-24 exactly
-_PQP = proxsuite.proxqp
+_PQP = proxqp  # the baseline build: see _proxqp
 _STATUS = {
     _PQP.PROXQP_SOLVED: "solved",
     _PQP.PROXQP_SOLVED_CLOSEST_PRIMAL_FEASIBLE: "closest_feasible",
