@@ -9,7 +9,10 @@ collision distances to the problem's obstacles) and the solve. PlaCo solves the
 equivalent RCM problem (hard position task on a frame carried by a virtual prismatic
 joint along the shaft) fed with the same references, which an rcmctl controller shapes
 itself (Ruckig step, `Diagnostics.reference_time`); the whole step
-(`Diagnostics.step_time`), references included, is reported too.
+(`Diagnostics.step_time`), references included, is reported too. PlaCo's tick is what its
+authors' loop does (`PlacoRcmSolver.step`: the state vector written in one array
+operation, the targets, `update_kinematics()` + `solve(True)`, the state read back); its
+wall and CPU times stop before the adapter builds its `Diagnostics`.
 
 Wall time is what a real-time loop sees; on a shared machine its p99 is dominated by
 the scheduler (another process running for a few ms), so each line also gives the p99
@@ -113,9 +116,8 @@ def _loop(ticks, ctrls, ref_ctrl, peer, states, times, steps, cpu, rcm_max, pixe
             cmd = ref_ctrl.step(*states["_ref"])
             states["_ref"] = (cmd.q_next, cmd.lam_next)
             name = "PlaCo (hard RCM task)"
-            c0 = time.thread_time()
             pc = peer.step(*states[name], ref_ctrl.references)
-            cpu[name][i] = time.thread_time() - c0
+            cpu[name][i] = peer.last_cpu_time  # the timed part only, like step_time
             states[name] = (pc.q_next, pc.lam_next)
             times[name][i] = pc.diagnostics.step_time
             rcm_max[name] = max(rcm_max[name], pc.diagnostics.rcm_error)

@@ -13,10 +13,15 @@ weighted "soft", no strict levels): rcm_point -> p_trocar hard; camera orientati
 R_ref soft (weight 1); s -> lambda_ref L soft; posture soft (small weight). Joint and
 velocity limits are PlaCo's (`enable_joint_limits`, `enable_velocity_limits`), set from
 the `Robot` (its position-limit overrides included) and the controller's velocity scale.
+
+The tick is driven lean (`PlacoRcmSolver.step`): PlaCo's state vector is written and read
+back in one array operation each, through index arrays built once; nothing is converted
+joint by joint, and the timed part ends before the diagnostics are built.
 """
 
 from __future__ import annotations
 
+import math
 import tempfile
 import time
 import xml.etree.ElementTree as ET
@@ -29,7 +34,7 @@ from numpy.typing import ArrayLike
 from rcmctl import _validate
 from rcmctl.control.command import Command, Diagnostics
 from rcmctl.control.references import References
-from rcmctl.errors import InvalidValue
+from rcmctl.errors import InvalidShape, InvalidValue, NonFiniteInput
 from rcmctl.kinematics.rcm import RcmKinematics, rcm_error_norm
 from rcmctl.kinematics.rotation import rotation_angle
 
@@ -109,6 +114,16 @@ def _rpy(R: np.ndarray) -> tuple[float, float, float]:
 class PlacoRcmSolver:
     """PlaCo KinematicsSolver on the robot + virtual prismatic joint (see module doc).
 
+    Driven lean, as PlaCo's authors drive it: one tick writes PlaCo's state vector
+    `placo_robot.state.q` in one array operation (its first 7 entries are the floating
+    base, masked; each joint's entries start at `get_joint_offset(name)`, and a
+    continuous joint holds (cos, sin) there exactly as rcmctl's q does, so q is copied
+    as it is), sets the task targets, calls `update_kinematics()` and `solve(True)`, and
+    reads the state vector back. The index arrays are built once here. The posture
+    target is the one part that crosses by joint name: PlaCo 0.10.2's `JointsTask`
+    takes its targets only by name (`set_joint` or `set_joints(dict)`, kept as a
+    name -> value map in C++), so one reused dict is refreshed and passed per tick.
+
     Args:
         kin: the controller's kinematics (robot + scope).
         p_trocar: (3,) [m].
@@ -116,6 +131,10 @@ class PlacoRcmSolver:
         lambda_range: insertion range.
         velocity_scale, lambda_rate: as `ControllerConfig` (velocity limits given to PlaCo).
         posture_weight, insertion_weight: soft-task weights.
+
+    Attributes:
+        last_cpu_time: [s] thread CPU time of the last tick's timed part (the part
+            `Diagnostics.step_time` measures), for benchmarks.
     """
 
     name = "placo"
@@ -134,7 +153,7 @@ class PlacoRcmSolver:
         self.kin = kin
         self.robot = kin.robot
         self.p_trocar = _validate.vector("p_trocar", p_trocar, 3)
-        self.dt = _validate.scalar("dt", dt)
+        self.dt = _validate.positive("dt [s]", dt)
         self.length = kin.scope.length
         self._tmp = tempfile.TemporaryDirectory(prefix="rcmctl_placo_")
         urdf = placo_urdf(kin, lambda_range, Path(self._tmp.name))
@@ -152,6 +171,7 @@ class PlacoRcmSolver:
                     n, float(self.robot.lower[i]), float(self.robot.upper[i])
                 )
         self.placo_robot.set_velocity_limit(SLIDE_JOINT, float(lambda_rate * self.length))
+        self._build_index(names)
         solver = placo.KinematicsSolver(self.placo_robot)
         solver.mask_fbase(True)
         solver.enable_joint_limits(True)
@@ -166,35 +186,100 @@ class PlacoRcmSolver:
         self.posture_task = solver.add_joints_task()
         self.posture_task.configure("posture", "soft", float(posture_weight))
         self.solver = solver
+        self.last_cpu_time = 0.0
+
+    def _build_index(self, placo_names: list[str]) -> None:
+        """Index arrays between rcmctl's q (nq,) and PlaCo's state vector, built once.
+
+        `_q_idx[i]`: PlaCo's entry of q[i] (joint by joint, the same layout: pinocchio on
+        both sides); `_slide`: the virtual joint's entry. For the posture target (angles,
+        one per velocity coordinate): `_v_to_q` (q entry of each angle; the cos entry of
+        a continuous joint) and `_cont_v` / `_cont_q` (continuous joints' angle and cos
+        entries: angle = atan2(q[cos + 1], q[cos]))."""
+        pr, model = self.placo_robot, self.robot.model
+        nq_placo = int(np.asarray(pr.state.q).shape[0])
+        q_idx = np.empty(self.robot.nq, dtype=np.intp)
+        v_to_q = np.empty(self.robot.nv, dtype=np.intp)
+        for j in range(1, model.njoints):
+            jm = model.joints[j]
+            name = model.names[j]
+            if name not in placo_names:  # pragma: no cover (checked by the caller)
+                raise InvalidValue(f"PlaCo model lacks joint {name!r}; it has {placo_names}")
+            if int(pr.get_joint_size(name)) != jm.nq:
+                raise InvalidValue(
+                    f"PlaCo holds joint {name!r} in {pr.get_joint_size(name)} entries, "
+                    f"rcmctl in {jm.nq}"
+                )
+            off = int(pr.get_joint_offset(name))
+            q_idx[jm.idx_q : jm.idx_q + jm.nq] = np.arange(off, off + jm.nq)
+            v_to_q[jm.idx_v] = jm.idx_q
+        self._q_idx = q_idx
+        self._slide = int(pr.get_joint_offset(SLIDE_JOINT))
+        if self._slide >= nq_placo or np.any(q_idx >= nq_placo):  # pragma: no cover
+            raise InvalidValue(f"PlaCo state has {nq_placo} entries; offsets {q_idx.tolist()}")
+        self._v_to_q = v_to_q
+        cont = np.flatnonzero(self.robot.continuous)
+        self._cont_v = cont
+        self._cont_q = v_to_q[cont]
+        self._posture_names = list(self.robot.joint_names)
+        self._posture_targets = dict.fromkeys(self._posture_names, 0.0)  # reused every tick
+
+    def _angles(self, q: np.ndarray) -> np.ndarray:
+        """One value per velocity coordinate from q (nq,) by the precomputed gathers."""
+        theta = q[self._v_to_q]
+        if self._cont_v.size:
+            c = self._cont_q
+            theta[self._cont_v] = np.arctan2(q[c + 1], q[c])
+        return theta
+
+    def _velocity(self, q: np.ndarray, q_next: np.ndarray) -> np.ndarray:
+        """(q_next (-) q) / dt (nv,): angle differences, wrapped for continuous joints."""
+        qdot = (q_next[self._v_to_q] - q[self._v_to_q]) / self.dt
+        if self._cont_v.size:
+            c = self._cont_q
+            sin_d = q[c] * q_next[c + 1] - q[c + 1] * q_next[c]
+            cos_d = q[c] * q_next[c] + q[c + 1] * q_next[c + 1]
+            qdot[self._cont_v] = np.arctan2(sin_d, cos_d) / self.dt
+        return qdot
 
     def step(self, q: ArrayLike, lam: float, references: References) -> Command:
-        """One tick: set the state, update the targets, solve, read the next state."""
+        """One tick: write the state vector, set the targets, solve, read the state back.
+
+        The clock (`Diagnostics.step_time`, `last_cpu_time`) covers exactly that; the
+        diagnostics (rcmctl's own forward kinematics) are built after it stops.
+        """
         t0 = time.perf_counter()
-        robot = self.robot
-        theta = robot.angles(q)
-        lam = _validate.scalar("lam", lam)
+        c0 = time.thread_time()
+        q_in = np.asarray(q, dtype=float)
+        if q_in.shape != (self.robot.nq,):
+            raise InvalidShape("q", (self.robot.nq,), q_in.shape)
+        lam = float(lam)
+        if not math.isfinite(q_in.sum() + lam):
+            raise NonFiniteInput("q, lam", f"q={q_in.tolist()}, lam={lam}")
         pr = self.placo_robot
-        for n, x in zip(robot.joint_names, theta, strict=True):
-            pr.set_joint(n, float(x))
-        pr.set_joint(SLIDE_JOINT, lam * self.length)
+        x = pr.state.q  # a view of PlaCo's state vector
+        x[self._q_idx] = q_in
+        x[self._slide] = lam * self.length
         pr.update_kinematics()
         self.orientation_task.R_world_frame = references.R_ref
         self.insertion_task.set_joint(SLIDE_JOINT, references.lambda_ref * self.length)
-        q_ref = robot.angles(references.q_ref)
-        self.posture_task.set_joints(
-            {n: float(x) for n, x in zip(robot.joint_names, q_ref, strict=True)}
+        targets = self._posture_targets
+        targets.update(
+            zip(self._posture_names, self._angles(references.q_ref).tolist(), strict=True)
         )
+        self.posture_task.set_joints(targets)
         self.solver.solve(True)
-        theta_next = np.array([pr.get_joint(n) for n in robot.joint_names])
-        lam_next = pr.get_joint(SLIDE_JOINT) / self.length
-        q_next = robot.configuration(theta_next)
-        qdot = (theta_next - theta) / self.dt
+        x = pr.state.q
+        q_next = x[self._q_idx]  # a copy (fancy index)
+        lam_next = float(x[self._slide]) / self.length
+        qdot = self._velocity(q_in, q_next)
         lam_dot = (lam_next - lam) / self.dt
-        ok = bool(np.all(np.isfinite(q_next)) and np.isfinite(lam_next))
+        ok = math.isfinite(q_next.sum() + lam_next)
         # the clock stops here: what follows (rcmctl's own FK for the diagnostics) is not
         # part of PlaCo's tick and must not weigh on the comparison
         step_time = time.perf_counter() - t0
-        state = self.kin.state(q)
+        self.last_cpu_time = time.thread_time() - c0
+        state = self.kin.state(q_in)
         diag = Diagnostics(
             mode=references.mode,
             rcm_error=rcm_error_norm(self.p_trocar, state.p_rcm(lam)),
@@ -209,5 +294,5 @@ class PlacoRcmSolver:
             min_distance=None,
         )
         if not ok:
-            return Command(np.asarray(q, float).copy(), np.zeros(robot.nv), lam, 0.0, diag)
-        return Command(q_next, qdot, float(lam_next), float(lam_dot), diag)
+            return Command(q_in.copy(), np.zeros(self.robot.nv), lam, 0.0, diag)
+        return Command(q_next, qdot, lam_next, float(lam_dot), diag)
