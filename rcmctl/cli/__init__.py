@@ -44,6 +44,11 @@ COMMANDS = {
         "one MuJoCo closed-loop run recorded as a laparoscope video",
         "Renders the laparoscope view with the target and the image centre drawn.",
     ),
+    "sim-dataset": (
+        "sim_dataset",
+        "render closed-loop episodes as SurgLAT training data (SurgAtt layout)",
+        "Randomised scenes and scenarios, one video per seed, labels at the working tip.",
+    ),
 }
 
 

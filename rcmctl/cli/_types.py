@@ -60,3 +60,16 @@ def float_in(lo: float, hi: float) -> Callable[[str], float]:
 
     parse.__name__ = f"number in [{lo:g}, {hi:g}]"
     return parse
+
+
+def render_size(text: str) -> tuple[int, int]:
+    """ "WxH" -> (W, H), both integers >= 16 [px]."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise argparse.ArgumentTypeError(
+            f"expected WIDTHxHEIGHT in pixels, e.g. 320x240, got {text!r}"
+        )
+    w, h = (int(p) for p in parts)
+    if w < 16 or h < 16:
+        raise argparse.ArgumentTypeError(f"expected a size of at least 16x16 px, got {text!r}")
+    return w, h

@@ -8,7 +8,13 @@ from typing import TYPE_CHECKING
 
 from rcmctl._io import check_writable
 from rcmctl._progress import Progress
-from rcmctl.cli._types import float_in, int_at_least, nonnegative_float, positive_float
+from rcmctl.cli._types import (
+    float_in,
+    int_at_least,
+    nonnegative_float,
+    positive_float,
+    render_size,
+)
 from rcmctl.errors import InvalidValue
 
 if TYPE_CHECKING:
@@ -40,6 +46,65 @@ def add_episode_arguments(p: argparse.ArgumentParser, duration_help: str, rate_h
         action="store_true",
         help=f"run more than {MAX_SIMULATED:g} s simulated per scenario",
     )
+
+
+def add_perception_arguments(p: argparse.ArgumentParser) -> None:
+    """The flags that choose what perceives the target in the loop (compare and track)."""
+    g = p.add_argument_group("perception in the loop")
+    g.add_argument(
+        "--perception",
+        choices=["oracle", "surglat"],
+        default="oracle",
+        help="oracle: the projected ground truth with noise; surglat: the model on rendered frames",
+    )
+    g.add_argument("--checkpoint", type=Path, default=None, help="SurgLAT checkpoint (surglat)")
+    g.add_argument(
+        "--depth",
+        choices=["mono", "true", "none"],
+        default=None,
+        help="surglat's depth for D: simulated monocular (default), the render's metric "
+        "depth, or none (no axial regulation)",
+    )
+    g.add_argument(
+        "--depth-weights", type=Path, default=None, help="local Depth Anything folder (surglat)"
+    )
+    g.add_argument(
+        "--render-size",
+        type=render_size,
+        default=None,
+        metavar="WxH",
+        help="render the frames smaller (intrinsics scaled); default the problem camera's size",
+    )
+    g.add_argument(
+        "--perception-latency-ms",
+        type=nonnegative_float,
+        default=None,
+        help="a fixed perception latency [ms] instead of the measured one",
+    )
+
+
+def check_perception_arguments(args: argparse.Namespace) -> None:
+    """Refuse flags that make no sense together (e.g. --perception oracle --checkpoint X)."""
+    learned = ("--checkpoint", "--depth", "--depth-weights", "--render-size")
+    learned += ("--perception-latency-ms",)
+    given = [f for f in learned if getattr(args, f.lstrip("-").replace("-", "_")) is not None]
+    if args.perception == "oracle" and given:
+        raise InvalidValue(f"{', '.join(given)} apply to --perception surglat, not oracle")
+    if args.depth is not None and args.depth_weights is not None:
+        raise InvalidValue("--depth and --depth-weights exclude each other")
+    if args.depth_weights is not None and not args.depth_weights.is_dir():
+        raise InvalidValue(f"--depth-weights {str(args.depth_weights)!r} is not a folder")
+
+
+def learned_perception_options(args: argparse.Namespace) -> dict[str, object]:
+    """The `rcmctl.sim.learned.LearnedPerception` options the flags set."""
+    return {
+        "depth": "model" if args.depth_weights is not None else (args.depth or "mono"),
+        "depth_weights": args.depth_weights,
+        "render_size": args.render_size,
+        "latency_ms": args.perception_latency_ms,
+        "seed": int(args.seed),
+    }
 
 
 MAX_SIMULATED = 600.0  # [s] simulated per scenario beyond which --force is needed

@@ -7,7 +7,14 @@ from pathlib import Path
 
 from rcmctl._progress import Progress
 from rcmctl.cli._types import int_at_least
-from rcmctl.cli.compare import SCENARIO_NAMES, add_episode_arguments, load_episode_problem
+from rcmctl.cli.compare import (
+    SCENARIO_NAMES,
+    add_episode_arguments,
+    add_perception_arguments,
+    check_perception_arguments,
+    learned_perception_options,
+    load_episode_problem,
+)
 from rcmctl.errors import InvalidValue, SimError
 
 
@@ -22,6 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--snapshot", default=None, metavar="PNG", help="also save the last video frame as an image"
     )
+    add_perception_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -43,7 +51,11 @@ def run(args: argparse.Namespace) -> int:
         raise InvalidValue(f"--video {args.video!r}: expected a .mp4, .m4v, .mov or .avi file name")
     if log_path is not None and log_path.suffix != ".npz":
         raise InvalidValue(f"--log {args.log!r}: expected a file name ending in .npz")
-    check_paths([("--video", video), ("--log", log_path), ("--snapshot", snapshot)])
+    check_perception_arguments(args)
+    check_paths(
+        [("--video", video), ("--log", log_path), ("--snapshot", snapshot)],
+        [("--checkpoint", args.checkpoint)],
+    )
     problem = load_episode_problem(args, 1)
     scene = Scene(problem, SceneConfig(servo=ServoConfig(bandwidth_hz=args.servo_bandwidth)))
     dt = float(scene.model.opt.timestep)
@@ -51,9 +63,21 @@ def run(args: argparse.Namespace) -> int:
         args.scenario, scene.anatomy, seed=int(args.seed), duration=float(args.duration)
     )
     method = make_method(args.method, problem, dt)
-    oracle = OraclePerception(
-        scene.intrinsics, seed=int(args.seed), working_distance=scene.config.working_distance
-    )
+    learned = None
+    target_factory = None
+    if args.perception == "surglat":
+        from rcmctl.sim.learned import DelayedTracking, build_learned_perception
+
+        learned = build_learned_perception(
+            scene, args.checkpoint, **learned_perception_options(args)
+        )
+        perception = learned
+        target_factory = learned.target_factory()
+        method = DelayedTracking(method, dt)
+    else:
+        perception = OraclePerception(
+            scene.intrinsics, seed=int(args.seed), working_distance=scene.config.working_distance
+        )
     with (
         atomic_output(video, "--video") as tmp_video,
         VideoRecorder(
@@ -62,7 +86,8 @@ def run(args: argparse.Namespace) -> int:
             fps=args.camera_rate,
             width=args.width,
             height=args.height,
-            label=f"{args.method} {args.scenario}",
+            label=f"{args.method} {args.scenario} {args.perception}",
+            annotate=None if learned is None else learned.draw_overlay,
         ) as recorder,
         Progress(1, "track run") as bar,
     ):
@@ -70,9 +95,10 @@ def run(args: argparse.Namespace) -> int:
             scene,
             scenario,
             method,
-            oracle,
+            perception,
             method_name=args.method,
             camera_rate=args.camera_rate,
+            target_factory=target_factory,
             on_frame=recorder,
         )
         bar.update(1, f"{args.scenario} {args.method}")
@@ -86,5 +112,14 @@ def run(args: argparse.Namespace) -> int:
         f"{s['center_mean_px']:.1f} px, final {s['center_final_px']:.1f} px, IoU "
         f"{s['iou_mean']:.3f}, smoothness {s['smoothness_mm']:.4f} mm"
     )
+    if learned is not None:
+        p = learned.summary()
+        print(
+            f"perception surglat, depth {p['depth']}: {p['perception_ms_median']:.1f} ms per "
+            f"frame median, p99 {p['perception_ms_p99']:.1f} ms; latency {p['latency_ms']}"
+            f"{'' if isinstance(p['latency_ms'], str) else ' ms'}; "
+            f"{p['frames_dropped']} of {p['frames_perceived'] + p['frames_dropped']} frames dropped"
+        )
+        learned.close()
     print(f"wrote {recorder.frames} frames to {args.video}")
     return 0

@@ -32,7 +32,9 @@ from rcmctl.kinematics.camera import Intrinsics, project
 
 Vec = NDArray[np.float64]
 
-REASONS = ("ok", "dropout", "occluded", "outside", "behind")
+# appended only: logs store the index. "dropped": learned perception was still busy with an
+# earlier frame; "low_score": its heatmap peak was below min_score (rcmctl.sim.learned)
+REASONS = ("ok", "dropout", "occluded", "outside", "behind", "dropped", "low_score")
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,7 @@ status line (time, centering error, trocar-to-shaft distance).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +42,7 @@ class VideoRecorder:
         width: int = 320,
         height: int = 240,
         label: str = "",
+        annotate: Callable[[np.ndarray, float], None] | None = None,
     ):
         try:
             import cv2
@@ -55,6 +57,7 @@ class VideoRecorder:
         self.renderer = LaparoscopeRenderer(scene, width, height)
         self.scale = width / scene.intrinsics.width  # problem pixels -> video pixels
         self.label = label
+        self.annotate = annotate  # draws extra overlays: (BGR image, problem px -> video px)
         self._writer: Any = cv2.VideoWriter(
             str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (width, height)
         )
@@ -97,6 +100,8 @@ class VideoRecorder:
             )
             err = float(np.hypot(gt[0] - K.cx, gt[1] - K.cy)) / self.scale
             status = f"center err {err:5.1f} px"
+        if self.annotate is not None:
+            self.annotate(img, self.scale)
         o = _pt(obs.pixel[0] * self.scale, obs.pixel[1] * self.scale)
         cv2.drawMarker(img, o, yellow if obs.valid else red, cv2.MARKER_TILTED_CROSS, 10, 2)
         p_t = np.asarray(scene.problem.p_trocar, dtype=float)

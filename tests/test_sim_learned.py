@@ -1,0 +1,129 @@
+"""Learned perception in the MuJoCo loop: the depth providers, the latency model, the
+training-data writer, and the command line's bad inputs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rcmctl.cli import EXIT_BAD_INPUT, main
+from rcmctl.sim.learned import (
+    DelayedTracking,
+    MonoDepthConfig,
+    PendingTarget,
+    RenderedDepth,
+    SimulatedMonoDepth,
+    TrueDepth,
+)
+
+pytest.importorskip("cv2", reason="the perception extra")
+
+
+def _depth_map(seed: int = 0) -> np.ndarray:
+    """A smooth metric depth map (tissue 6-12 cm away, tilted, with a bump)."""
+    h, w = 120, 160
+    y, x = np.mgrid[0:h, 0:w]
+    z = 0.06 + 0.06 * x / w + 0.01 * np.exp(-((x - 80) ** 2 + (y - 60) ** 2) / 400.0)
+    return (z + 1e-4 * np.random.default_rng(seed).standard_normal((h, w))).astype(np.float32)
+
+
+def test_mono_depth_is_invariant_to_its_unknown_scale_and_shift() -> None:
+    from perception.depth import normalize_depth
+
+    src = RenderedDepth()
+    src.metric = _depth_map()
+    clean = MonoDepthConfig(blur_sigma_at_320=0.0, noise=0.0)
+    a = SimulatedMonoDepth(src, seed=1, config=clean)
+    b = SimulatedMonoDepth(src, seed=2, config=clean)
+    raw_a, raw_b = (m.relative_inverse_depth(src.metric) for m in (a, b))
+    assert not np.allclose(raw_a, raw_b)  # different scale and shift ...
+    frame = np.zeros((*src.metric.shape, 3), np.uint8)
+    a.reset(), b.reset()
+    expected = normalize_depth(1.0 / src.metric.astype(np.float64), inverse=True)
+    np.testing.assert_allclose(a.predict(frame), expected, atol=1e-9)  # ... the same D~
+    np.testing.assert_allclose(b.predict(frame), expected, atol=1e-9)
+    np.testing.assert_allclose(
+        TrueDepth(src).predict(frame),
+        normalize_depth(src.metric.astype(np.float64), inverse=False),
+        atol=1e-12,
+    )
+
+
+def test_mono_depth_with_blur_and_noise_keeps_the_depth_order() -> None:
+    src = RenderedDepth()
+    src.metric = _depth_map()
+    d = SimulatedMonoDepth(src, seed=3).predict(np.zeros((120, 160, 3), np.uint8))
+    z = src.metric
+    far, near = z > np.percentile(z, 80), z < np.percentile(z, 20)
+    assert d[far].mean() > d[near].mean() + 0.5  # larger = farther, as the pipeline expects
+    assert d.min() >= 0.0 and d.max() <= 1.0
+
+
+def test_a_target_reaches_the_controller_only_after_its_perception_time() -> None:
+    class Recorder:
+        def __init__(self) -> None:
+            self.tracked: list[tuple[int, object]] = []
+            self.ticks = 0
+
+        def track(self, target, q, lam):
+            self.tracked.append((self.ticks, target))
+
+        def step(self, q, lam):
+            self.ticks += 1
+            return None
+
+    inner = Recorder()
+    m = DelayedTracking(inner, dt=1e-3)
+    m.track(PendingTarget("frame0", ready_at=0.0125), None, 0.0)  # 12.5 ms of perception
+    for _ in range(12):
+        m.step(None, 0.0)
+    assert inner.tracked == []
+    m.track(None, None, 0.0)  # a dropped frame: nothing to deliver
+    m.step(None, 0.0)  # tick 12 (t = 12 ms): not yet
+    m.step(None, 0.0)  # tick 13 (t = 13 ms >= 12.5 ms): delivered before the step
+    assert inner.tracked == [(13, "frame0")]
+    assert m.delivered == ["frame0"]
+
+
+def test_sim_dataset_writes_the_surgatt_layout_deterministically(tmp_path: Path) -> None:
+    from perception.data.surgatt import SurgAttDataset
+    from rcmctl import Problem
+    from rcmctl.errors import RenderUnavailable
+    from rcmctl.sim.dataset import write_dataset
+
+    problem = Problem.load("panda")
+    try:
+        write_dataset(tmp_path / "a", problem, videos=1, seed=1003, frames=12, size=(96, 72))
+    except RenderUnavailable as exc:
+        pytest.skip(f"no OpenGL context: {exc}")
+    write_dataset(tmp_path / "b", problem, videos=1, seed=1003, frames=12, size=(96, 72))
+    ds = SurgAttDataset(tmp_path / "a", "train")
+    (video,) = ds.videos
+    assert len(video) == 12
+    labels_a = sorted((tmp_path / "a" / "labels").rglob("*.txt"))
+    labels_b = sorted((tmp_path / "b" / "labels").rglob("*.txt"))
+    assert [p.read_text() for p in labels_a] == [p.read_text() for p in labels_b]
+    boxes = [list(map(float, p.read_text().split()[1:])) for p in labels_a if p.read_text()]
+    assert boxes, "the working tip is in view in some frames"
+    sizes = {round(b[2], 4) for b in boxes}
+    assert len(sizes) > 1  # the box follows the projected footprint, never a constant
+
+
+@pytest.mark.parametrize(
+    "extra, fragment",
+    [
+        (["--perception", "oracle", "--checkpoint", "x.pt"], "--checkpoint"),
+        (["--perception", "surglat", "--checkpoint", "README.md"], "README.md"),
+        (["--perception", "surglat", "--depth-weights", "no_such_dir"], "no_such_dir"),
+        (["--perception", "surglat", "--depth", "mono", "--depth-weights", "."], "exclude"),
+    ],
+)
+def test_track_refuses_perception_flags_that_make_no_sense(
+    extra: list[str], fragment: str, tmp_path: Path, capsys
+) -> None:
+    argv = ["track", "--video", str(tmp_path / "v.mp4"), "--duration", "0.1", *extra]
+    assert main(argv) == EXIT_BAD_INPUT
+    assert fragment in capsys.readouterr().err
+    assert not (tmp_path / "v.mp4").exists()
