@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rcmctl.control.limits import LimitRows, VelocityLimit
+from rcmctl.control.limits import LimitKind, LimitRows, VelocityLimit
 from rcmctl.control.solvers import HierarchyProblem, HqpSolver, PinvSolver, build, make_solver
 from rcmctl.control.state import ControlState
 from rcmctl.control.tasks import InsertionTask, OrientationTask, PostureTask, RcmTask
@@ -26,7 +26,7 @@ def _box(n, bound):
     labels = tuple(f"velocity:x{i}:upper" for i in range(n)) + tuple(
         f"velocity:x{i}:lower" for i in range(n)
     )
-    return LimitRows(G, np.full(2 * n, bound), labels)
+    return LimitRows(G, np.full(2 * n, bound), labels, (LimitKind.VELOCITY,) * (2 * n))
 
 
 def test_pinv_two_levels_is_the_paper_formula():
@@ -179,12 +179,13 @@ def test_hqp_uses_each_ticks_collision_row_even_with_one_nonzero_entry():
     coefficient (n^T J) changes with q: it must not be frozen into a box bound."""
     n = 4
     labels = ("collision:link1_0-table",)  # the same tuple object on both ticks
+    kinds = (LimitKind.COLLISION,)
     J = np.eye(n)
     solver = HqpSolver(max_iter=1000)
-    first = LimitRows(np.array([[1.0, 0.0, 0.0, 0.0]]), np.array([0.1]), labels)
+    first = LimitRows(np.array([[1.0, 0.0, 0.0, 0.0]]), np.array([0.1]), labels, kinds)
     sol = solver.solve_problem(HierarchyProblem((J,), (np.array([1.0, 0, 0, 0]),), first, n))
     assert sol.xi_dot[0] == pytest.approx(0.1, abs=1e-6)
-    second = LimitRows(np.array([[-1.0, 0.0, 0.0, 0.0]]), np.array([0.1]), labels)
+    second = LimitRows(np.array([[-1.0, 0.0, 0.0, 0.0]]), np.array([0.1]), labels, kinds)
     sol = solver.solve_problem(HierarchyProblem((J,), (np.array([-1.0, 0, 0, 0]),), second, n))
     assert sol.xi_dot[0] == pytest.approx(-0.1, abs=1e-6)  # -x0 <= 0.1 holds on this tick
 

@@ -63,9 +63,11 @@ from rcmctl.kinematics.rotation import orientation_angle
 
 # the controller's I/O types, importable from here (rcmctl maps its public names here)
 __all__ = [
+    "MODES",
     "Command",
     "ControllerConfig",
     "Diagnostics",
+    "ExtraTask",
     "LaparoscopeController",
     "References",
     "Target",
@@ -154,6 +156,66 @@ class Target:
         )
 
 
+MODES = ("hold", "initialize", "track")
+
+
+@dataclass(frozen=True)
+class ExtraTask:
+    """A user task in the controller's hierarchies: `task` joins level `level` (counted
+    within each mode's own hierarchy, 0 = the top) of the modes in `modes`."""
+
+    task: Task
+    level: int
+    modes: tuple[str, ...] = MODES
+
+
+def _extra_task(entry: object) -> ExtraTask:
+    """An `ExtraTask` from `(task, level)` or `(task, level, modes)`, validated."""
+    if isinstance(entry, ExtraTask):
+        entry = (entry.task, entry.level, entry.modes)
+    if not isinstance(entry, tuple) or len(entry) not in (2, 3):
+        raise InvalidValue(
+            f"extra_tasks entries are (task, level) or (task, level, modes), got {entry!r}"
+        )
+    task, level = entry[0], entry[1]
+    modes = entry[2] if len(entry) == 3 else MODES
+    if not isinstance(task, Task):
+        raise InvalidValue(
+            f"extra task must be a rcmctl.control.tasks.Task (error, jacobian), "
+            f"got {type(task).__name__}"
+        )
+    if isinstance(level, bool) or not isinstance(level, (int, np.integer)) or level < 0:
+        raise InvalidValue(f"extra task {task.name!r}: level must be an int >= 0, got {level!r}")
+    if isinstance(modes, str):
+        modes = (modes,)
+    modes = tuple(modes)
+    bad = [m for m in modes if m not in MODES]
+    if bad or not modes:
+        raise InvalidValue(
+            f"extra task {task.name!r}: modes {list(modes)} must be some of {list(MODES)}"
+        )
+    return ExtraTask(task, int(level), modes)
+
+
+def join_extra_tasks(
+    levels: list[list[Task]], extras: Sequence[ExtraTask], mode: str
+) -> list[list[Task]]:
+    """`levels` (a mode's hierarchy, highest first) with the extra tasks of `mode` joined:
+    a task of level k < len(levels) joins level k (after its tasks); tasks of levels at or
+    past the last form new levels below, one per distinct level number, in their order."""
+    out = [list(level) for level in levels]
+    below: dict[int, list[Task]] = {}
+    for e in extras:
+        if mode not in e.modes:
+            continue
+        if e.level < len(levels):
+            out[e.level].append(e.task)
+        else:
+            below.setdefault(e.level, []).append(e.task)
+    out.extend(below[k] for k in sorted(below))
+    return out
+
+
 class LaparoscopeController:
     """RCM-constrained laparoscope controller (see docs/embedding.md).
 
@@ -171,6 +233,13 @@ class LaparoscopeController:
         config: `ControllerConfig`.
         obstacles: environment objects for collision limits.
         lambda_range: (lambda_min, lambda_max) insertion range.
+        extra_tasks: user tasks joining the modes' hierarchies, each `(task, level)` or
+            `(task, level, modes)`: `task` a `Task`, `level` (int >= 0) counted within each
+            mode's own hierarchy (0 = the top level, with the RCM; a level at or past the
+            mode's last adds new levels below it, in the order of their numbers), `modes`
+            the mode names it joins (default: all of `MODES`).
+        extra_limits: user limits (`Limit`: a `kind` and `rows(state)`) added to the
+            built-in ones, held at every level of every mode.
     """
 
     def __init__(
@@ -183,6 +252,8 @@ class LaparoscopeController:
         config: ControllerConfig | None = None,
         obstacles: Sequence[Obstacle] = (),
         lambda_range: tuple[float, float] = (0.3, 0.95),
+        extra_tasks: Sequence[tuple] = (),
+        extra_limits: Sequence[Limit] = (),
     ):
         if not isinstance(kinematics, RcmKinematics):
             raise InvalidValue(f"kinematics must be RcmKinematics, got {type(kinematics).__name__}")
@@ -215,7 +286,7 @@ class LaparoscopeController:
         self.obstacles = tuple(obstacles)
         robot = self.robot
         nv = robot.nv
-        self.limits: list[Limit] = [
+        limits: list[Limit] = [
             JointPositionLimit(robot, self.dt, cfg.joint_margin, cfg.joint_gain),
             VelocityLimit(robot, cfg.velocity_scale, cfg.lambda_rate),
             InsertionLimit(self.lambda_min, self.lambda_max, nv, self.dt, cfg.insertion_gain),
@@ -226,8 +297,12 @@ class LaparoscopeController:
             self.collision = CollisionLimit(
                 checker, cfg.d_safe, self.dt, cfg.collision_gain, cfg.max_collision_pairs
             )
-            self.limits.append(self.collision)
-        self._limit_set = LimitSet(self.limits)
+            limits.append(self.collision)
+        limits.extend(extra_limits)
+        self._limit_set = LimitSet(limits)  # validates every limit's kind
+        # immutable: a limit appended later could not join the stacked rows
+        self.limits: tuple[Limit, ...] = self._limit_set.limits
+        self.extra_tasks: tuple[ExtraTask, ...] = tuple(_extra_task(e) for e in extra_tasks)
         # tasks (targets are set per tick by `apply_references`)
         self._rcm = RcmTask(self.p_trocar, cfg.k_rcm, cfg.rcm_weight)
         self._orient = OrientationTask(
@@ -261,8 +336,11 @@ class LaparoscopeController:
         dt: float = 1e-3,
         config: ControllerConfig | None = None,
         kinematics: RcmKinematics | None = None,
+        extra_tasks: Sequence[tuple] = (),
+        extra_limits: Sequence[Limit] = (),
     ) -> LaparoscopeController:
-        """Controller for a `Problem`: its trocar, obstacles, insertion range, camera and limits."""
+        """Controller for a `Problem`: its trocar, obstacles, insertion range, camera and
+        limits; `extra_tasks` and `extra_limits` as in the constructor."""
         cfg = config if config is not None else ControllerConfig()
         cfg = replace(
             cfg, d_safe=problem.limits["d_safe"], joint_margin=problem.limits["joint_margin"]
@@ -276,6 +354,8 @@ class LaparoscopeController:
             config=cfg,
             obstacles=problem.obstacles,
             lambda_range=(problem.lambda_min, problem.lambda_max),
+            extra_tasks=extra_tasks,
+            extra_limits=extra_limits,
         )
 
     # -- modes ----------------------------------------------------------------------------
@@ -358,7 +438,14 @@ class LaparoscopeController:
 
     def apply_references(self, refs: References) -> list[list[Task]]:
         """Set the tasks' targets and feedforward to `refs` and return the priority levels
-        of `refs.mode` (highest first; see the module docstring). Mutates the tasks."""
+        of `refs.mode` (highest first; see the module docstring), with the extra tasks of
+        that mode joined (`join_extra_tasks`). Mutates the tasks."""
+        levels = self._builtin_levels(refs)
+        if self.extra_tasks:
+            return join_extra_tasks(levels, self.extra_tasks, refs.mode)
+        return levels
+
+    def _builtin_levels(self, refs: References) -> list[list[Task]]:
         # references are built by the controller from validated inputs: no re-validation
         self._insert.set_target(refs.lambda_ref, validate=False)
         self._insert.feedforward = np.array([refs.lambda_dot_ff])

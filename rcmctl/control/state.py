@@ -7,13 +7,19 @@ tick costs one forward-kinematics pass whatever the number of tasks.
 
 from __future__ import annotations
 
+import itertools
+import weakref
+
 import numpy as np
+import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from rcmctl import _validate
+from rcmctl.errors import FrameNotFound
 from rcmctl.kinematics.rcm import KinematicState, RcmKinematics
 
 Vec = NDArray[np.float64]
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
 class ControlState:
@@ -35,6 +41,8 @@ class ControlState:
         self.nv = kin.nv
         self._J_rcm: Vec | None = None
         self._p_rcm: Vec | None = None
+        self._frames: dict[str | int, tuple[pin.SE3, Vec | None]] = {}
+        self._token = next(_TOKENS)  # which state the frame-query data holds
 
     @property
     def n(self) -> int:
@@ -54,3 +62,74 @@ class ControlState:
         if self._J_rcm is None:
             self._J_rcm = self.kinematics.jacobian(self.lam)
         return self._J_rcm
+
+    def _frame_data(self) -> pin.Data:
+        """The pinocchio data of the frame queries, with this state's kinematics in it.
+
+        A `pin.Data` of its own per `RcmKinematics` (not the robot's, which any later state
+        overwrites): forward kinematics and joint Jacobians are computed into it at this
+        state's q at the first frame query, and again only if another state used it since.
+        """
+        slot = _FRAME_DATA.get(self.kin)
+        if slot is None:
+            slot = _FRAME_DATA[self.kin] = _FrameData(self.kin.robot.model.createData())
+        if slot.owner != self._token:
+            pin.computeJointJacobians(self.kin.robot.model, slot.data, self.q)
+            slot.owner = self._token
+        return slot.data
+
+    def _frame_id(self, frame: str | int) -> int:
+        model = self.kin.robot.model
+        if isinstance(frame, str):
+            if model.existFrame(frame):
+                return int(model.getFrameId(frame))
+        elif isinstance(frame, (int, np.integer)) and 0 <= int(frame) < model.nframes:
+            return int(frame)
+        raise FrameNotFound(str(frame), [f.name for f in model.frames])
+
+    def frame_pose(self, frame: str | int) -> pin.SE3:
+        """Pose of a robot frame (name or pinocchio frame id) in the world frame at this
+        state's q: p_world = T * p_frame. A copy, cached for the state.
+
+        Any frame of the robot model works (URDF links and joints, the scope's
+        `scope_base`, `scope_tip`, `scope_camera`); an unknown name raises
+        `FrameNotFound` listing the frames. The first query of a state costs one forward
+        kinematics pass with joint Jacobians (a few microseconds).
+        """
+        entry = self._frames.get(frame)
+        if entry is None:
+            fid = self._frame_id(frame)
+            data = self._frame_data()
+            pin.updateFramePlacement(self.kin.robot.model, data, fid)
+            entry = (data.oMf[fid].copy(), None)
+            self._frames[frame] = entry
+        return entry[0]
+
+    def frame_jacobian(self, frame: str | int) -> Vec:
+        """Jacobian (6, nv + 1) of a robot frame on xi_dot = [v; lambda_dot]: rows
+        [linear; angular] velocity of the frame's origin in world-aligned axes
+        (pinocchio's LOCAL_WORLD_ALIGNED), lambda column zero (no robot frame moves with
+        lambda). Read-only, cached for the state; see `frame_pose` for the frames."""
+        pose = self.frame_pose(frame)
+        entry = self._frames[frame]
+        if entry[1] is None:
+            fid = self._frame_id(frame)
+            data = self._frame_data()
+            J = np.zeros((6, self.n))
+            J[:, : self.nv] = pin.getFrameJacobian(self.kin.robot.model, data, fid, _LWA)
+            J.flags.writeable = False
+            entry = (pose, J)
+            self._frames[frame] = entry
+        return entry[1]
+
+
+class _FrameData:
+    """A pinocchio data for frame queries and the token of the state it holds."""
+
+    def __init__(self, data: pin.Data):
+        self.data = data
+        self.owner = -1
+
+
+_FRAME_DATA: weakref.WeakKeyDictionary[RcmKinematics, _FrameData] = weakref.WeakKeyDictionary()
+_TOKENS = itertools.count()

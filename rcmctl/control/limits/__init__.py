@@ -1,9 +1,10 @@
-"""Inequality limits G xi_dot <= h: one class per module (joint, velocity, insertion,
-collision)."""
+"""Inequality limits G xi_dot <= h: the `Limit` protocol (a `LimitKind` and `rows(state)`)
+and one built-in limit per module (joint, velocity, insertion, collision)."""
 
 from rcmctl.control.limits.base import (
     INACTIVE,
     Limit,
+    LimitKind,
     LimitRows,
     LimitSet,
     active_rows,
@@ -22,6 +23,7 @@ __all__ = [
     "InsertionLimit",
     "JointPositionLimit",
     "Limit",
+    "LimitKind",
     "LimitRows",
     "LimitSet",
     "VelocityLimit",

@@ -1,5 +1,24 @@
 """Inequality limits on xi_dot = [v; lambda_dot]: each gives rows G xi_dot <= h (mink style).
 
+The protocol: a `Limit` has a `kind` (`LimitKind`) and `rows(state) -> LimitRows(G, h,
+labels)` with a fixed number of rows per instance. The kind, not the label, is what the
+solvers act on:
+
+- `box`: coordinate bounds, rows with one non-zero entry (a column and a sign that may
+  change from tick to tick). hqp: box constraints l <= x <= u (exact); pinv: not held
+  (`limit_mode="all"`: scaled to).
+- `velocity`: bounds on velocities (h >= 0: xi_dot = 0 meets them), typically one
+  non-zero entry. hqp: box constraints when the row has one non-zero entry, general rows
+  otherwise (exact); pinv: each level's contribution scaled to them (the default
+  `limit_mode="velocity"`).
+- `general`: any rows. hqp: general inequalities (exact); pinv: not held
+  (`limit_mode="all"`: scaled to, when h >= 0).
+- `collision`: distance rows n^T J_p xi_dot >= -gain (d - d_safe) / dt that change with q.
+  hqp: general inequalities, never box constraints (exact); pinv: not held
+  (`limit_mode="all"`: scaled to, when h >= 0).
+
+Rows pinv does not hold are reported in `Solution.active_limits` when violated.
+
 Position-type limits are velocity dampers over one control period dt: a distance to a
 bound, s >= 0, may shrink by at most a fraction `gain` of itself per tick,
 
@@ -7,12 +26,12 @@ bound, s >= 0, may shrink by at most a fraction `gain` of itself per tick,
 
 so the bound is approached exponentially and never crossed by the integrated step.
 
-- `JointPositionLimit`:  v_i <= gain (q_max,i - m - q_i) / dt,
-                         -v_i <= gain (q_i - q_min,i - m) / dt
-- `VelocityLimit`:       |v_i| <= scale v_max,i,  |lambda_dot| <= lambda_rate
-- `InsertionLimit`:      lambda_dot <= gain (lambda_max - lambda) / dt,
-                         -lambda_dot <= gain (lambda - lambda_min) / dt
-- `CollisionLimit`:      n^T J_p xi_dot >= -gain (d - d_safe) / dt   (Coal distance d)
+- `JointPositionLimit` (box):  v_i <= gain (q_max,i - m - q_i) / dt,
+                               -v_i <= gain (q_i - q_min,i - m) / dt
+- `VelocityLimit` (velocity):  |v_i| <= scale v_max,i,  |lambda_dot| <= lambda_rate
+- `InsertionLimit` (box):      lambda_dot <= gain (lambda_max - lambda) / dt,
+                               -lambda_dot <= gain (lambda - lambda_min) / dt
+- `CollisionLimit` (collision): n^T J_p xi_dot >= -gain (d - d_safe) / dt   (Coal distance d)
 
 A bound that is already violated is clamped so that the rows stay feasible with the
 velocity limits (h >= 0 for joints and insertion: "do not go further";
@@ -24,23 +43,43 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 from numpy.typing import NDArray
 
 from rcmctl.control.state import ControlState
+from rcmctl.errors import InvalidShape, InvalidValue
 
 Vec = NDArray[np.float64]
 INACTIVE = 1e9  # right-hand side of a padding row (0 <= INACTIVE)
 
 
+class LimitKind(StrEnum):
+    """What a limit's rows mean to the solvers (see the module docstring)."""
+
+    BOX = "box"
+    VELOCITY = "velocity"
+    GENERAL = "general"
+    COLLISION = "collision"
+
+
+# kinds whose single-entry rows hqp passes as box constraints
+BOX_KINDS = frozenset({LimitKind.BOX, LimitKind.VELOCITY})
+
+
 @dataclass(frozen=True)
 class LimitRows:
-    """Rows G xi_dot <= h, G (m, nv + 1), h (m,), one label per row."""
+    """Rows G xi_dot <= h, G (m, nv + 1), h (m,), one label per row.
+
+    `kinds`: one `LimitKind` per row, set by `LimitSet` / `stack_limits` from each limit's
+    `kind` (a limit's own `rows` may leave it empty); rows without a kind are general.
+    """
 
     G: Vec
     h: Vec
     labels: tuple[str, ...]
+    kinds: tuple[LimitKind, ...] = ()
 
     @property
     def size(self) -> int:
@@ -48,42 +87,93 @@ class LimitRows:
 
 
 class Limit(ABC):
-    """Base class: a fixed number of rows per instance (so QPs can be warm-started)."""
+    """Base class: a `kind` and a fixed number of rows per instance (so QPs can be
+    warm-started). Subclasses set `name` (the label prefix) and `kind`, and implement
+    `rows(state)`: G (m, nv + 1) and h (m,) at the tick's `ControlState`, one label per
+    row. A G that stays the same read-only array from tick to tick is copied into the
+    stacked rows once; any other G is copied every tick."""
 
     name = "limit"
+    kind: LimitKind  # set by every subclass: no default, the solvers act on it
 
     @abstractmethod
     def rows(self, state: ControlState) -> LimitRows: ...
 
 
+def limit_kind(limit: object) -> LimitKind:
+    """The `LimitKind` of a limit (its `kind`, a `LimitKind` or its value), or InvalidValue."""
+    kind = getattr(limit, "kind", None)
+    try:
+        return LimitKind(kind)
+    except ValueError:
+        raise InvalidValue(
+            f"limit {getattr(limit, 'name', type(limit).__name__)!r} has kind {kind!r}; "
+            f"expected one of {[k.value for k in LimitKind]}"
+        ) from None
+
+
+def check_limit(limit: object) -> LimitKind:
+    """Validate a limit for a `LimitSet` (a `rows` method and a kind); returns its kind."""
+    if not callable(getattr(limit, "rows", None)):
+        raise InvalidValue(
+            f"a limit needs a rows(state) method (see rcmctl.control.limits.Limit), "
+            f"got {type(limit).__name__}"
+        )
+    return limit_kind(limit)
+
+
+def _checked(limit: object, part: LimitRows, n: int) -> LimitRows:
+    """`part` with its shapes checked against the tick (G (m, n), h (m,), m labels)."""
+    G, h = part.G, part.h
+    name = getattr(limit, "name", type(limit).__name__)
+    if G.ndim != 2 or G.shape[1] != n:
+        raise InvalidShape(f"{name} rows G", ("m", n), G.shape)
+    if h.shape != (G.shape[0],):
+        raise InvalidShape(f"{name} rows h", (G.shape[0],), h.shape)
+    if len(part.labels) != G.shape[0]:
+        raise InvalidShape(f"{name} row labels", (G.shape[0],), (len(part.labels),))
+    return part
+
+
 def stack_limits(limits: Sequence[Limit], state: ControlState) -> LimitRows:
-    """All limits' rows stacked: G (m, nv + 1), h (m,), labels (allocates; see `LimitSet`)."""
+    """All limits' rows stacked: G (m, nv + 1), h (m,), labels, kinds (allocates; see
+    `LimitSet`)."""
     if not limits:
         return LimitRows(np.zeros((0, state.n)), np.zeros(0), ())
-    parts = [lim.rows(state) for lim in limits]
+    kinds = [check_limit(lim) for lim in limits]
+    parts = [_checked(lim, lim.rows(state), state.n) for lim in limits]
     return LimitRows(
         np.vstack([p.G for p in parts]),
         np.concatenate([p.h for p in parts]),
         tuple(label for p in parts for label in p.labels),
+        tuple(k for k, p in zip(kinds, parts, strict=True) for _ in range(p.size)),
     )
 
 
 class LimitSet:
-    """A fixed list of limits stacked into preallocated buffers (the per-tick path).
+    """A fixed tuple of limits stacked into preallocated buffers (the per-tick path).
 
-    Every `Limit` has a fixed row count, so G and h are laid out once and `rows(state)`
-    fills them in place; the label tuple is rebuilt only when a limit's labels change
-    (collision pairs). The returned arrays are overwritten by the next call.
+    The tuple is immutable (`limits`): a limit cannot be appended and then silently left
+    out. Every limit has a fixed row count, so G and h are laid out at the first call and
+    `rows(state)` fills them in place (a limit whose row count changes raises
+    `InvalidShape`); a part's G is copied once while the limit returns the same read-only
+    array, every tick otherwise. The per-row kinds are built once; the label tuple is
+    rebuilt only when a limit's labels change (collision pairs). The returned arrays are
+    overwritten by the next call.
     """
 
     def __init__(self, limits: Sequence[Limit]):
-        self.limits = list(limits)
+        self.limits: tuple[Limit, ...] = tuple(limits)
+        self._kinds_of = tuple(check_limit(lim) for lim in self.limits)
         self._G = np.zeros((0, 0))
         self._h = np.zeros(0)
         self._slices: list[slice] = []
         self._part_labels: list[tuple[str, ...]] = []
         self._part_G: list[Vec | None] = []
         self._labels: tuple[str, ...] = ()
+        self._kinds: tuple[LimitKind, ...] = ()
+        self._shapes: list[tuple[int]] = []
+        self._names = [getattr(lim, "name", type(lim).__name__) for lim in self.limits]
 
     def __len__(self) -> int:
         return len(self.limits)
@@ -91,27 +181,48 @@ class LimitSet:
     def rows(self, state: ControlState) -> LimitRows:
         parts = [lim.rows(state) for lim in self.limits]
         if self._G.shape[1] != state.n or len(self._slices) != len(parts):
-            m = sum(p.size for p in parts)
-            self._G = np.zeros((m, state.n))
-            self._h = np.zeros(m)
-            self._slices, start = [], 0
-            for p in parts:
-                self._slices.append(slice(start, start + p.size))
-                start += p.size
-            self._part_labels = [()] * len(parts)
-            self._part_G = [None] * len(parts)
+            self._layout(parts, state.n)
         changed = False
         for i, (p, sl) in enumerate(zip(parts, self._slices, strict=True)):
-            if p.G is not self._part_G[i]:  # constant rows (joint, velocity) are copied once
+            if p.h.shape != self._shapes[i]:  # a limit's row count is fixed
+                raise InvalidShape(f"{self._names[i]} rows h", self._shapes[i], p.h.shape)
+            if p.G is not self._part_G[i] or p.G.flags.writeable:
+                # (constant read-only rows, e.g. joint and velocity limits, are copied once)
+                if p.G.shape != (sl.stop - sl.start, state.n):
+                    raise InvalidShape(
+                        f"{self._names[i]} rows G", (sl.stop - sl.start, state.n), p.G.shape
+                    )
                 self._G[sl] = p.G
                 self._part_G[i] = p.G
             self._h[sl] = p.h
             if p.labels is not self._part_labels[i] and p.labels != self._part_labels[i]:
+                if len(p.labels) != sl.stop - sl.start:
+                    raise InvalidShape(
+                        f"{self._names[i]} row labels", self._shapes[i], (len(p.labels),)
+                    )
                 self._part_labels[i] = p.labels
                 changed = True
         if changed:
             self._labels = tuple(label for labels in self._part_labels for label in labels)
-        return LimitRows(self._G, self._h, self._labels)
+        return LimitRows(self._G, self._h, self._labels, self._kinds)
+
+    def _layout(self, parts: list[LimitRows], n: int) -> None:
+        """Lay out the buffers for the parts' row counts (the first call)."""
+        for lim, p in zip(self.limits, parts, strict=True):
+            _checked(lim, p, n)
+        m = sum(p.size for p in parts)
+        self._G = np.zeros((m, n))
+        self._h = np.zeros(m)
+        self._slices, start = [], 0
+        for p in parts:
+            self._slices.append(slice(start, start + p.size))
+            start += p.size
+        self._shapes = [(p.size,) for p in parts]
+        self._part_labels = [()] * len(parts)
+        self._part_G = [None] * len(parts)
+        self._kinds = tuple(
+            k for k, p in zip(self._kinds_of, parts, strict=True) for _ in range(p.size)
+        )
 
 
 def active_rows(

@@ -27,7 +27,7 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from rcmctl import _validate
-from rcmctl.control.limits.base import INACTIVE, Limit, LimitRows
+from rcmctl.control.limits.base import INACTIVE, Limit, LimitKind, LimitRows
 from rcmctl.control.state import ControlState
 from rcmctl.errors import InvalidValue, UrdfError
 from rcmctl.kinematics.obstacles import Obstacle, coal_geometry
@@ -349,6 +349,7 @@ class CollisionLimit(Limit):
     """
 
     name = "collision"
+    kind = LimitKind.COLLISION
 
     def __init__(
         self,

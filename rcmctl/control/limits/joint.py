@@ -6,7 +6,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rcmctl import _validate
-from rcmctl.control.limits.base import Limit, LimitRows
+from rcmctl.control.limits.base import Limit, LimitKind, LimitRows
 from rcmctl.control.state import ControlState
 from rcmctl.errors import InvalidValue
 from rcmctl.kinematics.robot import Robot
@@ -22,6 +22,7 @@ class JointPositionLimit(Limit):
     """
 
     name = "joint_position"
+    kind = LimitKind.BOX
 
     def __init__(self, robot: Robot, dt: float, margin: float = 0.0, gain: float = 0.5):
         self.dt = _validate.in_range("dt", dt, 0.0, 1.0)
@@ -49,6 +50,7 @@ class JointPositionLimit(Limit):
         self._G = np.zeros((2 * m, robot.nv + 1))
         self._G[np.arange(m), finite] = 1.0
         self._G[m + np.arange(m), finite] = -1.0
+        self._G.flags.writeable = False  # constant: copied into the stacked rows once
         names = [robot.joint_names[i] for i in finite]
         self.labels = tuple(f"{self.name}:{n}:upper" for n in names) + tuple(
             f"{self.name}:{n}:lower" for n in names

@@ -9,7 +9,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import lapack
 
-from rcmctl.control.limits import LimitRows, active_rows
+from rcmctl.control.limits import LimitKind, LimitRows, active_rows
+from rcmctl.control.limits.base import BOX_KINDS
 from rcmctl.control.solvers._proxqp import proxqp
 from rcmctl.control.solvers.base import HierarchyProblem, Solution, Solver, level_residuals
 from rcmctl.control.solvers.linalg import null_basis, qp_1d, qp_2d, scatter_table, solve_small
@@ -73,11 +74,12 @@ class HqpSolver(Solver):
     Each level's objective is scaled by c_k so that the absolute tolerance means the same
     at every level (the weighted RCM rows would otherwise make the dual residual stall).
 
-    At level 1, rows of G with a single non-zero entry (joint position dampers, velocity
-    limits, the insertion range) are passed to ProxQP as box constraints l_box <= x <=
-    u_box (the tightest per variable) and met exactly by clipping the result into the
-    box; only the others (collision rows) are general inequalities. The preconditioner
-    is computed at the first solve and kept.
+    Every limit kind is held exactly. At level 1, the rows of the box kinds
+    (`LimitKind.BOX`: joint position dampers, the insertion range; `LimitKind.VELOCITY`:
+    velocity limits) with a single non-zero entry are passed to ProxQP as box constraints
+    l_box <= x <= u_box (the tightest per variable) and met exactly by clipping the result
+    into the box; all other rows (general and collision kinds) are general inequalities
+    (`_split`). The preconditioner is computed at the first solve and kept.
     """
 
     name = "hqp"
@@ -97,14 +99,16 @@ class HqpSolver(Solver):
         self.max_iter = int(max_iter)
         self._qps: list = []
         self._dims: list[tuple[int, int, int, bool] | None] = []
-        self._split_labels: tuple[str, ...] | None = None
+        self._split_kinds: tuple[LimitKind, ...] | None = None
         self._n_rows = -1
+        self._single: NDArray[np.intp] | None = None
         self._reg: Vec = np.zeros((0, 0))
 
     def reset(self) -> None:
         self._qps, self._dims = [], []
-        self._split_labels = None
+        self._split_kinds = None
         self._n_rows = -1
+        self._single = None
 
     @staticmethod
     def _violation(rows: LimitRows, x: Vec, tol: float = 1e-6) -> float:
@@ -117,39 +121,58 @@ class HqpSolver(Solver):
     def _split(self, rows: LimitRows, n: int) -> tuple[Vec, Vec, Vec, Vec]:
         """(C, u, l_box, u_box): general rows C x <= u and box bounds from single-entry rows.
 
-        Only coordinate limits (constant G rows: joint position, velocity, insertion) become
-        box bounds; collision rows n^T J change with q, so they stay general rows even when
-        they happen to have one nonzero entry (geometry on the first joint). The row
-        classification is cached per label tuple; coefficients and right-hand sides are
-        read every call. Each bound goes to its variable through a padded index table
-        (variable x its bounding rows, padding -> +-inf), so the tightest bound per
-        variable is one gather and one min / max."""
+        Rows of the box kinds (`LimitKind.BOX`, `LimitKind.VELOCITY`) with exactly one
+        non-zero entry become box bounds on that entry's variable; every other row
+        (general and collision kinds, whose rows n^T J change with q even when they have
+        one non-zero entry; a box-kind row with several entries or none) stays a general
+        row. The classification is cached on the rows' structure: it is reused while every
+        cached box row still has its one non-zero entry in the same column with the same
+        sign (checked every call: the entries at the cached columns are non-zero with the
+        cached signs, and those rows hold no other non-zero entry), and rebuilt otherwise,
+        so a row moving between columns from tick to tick is bounded where it is.
+        Coefficients and right-hand sides are read every call. Each bound goes to its
+        variable through a padded index table (variable x its bounding rows, padding ->
+        +-inf), so the tightest bound per variable is one gather and one min / max."""
+        G = rows.G
+        kinds = rows.kinds
+        if kinds is not self._split_kinds or rows.size != self._n_rows:
+            if len(kinds) == rows.size:
+                cand = np.array([k in BOX_KINDS for k in kinds], dtype=bool)
+            else:  # rows without kinds are general
+                cand = np.zeros(rows.size, dtype=bool)
+            self._cand = np.flatnonzero(cand)
+            self._split_kinds, self._n_rows = kinds, rows.size
+            self._single = None
         coef = None
-        if rows.labels is self._split_labels and rows.size == self._n_rows:
-            coef = rows.G[self._single, self._cols]
-            if not np.array_equal(coef > 0, self._pos):  # a coefficient changed sign
+        if self._single is not None:
+            single = self._single
+            coef = G[single, self._cols]
+            if not (
+                np.array_equal(coef > 0, self._pos)
+                and coef.all()
+                # with every entry at its cached column non-zero, the rows' non-zero count
+                # equals their number only if each has no other
+                and np.count_nonzero(G[single]) == single.size
+            ):
                 coef = None
         if coef is None:
-            G = rows.G
-            nnz = np.count_nonzero(G, axis=1)
-            coordinate = np.array(
-                [not lab.startswith("collision:") for lab in rows.labels], dtype=bool
-            )
-            box = (nnz == 1) & coordinate
-            single = np.flatnonzero(box)
+            cand = self._cand
+            nnz = np.count_nonzero(G[cand], axis=1)
+            single = cand[nnz == 1]
+            box = np.zeros(rows.size, dtype=bool)
+            box[single] = True
             cols = np.argmax(G[single] != 0.0, axis=1)
             coef = G[single, cols]
             pos = coef > 0
             self._single, self._cols, self._pos = single, cols, pos
             self._general = np.flatnonzero(~box)
-            self._split_labels, self._n_rows = rows.labels, rows.size
             pad = single.size  # index of the +-inf appended to the bounds
             self._upper_idx = scatter_table(cols, pos, n, pad)
             self._lower_idx = scatter_table(cols, ~pos, n, pad)
         bound = rows.h[self._single] / coef
         u_box = np.append(bound, np.inf)[self._upper_idx].min(axis=1)
         l_box = np.append(bound, -np.inf)[self._lower_idx].max(axis=1)
-        return rows.G[self._general], rows.h[self._general], l_box, u_box
+        return G[self._general], rows.h[self._general], l_box, u_box
 
     def _qp(self, k: int, n: int, n_eq: int, n_in: int, box: bool = True):
         dims = (n, n_eq, n_in, box)

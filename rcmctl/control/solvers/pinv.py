@@ -7,7 +7,7 @@ import time
 import numpy as np
 from numpy.typing import NDArray
 
-from rcmctl.control.limits import active_rows
+from rcmctl.control.limits import LimitKind, active_rows
 from rcmctl.control.solvers.base import HierarchyProblem, Solution, Solver, level_residuals
 from rcmctl.control.solvers.linalg import damped_pinv
 from rcmctl.errors import InvalidValue
@@ -30,11 +30,13 @@ class PinvSolver(Solver):
     highest level down, s_k in [0, 1] is the largest scale with
     sum_{i<k} s_i dxi_i + s_k dxi_k within the rows, so a secondary task is sacrificed
     before the RCM correction, and xi_dot = 0 (always feasible for h >= 0) bounds the
-    result. `limit_mode="velocity"` scales to the
-    velocity-limit rows; `"all"` to every row with h >= 0 (position dampers and
-    collisions included: at a bound the motion stops instead of sliding along it, which
-    only a QP can do); `"none"` returns the raw projection. Rows still violated are
-    reported in `active_limits`.
+    result. Which rows, by their `LimitKind`: `limit_mode="velocity"` (default) scales to
+    the rows of kind `velocity`; `"all"` to every row with h >= 0 whatever its kind
+    (position dampers, general and collision rows included: at a bound the motion stops
+    instead of sliding along it, which only a QP can do); `"none"` returns the raw
+    projection. pinv cannot hold the `box`, `general` and `collision` kinds (nor, in
+    `"all"`, a row with h < 0, e.g. a collision row asking to move away): rows still
+    violated are reported in `active_limits`.
     """
 
     name = "pinv"
@@ -53,8 +55,8 @@ class PinvSolver(Solver):
         self.damping = float(damping)
         self.threshold = float(threshold)
         self.limit_mode = limit_mode
-        self._mask_labels: tuple[str, ...] | None = None
-        self._mask = np.zeros(0, dtype=int)  # indices of the velocity-limit rows
+        self._mask_kinds: tuple[LimitKind, ...] | None = None
+        self._mask = np.zeros(0, dtype=int)  # indices of the velocity-kind rows
 
     @staticmethod
     def _scale(G: Vec, h: Vec, parts: list[Vec], scales: list[float], n: int) -> Vec:
@@ -89,11 +91,11 @@ class PinvSolver(Solver):
         scales = [1.0] * len(parts)
         Gx = rows.G @ xi if rows.size else None
         if self.limit_mode != "none" and Gx is not None:
-            if rows.labels is not self._mask_labels:
+            if rows.kinds is not self._mask_kinds:
                 if self.limit_mode == "velocity":
-                    sel = [i for i, lab in enumerate(rows.labels) if lab.startswith("velocity:")]
+                    sel = [i for i, k in enumerate(rows.kinds) if k is LimitKind.VELOCITY]
                     self._mask = np.array(sel, dtype=int)
-                self._mask_labels = rows.labels
+                self._mask_kinds = rows.kinds
             sel = self._mask if self.limit_mode == "velocity" else rows.h >= 0.0
             h = rows.h[sel]
             if np.any(Gx[sel] > h):  # only then scale (the unscaled result is the common case)
