@@ -220,6 +220,9 @@ def test_bad_extras_raise_typed_errors(panda):
         make(problem, kinematics=kin, extra_tasks=[(PointInViewTask(point), 0, ("flying",))])
     with pytest.raises(InvalidValue, match="entries"):
         make(problem, kinematics=kin, extra_tasks=[PointInViewTask(point)])
+    # the B rule applies to user gains too: K dt <= 1
+    with pytest.raises(InvalidValue, match=r"point_in_view.*dt <= 1 / K = 0.0005"):
+        make(problem, kinematics=kin, extra_tasks=[(PointInViewTask(point, gain=2000.0), 0)])
 
 
 def test_the_limit_tuple_cannot_be_appended_to(panda):
@@ -288,7 +291,7 @@ def test_user_view_task_and_velocity_limit_in_hold_hqp_and_pinv(panda):
         assert max(w_max) > 0.19  # and it did bind
         offset = np.linalg.norm(view.error(ControlState(kin, q, lam)))
         assert offset < 3e-3, hierarchy  # from 0.36 (17 deg) to about a pixel
-        assert rcm < 1e-4, hierarchy
+        assert rcm < 1e-5, hierarchy  # deadbeat RCM (with k_rcm = 100/s: 65 um)
 
 
 def test_general_user_limit_hqp_holds_pinv_does_not_unless_all(panda):

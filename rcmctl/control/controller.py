@@ -80,8 +80,12 @@ Vec = NDArray[np.float64]
 class ControllerConfig:
     """Every hyperparameter of the controller, with its default and where it comes from."""
 
-    # task gains K [1/s], v = K e (paper Sec. IV-C: v_pr = K_pr e_pr, v_s = K_s e_s)
-    k_rcm: float = 100.0  # RCM error decays by 10 % per 1 ms tick
+    # task gains K [1/s], v = K e (paper Sec. IV-C: v_pr = K_pr e_pr, v_s = K_s e_s); a
+    # first-order task removes the fraction K dt of its error per tick, so every K dt must
+    # be in (0, 1] (checked at construction: dt <= 1 / K)
+    # RCM: the per-tick gain K_rcm dt; 1 = deadbeat (v_rcm = e / dt: the whole error is
+    # corrected to first order in one tick, as PlaCo's hard task does), K_rcm = it / dt
+    rcm_gain_per_tick: float = 1.0
     # weight of the RCM rows in its level: if the limits make [RCM, orientation] infeasible,
     # the least-squares trade-off costs the RCM 1e4 times more than the orientation
     rcm_weight: float = 100.0
@@ -197,6 +201,22 @@ def _extra_task(entry: object) -> ExtraTask:
     return ExtraTask(task, int(level), modes)
 
 
+def check_gains(dt: float, gains: Sequence[tuple[str, float]]) -> None:
+    """Reject a dt at which a first-order task gain K [1/s] would remove more than its
+    whole error in one tick: K dt > 1 overshoots (the discrete error e_{k+1} = (1 - K dt) e_k
+    changes sign; K dt >= 2 diverges). Raises `InvalidValue` naming the gain with the
+    largest K, its value and the bound dt <= 1 / K."""
+    bad = [(k, name) for name, k in gains if k * dt > 1.0]
+    if bad:
+        k, name = max(bad)
+        others = ", ".join(f"{n} = {g:g}" for g, n in sorted(bad, reverse=True)[1:])
+        raise InvalidValue(
+            f"{name} = {k:g} [1/s] at dt = {dt:g} s corrects {k * dt:.3g} times its error per "
+            f"tick (K dt must be <= 1): needs dt <= 1 / K = {1.0 / k:.6g} s, or a smaller gain"
+            + (f" (also over the bound: {others})" if others else "")
+        )
+
+
 def join_extra_tasks(
     levels: list[list[Task]], extras: Sequence[ExtraTask], mode: str
 ) -> list[list[Task]]:
@@ -260,11 +280,14 @@ class LaparoscopeController:
         self.kinematics = kinematics
         self.robot = kinematics.robot
         self.p_trocar = _validate.vector("p_trocar", p_trocar, 3)
-        self.dt = _validate.in_range("dt [s]", dt, 0.0, 0.1)
+        self.dt = _validate.positive("dt [s]", dt)
         self.config = config if config is not None else ControllerConfig()
         if not isinstance(self.config, ControllerConfig):
             raise InvalidValue(f"config must be a ControllerConfig, got {type(config).__name__}")
         cfg = self.config
+        rcm_gain = _validate.in_range(
+            "ControllerConfig.rcm_gain_per_tick", cfg.rcm_gain_per_tick, 0.0, 1.0
+        )
         if len(lambda_range) != 2:
             raise InvalidShape("lambda_range", (2,), np.shape(lambda_range))
         self.lambda_min, self.lambda_max = _validate.interval(
@@ -303,8 +326,17 @@ class LaparoscopeController:
         # immutable: a limit appended later could not join the stacked rows
         self.limits: tuple[Limit, ...] = self._limit_set.limits
         self.extra_tasks: tuple[ExtraTask, ...] = tuple(_extra_task(e) for e in extra_tasks)
+        check_gains(
+            self.dt,
+            [
+                ("ControllerConfig.k_orientation", cfg.k_orientation),
+                ("ControllerConfig.k_insertion", cfg.k_insertion),
+                ("ControllerConfig.k_posture", cfg.k_posture),
+                *((f"extra task {e.task.name!r} gain", e.task.gain) for e in self.extra_tasks),
+            ],
+        )
         # tasks (targets are set per tick by `apply_references`)
-        self._rcm = RcmTask(self.p_trocar, cfg.k_rcm, cfg.rcm_weight)
+        self._rcm = RcmTask(self.p_trocar, rcm_gain / self.dt, cfg.rcm_weight)
         self._orient = OrientationTask(
             np.eye(3), cfg.k_orientation, max_speed=cfg.max_angular_speed
         )
