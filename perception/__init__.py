@@ -3,7 +3,10 @@
 The public API, importable from `perception` (each name is imported from its module on
 first use, so `import perception` alone loads neither torch nor OpenCV):
 
-- tracking: `SurgLATTracker`, `AttentionOutput`, `SurgLAT`;
+- tracking: `SurgLATTracker`, `AttentionOutput`, `SurgLAT`, `ClassicalTracker` (zero
+  weights: instrument tips by colour);
+- picture area: `PictureArea`, `PictureSource`, `detect_picture` (the endoscope picture
+  inside black borders or a circular mask);
 - checkpoints: `load_model`, `save_model`, `read_checkpoint`, `Checkpoint`,
   `SHIPPED_CHECKPOINT`;
 - depth branch: `AttentionTargetPipeline`, `Target`, `DepthAnythingEstimator`,
@@ -22,6 +25,7 @@ from typing import Any
 
 _EXPORTS = {
     "perception.backbones": ("CNNEncoder", "DINOv3Encoder", "Encoder", "build_encoder"),
+    "perception.baselines": ("ClassicalTracker",),
     "perception.checkpoint": (
         "SHIPPED_CHECKPOINT",
         "Checkpoint",
@@ -45,6 +49,7 @@ _EXPORTS = {
     ),
     "perception.errors": ("PerceptionError",),
     "perception.model": ("SurgLAT",),
+    "perception.picture": ("PictureArea", "PictureSource", "detect_picture"),
     "perception.tracker": ("AttentionOutput", "SurgLATTracker"),
 }
 _MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
@@ -55,6 +60,7 @@ __all__ = [
     "AttentionTargetPipeline",
     "CNNEncoder",
     "Checkpoint",
+    "ClassicalTracker",
     "DINOv3Encoder",
     "DepthAnythingEstimator",
     "DepthEnvelope",
@@ -63,6 +69,8 @@ __all__ = [
     "LossWeights",
     "MotionSetpoint",
     "PerceptionError",
+    "PictureArea",
+    "PictureSource",
     "StageConfig",
     "SurgLAT",
     "SurgLATConfig",
@@ -70,6 +78,7 @@ __all__ = [
     "Target",
     "TrainConfig",
     "build_encoder",
+    "detect_picture",
     "load_model",
     "read_checkpoint",
     "save_model",

@@ -4,7 +4,8 @@ The flags of `train` (and the data flags of `generate`) are generated from the c
 dataclasses (`perception.config`, `perception.data.synthetic.SyntheticConfig`): names,
 types, defaults and help all come from the fields. A training config is resolved as
 
-    defaults  <  --config FILE (or, with --resume, the config stored in OUT/last.pt)  <  flags
+    defaults  <  --config FILE (or, with --resume, the config stored in OUT/last.pt; or,
+                 with --init-from CKPT, the config of CKPT's run but its data and out)  <  flags
 
 then `--ablation` is applied and the model's input size, grid and width are taken from the
 encoder. The run writes the result to OUT/config.json, so `--config OUT/config.json`
@@ -99,8 +100,16 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--baselines",
-        default="center,mil",
-        help="comma list of: center (fixed centre box), mil (OpenCV TrackerMIL); '' for none",
+        default="center,mil,classical",
+        help="comma list of: center (fixed centre box), mil (OpenCV TrackerMIL), classical "
+        "(zero-weights instrument-tip tracker); '' for none (default: %(default)s)",
+    )
+    p.add_argument(
+        "--picture",
+        choices=("full", "auto"),
+        default="full",
+        help="picture area the checkpoints and the classical baseline run on: the full frame, "
+        "or auto-detected inside black borders (default: %(default)s)",
     )
     p.add_argument("--max-videos", type=int, default=0)
     p.add_argument("--threads", type=int, default=0)
@@ -134,11 +143,14 @@ def _resolve_train(args: argparse.Namespace, parsers: _Parsers) -> TrainConfig:
 
     flags = parsers.train_flags
     base = _read_config_file(args.config) if args.config else {}
-    out_dir = apply_flags(base, args, flags).get("out_dir")
+    given = apply_flags(base, args, flags)
+    out_dir, init_from = given.get("out_dir"), given.get("init_from")
     if args.resume and not args.config and out_dir is not None:
         from perception.train import read_resume
 
         base = read_resume(Path(out_dir) / "last.pt").config.to_dict()
+    elif init_from and not args.config:
+        base = _fine_tune_base(init_from)
     merged = apply_flags(base, args, flags)
     missing = missing_flags(merged, flags)
     if missing:
@@ -149,6 +161,21 @@ def _resolve_train(args: argparse.Namespace, parsers: _Parsers) -> TrainConfig:
     if args.ablation == "no-prior-no-memory":
         cfg = replace(cfg, model=SurgLATConfig.no_prior_no_memory(**cfg.model.to_dict()))
     return replace(cfg, model=fit_model_config(cfg.model, cfg.encoder))
+
+
+def _fine_tune_base(path: str) -> dict[str, Any]:
+    """The config a fine-tuning run starts from: the checkpoint's own run (its model,
+    encoder, stages and options), without its data and run directory, which must be given."""
+    from perception.checkpoint import read_checkpoint
+
+    checkpoint = read_checkpoint(path)
+    if checkpoint.train is not None:
+        base = checkpoint.train.to_dict()
+    else:
+        base = {"model": checkpoint.model.to_dict(), "encoder": checkpoint.encoder.to_dict()}
+    base.pop("data_root", None)
+    base.pop("out_dir", None)
+    return base
 
 
 def train_config(argv: Sequence[str]) -> TrainConfig:
@@ -195,7 +222,13 @@ def _evaluate(args: argparse.Namespace) -> None:
         models[name or Path(path).stem] = path
     baselines = [b for b in args.baselines.split(",") if b]
     results = evaluate_split(
-        args.data, args.split, models, baselines, args.max_videos or None, args.threads or None
+        args.data,
+        args.split,
+        models,
+        baselines,
+        args.max_videos or None,
+        args.threads or None,
+        picture=args.picture,
     )
     print(format_table(results, args.data, args.split))
     if args.json:

@@ -314,6 +314,13 @@ class TrainConfig(Config):
     seed: int = field(default=0, metadata=doc("seed of the initial weights and of the data order"))
     split: str = field(default="train", metadata=doc("split of the data set to train on"))
     max_videos: int = field(default=0, metadata=doc("use the split's first N videos, 0 = all"))
+    init_from: str = field(
+        default="",
+        metadata=doc(
+            "fine-tune: start from this checkpoint's weights (same architecture; without "
+            "--config its run's settings are the base, --data and --out required)"
+        ),
+    )
     cache_tokens: bool = field(
         default=True, metadata=doc("frozen encoder only: encode every frame once")
     )

@@ -26,7 +26,8 @@ import torch
 
 from perception.errors import InvalidConfig, InvalidShape, WeightsNotFound
 from perception.geometry import Letterbox
-from perception.tracker import AttentionOutput, SurgLATTracker, validate_frame
+from perception.picture import PictureArea
+from perception.tracker import AttentionOutput, AttentionTracker, validate_frame
 
 EPS = 1e-6
 
@@ -220,19 +221,29 @@ class DepthAnythingEstimator:
 
 
 class AttentionTargetPipeline:
-    """frame -> SurgLATTracker -> depth -> Target(x, y, D = d_op - d_set, valid, stamp)."""
+    """frame -> tracker -> depth -> Target(x, y, D = d_op - d_set, valid, stamp).
+
+    tracker: a `SurgLATTracker` or `perception.baselines.ClassicalTracker`. picture: None
+    keeps the tracker's own picture option; "full", "auto" or (x0, y0, x1, y1) sets it (as
+    the tracker's `picture` argument; the API default is "full"). The depth model sees the
+    same picture area as the tracker (the crop, letterboxed like the tracker's input), so
+    black borders take no part in the depth normalisation nor in d_op.
+    """
 
     def __init__(
         self,
-        tracker: SurgLATTracker,
+        tracker: AttentionTracker,
         depth: DepthEstimator,
         setpoint: MotionSetpoint,
         min_score: float = 0.05,
+        picture: object = None,
     ):
         self.tracker = tracker
         self.depth = depth
         self.setpoint = setpoint
         self.min_score = min_score
+        if picture is not None:
+            tracker.set_picture(picture)
         self.last: AttentionOutput | None = None
 
     def reset(self) -> None:
@@ -244,15 +255,16 @@ class AttentionTargetPipeline:
         out = self.tracker.step(frame)
         self.last = out
         h, w = frame.shape[:2]
+        area = out.picture if out.picture is not None else PictureArea.full(h, w)
+        picture = area.crop(frame)
         d_op = operative_depth(
-            out.heatmap, self.depth.predict(frame), Letterbox(h, w, self.tracker.input_size)
+            out.heatmap,
+            self.depth.predict(picture),
+            Letterbox(area.height, area.width, self.tracker.input_size),
         )
-        d_set = self.setpoint.update(out.center_px, float(np.hypot(w, h)))
+        d_set = self.setpoint.update(out.center_px, float(np.hypot(area.width, area.height)))
         x, y = out.center_px
         valid = bool(
-            out.score >= self.min_score
-            and np.isfinite([x, y, d_op]).all()
-            and 0 <= x < w
-            and 0 <= y < h
+            out.score >= self.min_score and np.isfinite([x, y, d_op]).all() and area.contains(x, y)
         )
         return Target(x=x, y=y, D=d_op - d_set, valid=valid, stamp=float(stamp))

@@ -5,7 +5,10 @@ baselines are initialised with the ground-truth box of the first frame, so, for 
 method alike, metrics are computed on the frames after the first that have a label.
 A missing prediction counts as a failure (see perception.metrics). MCE is in pixels of
 the data set's own frames (the resolution is printed with the table). FPS is frames /
-wall time of the method's step() on this machine (frame decoding excluded).
+wall time of the method's step() on this machine (frame decoding excluded). `picture`
+("full" by default, "auto" for recordings with black borders) is the trackers' picture
+option; the classical baseline and the checkpoints use it, the centre box and TrackerMIL
+see the whole frame.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from perception.baselines import CenterBoxBaseline, MILBaseline
+from perception.baselines import CenterBoxBaseline, ClassicalBaseline, MILBaseline
 from perception.checkpoint import load_model
 from perception.data.surgatt import SurgAttDataset
 from perception.errors import DatasetError, InvalidConfig
@@ -31,7 +34,7 @@ from perception.metrics import (
 )
 from perception.tracker import SurgLATTracker
 
-BASELINES = ("center", "mil")
+BASELINES = ("center", "mil", "classical")
 
 
 def _mean_train_size(root: str | Path) -> tuple[float, float]:
@@ -49,8 +52,8 @@ def _mean_train_size(root: str | Path) -> tuple[float, float]:
 
 
 class _ModelRunner:
-    def __init__(self, path: str):
-        self.tracker = SurgLATTracker(load_model(path), color_order="bgr")
+    def __init__(self, path: str, picture: object = "full"):
+        self.tracker = SurgLATTracker(load_model(path), color_order="bgr", picture=picture)
 
     def reset(self, frame: np.ndarray, init_box_px: np.ndarray) -> None:
         del frame, init_box_px  # SurgLAT needs no initial box
@@ -125,6 +128,7 @@ def evaluate_split(
     baselines: list[str],
     max_videos: int | None = None,
     threads: int | None = None,
+    picture: object = "full",
 ) -> dict[str, Any]:
     """Run every model checkpoint and baseline on the split; returns metrics per method."""
     unknown = [b for b in baselines if b not in BASELINES]
@@ -151,8 +155,10 @@ def evaluate_split(
         methods["Fixed centre box"] = CenterBoxBaseline(*_mean_train_size(root))
     if "mil" in baselines:
         methods["OpenCV TrackerMIL (GT init)"] = MILBaseline()
+    if "classical" in baselines:
+        methods["Classical (instrument tips)"] = ClassicalBaseline(picture)
     for name, path in models.items():
-        methods[name] = _ModelRunner(path)
+        methods[name] = _ModelRunner(path, picture)
     shape = videos[0][0][0].shape
     results: dict[str, Any] = {
         "_meta": {"split": split, "videos": len(videos), "resolution": f"{shape[1]}x{shape[0]}"}

@@ -38,7 +38,7 @@ from perception.checkpoint import Checkpoint, load_weights, read_checkpoint, sav
 from perception.config import StageConfig, TrainConfig
 from perception.data.arrays import VideoArrays, load_split
 from perception.data.surgatt import clip_starts
-from perception.errors import ConfigMismatch, DatasetError, WeightsNotFound
+from perception.errors import ConfigMismatch, DatasetError, InvalidConfig, WeightsNotFound
 from perception.losses import surglat_loss
 from perception.model import MemoryState, SurgLAT
 from perception.schema import config_differences
@@ -269,8 +269,27 @@ def _start(cfg: TrainConfig) -> tuple[Path, int, int]:
 
 
 def build_model(cfg: TrainConfig) -> SurgLAT:
-    """The encoder and the heads of `cfg`, initialised from the torch RNG."""
-    return SurgLAT(build_encoder(cfg.encoder), cfg.model)
+    """The encoder and the heads of `cfg`, initialised from the torch RNG, or with
+    `cfg.init_from` from that checkpoint's weights (fine-tuning); a checkpoint of another
+    architecture raises InvalidConfig naming the first field that differs."""
+    model = SurgLAT(build_encoder(cfg.encoder), cfg.model)
+    if cfg.init_from:
+        checkpoint = read_checkpoint(cfg.init_from)
+        differences = config_differences(checkpoint.model, cfg.model, path="model.")
+        stored, wanted = checkpoint.encoder, cfg.encoder
+        if stored.kind == "dinov3":  # its weights stay in their folder, wherever it is
+            stored = replace(stored, weights_dir=wanted.weights_dir)
+        differences += config_differences(stored, wanted, path="encoder.")
+        if differences:
+            name, theirs, ours = differences[0]
+            raise InvalidConfig(
+                "init_from",
+                cfg.init_from,
+                f"a checkpoint of the configured architecture ({name} is {theirs!r} there, "
+                f"{ours!r} here)",
+            )
+        load_weights(model, checkpoint, cfg.init_from)
+    return model
 
 
 def build_data(cfg: TrainConfig, model: SurgLAT) -> tuple[_Data, bool]:

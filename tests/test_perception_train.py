@@ -312,3 +312,29 @@ def test_resume_file_and_model_share_one_format(data, tmp_path):
     for k, v in final.state_dict.items():
         torch.testing.assert_close(last.state_dict[k], v)
     assert np.isfinite(_clip_loss(load_model(out / "last.pt"), data))
+
+
+def test_fine_tuning_starts_from_the_checkpoint_and_its_run(data, tmp_path):
+    from perception.cli import train_config
+    from perception.errors import InvalidConfig
+    from perception.train import build_model
+
+    cfg = _cfg(data, tmp_path / "base", epochs=1, max_steps=2)
+    base = train(cfg)
+    # the CLI takes the checkpoint's run as the base; data and run directory must be given
+    tuned = train_config(
+        ["--init-from", str(base), "--data", str(data), "--out", str(tmp_path / "ft")]
+    )
+    assert tuned.model == MODEL and tuned.encoder == ENCODER and tuned.stage1 == cfg.stage1
+    assert tuned.init_from == str(base) and tuned.out_dir == str(tmp_path / "ft")
+    with pytest.raises(SystemExit):
+        train_config(["--init-from", str(base), "--out", str(tmp_path / "ft")])  # no --data
+    # the weights before the first step are the checkpoint's, not a fresh initialisation
+    start = build_model(tuned).state_dict()
+    for k, v in load_model(base).state_dict().items():
+        torch.testing.assert_close(start[k], v)
+    path = train(replace(tuned, stage1=replace(tuned.stage1, max_steps=1)))
+    assert read_checkpoint(path).train.init_from == str(base)
+    # another architecture is refused, naming the field
+    with pytest.raises(InvalidConfig, match=r"model.hidden_dim is 16 there, 32 here"):
+        build_model(replace(tuned, model=replace(MODEL, hidden_dim=32)))
