@@ -15,6 +15,15 @@ from rcmctl.cli import EXIT_BAD_INPUT, main
 cv2 = pytest.importorskip("cv2", reason="the perception extra reads the video")
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    torch = pytest.importorskip("torch")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the small shipped model: one thread is fastest on a busy machine
+    yield
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="module")
 def video(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, np.ndarray]:
     from perception.data.synthetic import SyntheticConfig, render_video
@@ -84,3 +93,102 @@ def test_from_perception_accepts_objects_and_rejects_missing_pixels() -> None:
 
     with pytest.raises(InvalidValue, match="needs x and y"):
         Target.from_perception({"y": 3.0})
+
+
+def _write(path: Path, frames: list[np.ndarray], fps: float = 25.0) -> Path:
+    h, w = frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    for frame in frames:
+        writer.write(frame)
+    writer.release()
+    return path
+
+
+def _pillarbox(frame: np.ndarray, pad: int) -> np.ndarray:
+    out = np.zeros((frame.shape[0], frame.shape[1] + 2 * pad, 3), np.uint8)
+    out[:, pad : pad + frame.shape[1]] = frame
+    return out
+
+
+@pytest.fixture(scope="module")
+def pillarboxed(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 4:3-ish synthetic clip pillarboxed into a 16:9 frame (as real recordings come)."""
+    from perception.data.synthetic import SyntheticConfig, render_video
+
+    v = render_video(4243, SyntheticConfig(frames_min=12, frames_max=12))
+    return _write(tmp_path_factory.mktemp("pb") / "pb.mp4", [_pillarbox(f, 68) for f in v.frames])
+
+
+@pytest.mark.parametrize("model", ["surglat", "classical"])
+def test_the_picture_inside_black_borders_is_found_and_results_stay_in_it(
+    pillarboxed: Path, tmp_path: Path, model: str, capsys
+) -> None:
+    out = tmp_path / "t.jsonl"
+    assert main(["perceive", "--video", str(pillarboxed), "--out", str(out), "--model", model]) == 0
+    lines = [json.loads(x) for x in out.read_text().splitlines()]
+    assert len(lines) == 12
+    for x in lines:
+        assert x["picture"] == [68, 0, 388, 256] and x["picture_found"]
+        assert x["picture_circle"] is None
+        assert 68 <= x["x"] < 388 and 0 <= x["y"] < 256
+        x0, y0, x1, y1 = x["box_px"]
+        assert 68 <= x0 <= x1 <= 388 and 0 <= y0 <= y1 <= 256
+    assert f"model {model}" in capsys.readouterr().out
+    # --picture full: the tracker sees the whole frame, black bars included
+    assert main(["perceive", "--video", str(pillarboxed), "--out", str(out), "--picture", "full",
+                 "--model", model, "--max-frames", "2"]) == 0  # fmt: skip
+    assert json.loads(out.read_text().splitlines()[0])["picture"] == [0, 0, 456, 256]
+
+
+def test_a_fixed_picture_rectangle_and_one_outside_the_frame(
+    pillarboxed: Path, tmp_path: Path, capsys
+) -> None:
+    out = tmp_path / "t.jsonl"
+    argv = ["perceive", "--video", str(pillarboxed), "--out", str(out), "--max-frames", "2"]
+    assert main([*argv, "--picture", "70,2,380,250"]) == 0
+    assert json.loads(out.read_text().splitlines()[0])["picture"] == [70, 2, 380, 250]
+    out.write_text("previous run\n")
+    assert main([*argv, "--picture", "0,0,500,256"]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "--picture 0,0,500,256" in err and "456 x 256" in err
+    assert out.read_text() == "previous run\n"
+    for bad in ("10,10,5,20", "1,2,3", "left"):
+        with pytest.raises(SystemExit) as exc:
+            main([*argv, "--picture", bad])
+        assert exc.value.code == EXIT_BAD_INPUT and "--picture" in capsys.readouterr().err
+
+
+def test_classical_model_takes_no_checkpoint(pillarboxed: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "t.jsonl"
+    argv = ["perceive", "--video", str(pillarboxed), "--out", str(out), "--model", "classical"]
+    assert main([*argv, "--checkpoint", str(tmp_path / "m.pt")]) == EXIT_BAD_INPUT
+    assert "--checkpoint" in capsys.readouterr().err and not out.exists()
+
+
+def test_an_all_black_video_warns_and_uses_the_full_frame(tmp_path: Path, capsys) -> None:
+    video = _write(tmp_path / "black.mp4", [np.zeros((96, 128, 3), np.uint8)] * 4)
+    out = tmp_path / "t.jsonl"
+    assert main(["perceive", "--video", str(video), "--out", str(out)]) == 0
+    lines = [json.loads(x) for x in out.read_text().splitlines()]
+    assert all(x["picture"] == [0, 0, 128, 96] and not x["picture_found"] for x in lines)
+    err = capsys.readouterr().err
+    assert "no picture area found" in err and "full frame" in err
+
+
+def test_a_cut_restarts_the_tracker_on_the_new_picture(tmp_path: Path, capsys) -> None:
+    from perception.data.synthetic import SyntheticConfig, render_video
+
+    a = render_video(51, SyntheticConfig(frames_min=10, frames_max=10)).frames
+    b = render_video(52, SyntheticConfig(frames_min=10, frames_max=10)).frames
+    second = [cv2.resize(f, (456, 200), interpolation=cv2.INTER_AREA) for f in b]
+    frames = [_pillarbox(f, 68) for f in a] + [
+        np.pad(f, ((28, 28), (0, 0), (0, 0)))
+        for f in second  # letterboxed
+    ]
+    out = tmp_path / "t.jsonl"
+    assert main(["perceive", "--video", str(_write(tmp_path / "cut.mp4", frames)),
+                 "--out", str(out)]) == 0  # fmt: skip
+    lines = [json.loads(x) for x in out.read_text().splitlines()]
+    assert {tuple(x["picture"]) for x in lines[:10]} == {(68, 0, 388, 256)}
+    assert {tuple(x["picture"]) for x in lines[10:]} == {(0, 28, 456, 228)}
+    assert "1 restarts" in capsys.readouterr().out

@@ -1,11 +1,16 @@
 """`rcmctl perceive`: run the SurgLAT perception adapter on a video and write the targets.
 
 The video is read with OpenCV frame by frame, as a camera would deliver it; every frame
-goes through the streaming tracker (and, with `--depth-weights`, the depth branch) and
-yields one target line: pixel (x, y), depth error D = d_op - d_set (or null without a
-depth model), validity, score, box and time stamp. Those are exactly the fields
-`rcmctl.Target.from_perception` turns into a controller target, so the file can be
+goes through the streaming tracker (`--model surglat`, or the zero-weights `classical`
+one) and, with `--depth-weights`, the depth branch, and yields one target line: pixel
+(x, y), depth error D = d_op - d_set (or null without a depth model), validity, score,
+box, time stamp and the picture area the tracker ran on. x, y, D, valid and stamp are the
+fields `rcmctl.Target.from_perception` turns into a controller target, so the file can be
 replayed into `LaparoscopeController.track`.
+
+`--picture auto` (the default) finds the endoscope picture inside black borders (pillar-
+or letterbox, a circular mask) at the start and after each cut (perception.picture); the
+tracker runs on that area only and its centre and box stay inside it.
 
 torch and OpenCV are imported here only, when the command runs: the control core stays
 free of them.
@@ -33,13 +38,45 @@ from rcmctl.errors import InvalidValue, RcmctlError
 EXIT_INTERRUPTED = 130  # as rcmctl.cli (not imported: the package imports this module)
 
 
+def picture_arg(text: str) -> str | tuple[int, int, int, int]:
+    """argparse type of --picture: auto, full or X0,Y0,X1,Y1 (integer pixels)."""
+    if text in ("auto", "full"):
+        return text
+    try:
+        x0, y0, x1, y1 = (int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected auto, full or X0,Y0,X1,Y1 (four integers), got {text!r}"
+        ) from None
+    if not (0 <= x0 < x1 and 0 <= y0 < y1):
+        raise argparse.ArgumentTypeError(
+            f"expected a rectangle with 0 <= X0 < X1 and 0 <= Y0 < Y1, got {text!r}"
+        )
+    return (x0, y0, x1, y1)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--video", required=True, type=Path, help="input video (any OpenCV format)")
+    p.add_argument(
+        "--model",
+        choices=("surglat", "classical"),
+        default="surglat",
+        help="surglat: the SurgLAT tracker (--checkpoint); classical: zero-weights instrument "
+        "tips by colour, no training (default: %(default)s)",
+    )
     p.add_argument(
         "--checkpoint",
         type=Path,
         default=None,
         help="SurgLAT checkpoint (default: the shipped synthetic-data checkpoint)",
+    )
+    p.add_argument(
+        "--picture",
+        type=picture_arg,
+        default="auto",
+        metavar="auto|full|X0,Y0,X1,Y1",
+        help="picture area the tracker runs on: auto-detected inside black borders or a "
+        "circular mask (default), the full frame, or a fixed rectangle [px, X1/Y1 exclusive]",
     )
     p.add_argument(
         "--depth-weights",
@@ -68,8 +105,14 @@ def _draw(frame: np.ndarray, line: dict[str, Any]) -> np.ndarray:
     import cv2
 
     out = frame.copy()
-    h, w = out.shape[:2]
-    cv2.drawMarker(out, (w // 2, h // 2), (255, 255, 255), cv2.MARKER_CROSS, 16, 1)
+    px0, py0, px1, py1 = line["picture"]
+    cv2.rectangle(out, (px0, py0), (px1 - 1, py1 - 1), (255, 128, 0), 1)
+    if line["picture_circle"] is not None:
+        cx, cy, r = line["picture_circle"]
+        cv2.circle(out, (round(cx), round(cy)), round(r), (255, 128, 0), 1)
+    cv2.drawMarker(
+        out, ((px0 + px1) // 2, (py0 + py1) // 2), (255, 255, 255), cv2.MARKER_CROSS, 16, 1
+    )
     x0, y0, x1, y1 = (round(v) for v in line["box_px"])
     color = (0, 255, 0) if line["valid"] else (0, 0, 255)
     cv2.rectangle(out, (x0, y0), (x1, y1), color, 1)
@@ -91,6 +134,11 @@ def _check_args(args: argparse.Namespace) -> None:
             raise InvalidValue(f"{flag} must be a number in [0, 1], got {v}")
     if not args.d_near < args.d_far:
         raise InvalidValue(f"--d-near ({args.d_near}) must be below --d-far ({args.d_far})")
+    if args.model == "classical" and args.checkpoint is not None:
+        raise InvalidValue(
+            f"--checkpoint {str(args.checkpoint)!r} is a SurgLAT checkpoint; --model classical "
+            "has no weights (drop --checkpoint, or use --model surglat)"
+        )
     if not args.video.is_file():
         raise InvalidValue(f"--video: no such file {str(args.video)!r}")
     if args.annotate is not None and args.annotate.suffix.lower() not in VIDEO_SUFFIXES:
@@ -132,6 +180,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         import cv2
 
+        from perception.baselines import ClassicalTracker
         from perception.checkpoint import SHIPPED_CHECKPOINT, load_model
         from perception.depth import (
             AttentionTargetPipeline,
@@ -154,14 +203,20 @@ def run(args: argparse.Namespace) -> int:
     fps = cap.get(cv2.CAP_PROP_FPS)
     fps = fps if np.isfinite(fps) and fps > 0 else 30.0
     declared = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
-    checkpoint = args.checkpoint or SHIPPED_CHECKPOINT
+    _check_picture(args, cap.get(cv2.CAP_PROP_FRAME_WIDTH), cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+    tracker: Any
+    if args.model == "classical":
+        tracker = ClassicalTracker(picture=args.picture, color_order="bgr")
+    else:
+        checkpoint = args.checkpoint or SHIPPED_CHECKPOINT
+        try:
+            model = load_model(checkpoint)
+        except (PerceptionError, RuntimeError, OSError) as exc:
+            # RuntimeError: torch's load_state_dict on a checkpoint of another architecture
+            raise InvalidValue(f"--checkpoint: cannot load {str(checkpoint)!r}: {exc}") from exc
     try:
-        model = load_model(checkpoint)
-    except (PerceptionError, RuntimeError, OSError) as exc:
-        # RuntimeError: torch's load_state_dict on a checkpoint of another architecture
-        raise InvalidValue(f"--checkpoint: cannot load {str(checkpoint)!r}: {exc}") from exc
-    try:
-        tracker = SurgLATTracker(model, color_order="bgr")
+        if args.model == "surglat":
+            tracker = SurgLATTracker(model, color_order="bgr", picture=args.picture)
         pipeline = None
         if args.depth_weights is not None:
             pipeline = AttentionTargetPipeline(
@@ -177,7 +232,8 @@ def run(args: argparse.Namespace) -> int:
     annotated = contextlib.ExitStack()
     writer = None
     times: list[float] = []
-    n_valid = n_low = skipped = index = 0
+    n_valid = n_low = skipped = index = n_restarts = 0
+    no_picture: list[int] = []  # frames whose picture area was not found
     stamps = _Stamps(fps)
     limit = args.max_frames if args.max_frames is not None else None
     total = (
@@ -194,6 +250,8 @@ def run(args: argparse.Namespace) -> int:
                         skipped += 1
                         continue
                     break
+                if index == 0:
+                    _check_picture(args, frame.shape[1], frame.shape[0])
                 stamp = stamps(cap, cv2, index)
                 t0 = time.perf_counter()
                 try:
@@ -205,11 +263,19 @@ def run(args: argparse.Namespace) -> int:
                         out = tracker.step(frame)
                         x, y = out.center_px
                         D = None
-                        h, w = frame.shape[:2]
-                        valid = bool(out.score >= args.min_score and 0 <= x < w and 0 <= y < h)
+                        valid = bool(out.score >= args.min_score and out.picture.contains(x, y))
                 except PerceptionError as exc:
                     raise InvalidValue(f"frame {index} of {args.video}: {exc}") from exc
                 times.append(time.perf_counter() - t0)
+                n_restarts += int(index > 0 and out.frame_index == 0)
+                if not out.picture.found:
+                    if not no_picture or no_picture[-1] != index - 1:
+                        print(
+                            f"rcmctl: warning: frame {index}: no picture area found (the "
+                            "frame is black or nearly so); results are for the full frame",
+                            file=sys.stderr,
+                        )
+                    no_picture.append(index)
                 line = {
                     "frame": index,
                     "stamp": stamp,
@@ -219,6 +285,7 @@ def run(args: argparse.Namespace) -> int:
                     "valid": bool(valid),
                     "score": float(out.score),
                     "box_px": [float(v) for v in out.box_px],
+                    **out.picture.to_json(),
                 }
                 sink.write(json.dumps(finite(line), allow_nan=False))
                 n_valid += int(valid)
@@ -245,11 +312,18 @@ def run(args: argparse.Namespace) -> int:
         raise InvalidValue(f"--video: {str(args.video)!r} has no readable frame")
     ms = 1e3 * np.asarray(times)
     summary = (
-        f"perceive: {index} frames at {fps:g} fps from {args.video}; {n_valid} valid targets; "
-        f"{'with' if pipeline is not None else 'without'} depth; per frame median "
-        f"{np.median(ms):.1f} ms, worst {np.max(ms):.1f} ms"
+        f"perceive: {index} frames at {fps:g} fps from {args.video}; model {args.model}; "
+        f"{n_valid} valid targets; {'with' if pipeline is not None else 'without'} depth; "
+        f"picture {_describe_picture(args.picture, out.picture)}"
+        + (f", {n_restarts} restarts (cuts, new picture area)" if n_restarts else "")
+        + f"; per frame median {np.median(ms):.1f} ms, worst {np.max(ms):.1f} ms"
     )
     warnings = []
+    if no_picture:
+        warnings.append(
+            f"no picture area found in {len(no_picture)} of {index} frames (first: frame "
+            f"{no_picture[0]}): the video is black there; those results are for the full frame"
+        )
     if declared and index + skipped < declared and limit is None:
         warnings.append(
             f"read {index} of the {declared} frames the container declares "
@@ -269,6 +343,25 @@ def run(args: argparse.Namespace) -> int:
     print(summary)
     print(f"wrote {args.out}" + (f" and {args.annotate}" if args.annotate else ""))
     return 0
+
+
+def _check_picture(args: argparse.Namespace, width: float, height: float) -> None:
+    """A --picture rectangle must lie inside the frame (exit 2 naming it)."""
+    if not isinstance(args.picture, tuple) or not (width > 0 and height > 0):
+        return  # no rectangle, or the container does not say: checked at the first frame
+    x0, y0, x1, y1 = args.picture
+    if x1 > width or y1 > height:
+        raise InvalidValue(
+            f"--picture {x0},{y0},{x1},{y1} lies outside the {int(width)} x {int(height)} frame "
+            f"of {str(args.video)!r} (X1 <= {int(width)} and Y1 <= {int(height)} expected)"
+        )
+
+
+def _describe_picture(spec: object, area: Any) -> str:
+    rect = ",".join(str(v) for v in area.rect)
+    kind = "circle, " if area.circle is not None else ""
+    mode = spec if isinstance(spec, str) else "fixed"
+    return f"{rect} ({kind}{mode}" + ("" if area.found else ", not found") + ")"
 
 
 def _open_annotation(
