@@ -29,6 +29,9 @@ from perception.errors import InvalidConfig, WeightsNotFound
 from perception.model import SurgLAT
 
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "surglat_synth_cnn.pt"
+# trained on the MuJoCo testbed's rendered views (`rcmctl sim-dataset`): the default of
+# `rcmctl compare/track --perception surglat` (docs/perception.md, "Simulator checkpoint")
+SIM_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "surglat_sim_cnn.pt"
 FORMAT_VERSION = 2
 _V2_KEYS = {"model", "encoder", "train", "metadata", "state_dict", "resume"}
 _LEGACY_FORMAT = 1  # model config in "config", encoder {"type": ...}, metadata in "extra"

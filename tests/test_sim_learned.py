@@ -127,3 +127,79 @@ def test_track_refuses_perception_flags_that_make_no_sense(
     assert main(argv) == EXIT_BAD_INPUT
     assert fragment in capsys.readouterr().err
     assert not (tmp_path / "v.mp4").exists()
+
+
+def _closed_loop(model, seconds: float = 2.0):
+    """target_reaching on panda, hqp, the model on rendered frames (320 x 240, no depth,
+    a fixed 20 ms perception latency for reproducibility)."""
+    from perception.tracker import SurgLATTracker
+    from rcmctl import Problem
+    from rcmctl.sim.compare import make_method
+    from rcmctl.sim.learned import LearnedPerception
+    from rcmctl.sim.runner import run_episode
+    from rcmctl.sim.scenarios import make_scenario
+    from rcmctl.sim.scene import Scene
+
+    problem = Problem.load("panda")
+    scene = Scene(problem)
+    dt = float(scene.model.opt.timestep)
+    learned = LearnedPerception(
+        scene,
+        SurgLATTracker(model, color_order="bgr"),
+        depth="none",
+        render_size=(320, 240),
+        latency_ms=20.0,
+    )
+    method = DelayedTracking(make_method("hqp", problem, dt), dt)
+    scenario = make_scenario("target_reaching", scene.anatomy, seed=0, duration=seconds)
+    log = run_episode(scene, scenario, method, learned, target_factory=learned.target_factory())
+    learned.close()
+    K = scene.intrinsics
+    err = np.hypot(log.pixel_gt[:, 0] - K.cx, log.pixel_gt[:, 1] - K.cy)
+    return log, learned, method, err
+
+
+@pytest.fixture(scope="module")
+def sim_model():
+    from perception.checkpoint import SIM_CHECKPOINT, load_model
+    from rcmctl.errors import RenderUnavailable
+    from rcmctl.sim.render import LaparoscopeRenderer
+    from rcmctl.sim.scene import Scene
+
+    try:
+        LaparoscopeRenderer(Scene.from_problem("panda"), 32, 24).close()
+    except RenderUnavailable as exc:
+        pytest.skip(f"no OpenGL context: {exc}")
+    return load_model(SIM_CHECKPOINT)
+
+
+def test_the_loop_recentres_on_what_the_shipped_model_sees_and_not_with_random_weights(
+    sim_model,
+) -> None:
+    import copy
+
+    import torch
+
+    log, learned, method, err = _closed_loop(sim_model)
+    # what track received is the pipeline's output of those frames, in order, scaled from
+    # the 320 x 240 render to the problem camera (640 x 480), after the 20 ms latency
+    received = method.delivered
+    assert len(received) == len(learned.outputs) == log.frame_t.size
+    for target, (x, y, _D, valid, _score) in zip(received, learned.outputs, strict=True):
+        if target.valid:  # a valid target is the pipeline's valid output, scaled
+            assert valid
+            np.testing.assert_allclose(target.pixel, (2 * x, 2 * y), atol=1e-9)
+        assert target.depth is None and target.depth_error is None  # depth "none"
+    assert sum(t.valid for t in received) > 0.9 * len(received)
+    assert err[0] > 80.0  # the target starts far off the image centre
+    hold = err[log.frame_t >= 1.0]  # the second second: the hold
+    assert np.median(hold) < 0.25 * err[0], (err[0], np.median(hold))
+
+    random = copy.deepcopy(sim_model)
+    torch.manual_seed(0)
+    for m in random.modules():
+        if hasattr(m, "reset_parameters"):
+            m.reset_parameters()
+    _, _, _, err_random = _closed_loop(random)
+    hold_random = err_random[np.arange(err_random.size) >= err_random.size // 2]
+    assert np.nanmedian(hold_random) > 0.5 * err_random[0], np.nanmedian(hold_random)

@@ -62,8 +62,9 @@ def add_perception_arguments(p: argparse.ArgumentParser) -> None:
         "--depth",
         choices=["mono", "true", "none"],
         default=None,
-        help="surglat's depth for D: simulated monocular (default), the render's metric "
-        "depth, or none (no axial regulation)",
+        help="surglat's depth for D: simulated monocular, the render's metric depth "
+        "(normalised per frame, as perception does), or none (default: no axial regulation; "
+        "per-frame normalised depth does not hold the working distance, docs/benchmarks.md)",
     )
     g.add_argument(
         "--depth-weights", type=Path, default=None, help="local Depth Anything folder (surglat)"
@@ -99,7 +100,7 @@ def check_perception_arguments(args: argparse.Namespace) -> None:
 def learned_perception_options(args: argparse.Namespace) -> dict[str, object]:
     """The `rcmctl.sim.learned.LearnedPerception` options the flags set."""
     return {
-        "depth": "model" if args.depth_weights is not None else (args.depth or "mono"),
+        "depth": "model" if args.depth_weights is not None else (args.depth or "none"),
         "depth_weights": args.depth_weights,
         "render_size": args.render_size,
         "latency_ms": args.perception_latency_ms,

@@ -180,7 +180,7 @@ class LearnedPerception:
         scene: Scene,
         tracker: Any,
         *,
-        depth: str = "mono",
+        depth: str = "none",
         render_size: tuple[int, int] | None = None,
         latency_ms: float | None = None,
         min_score: float = 0.05,
@@ -353,10 +353,14 @@ def build_learned_perception(
     **options: Any,
 ) -> LearnedPerception:
     """`LearnedPerception` with the SurgLAT model of `checkpoint` (default: perception's
-    shipped checkpoint). A file that is not a loadable SurgLAT checkpoint is an
-    `InvalidValue` naming it and what was found; `options` go to `LearnedPerception`."""
+    simulator checkpoint, trained on this testbed's rendered views). A file that is not a
+    loadable SurgLAT checkpoint is an `InvalidValue` naming it and what was found;
+    `options` go to `LearnedPerception`. torch runs on one thread: the loop's perception
+    time is then that of one core, not a share of a machine the simulation also uses."""
     try:
-        from perception.checkpoint import SHIPPED_CHECKPOINT, load_model
+        import torch
+
+        from perception.checkpoint import SIM_CHECKPOINT, load_model
         from perception.errors import PerceptionError
         from perception.runtime import keep_freed_memory
         from perception.tracker import SurgLATTracker
@@ -365,7 +369,7 @@ def build_learned_perception(
             f"--perception surglat needs the perception extra (torch, opencv): {exc}; "
             "pip install 'rcmctl[perception]'"
         ) from exc
-    path = Path(checkpoint) if checkpoint is not None else SHIPPED_CHECKPOINT
+    path = Path(checkpoint) if checkpoint is not None else SIM_CHECKPOINT
     if not path.is_file():
         raise InvalidValue(f"--checkpoint: no such file {str(path)!r}")
     try:
@@ -375,6 +379,7 @@ def build_learned_perception(
             f"--checkpoint {str(path)!r} is not a SurgLAT checkpoint: {exc}"
         ) from exc
     keep_freed_memory()  # a streaming process (perception.runtime)
+    torch.set_num_threads(1)
     try:
         return LearnedPerception(scene, SurgLATTracker(model, color_order="bgr"), **options)
     except PerceptionError as exc:
