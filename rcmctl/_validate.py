@@ -15,7 +15,13 @@ def vector(name: str, value: ArrayLike, size: int) -> NDArray[np.float64]:
     try:
         arr = np.array(value, dtype=np.float64, copy=True)
     except (TypeError, ValueError) as exc:
-        raise InvalidShape(name, (size,), np.shape(value) if _has_shape(value) else ()) from exc
+        shape = np.shape(value) if _has_shape(value) else None
+        if shape is not None and math.prod(shape) == size and len(shape) <= 2:
+            # the shape is right: the entries are what is wrong
+            raise InvalidValue(
+                f"{name} has non-numeric entries (expected {size} numbers), got {value!r}"
+            ) from exc
+        raise InvalidShape(name, (size,), () if shape is None else shape) from exc
     if arr.ndim == 2 and 1 in arr.shape:
         arr = arr.reshape(-1)
     if arr.shape != (size,):
@@ -32,7 +38,10 @@ def scalar(name: str, value: object) -> float:
     try:
         out = float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError) as exc:
-        raise InvalidShape(name, (), np.shape(value) if _has_shape(value) else ()) from exc
+        shape = np.shape(value) if _has_shape(value) else ()
+        if shape == ():
+            raise InvalidValue(f"{name} must be a number, got {value!r}") from exc
+        raise InvalidShape(name, (), shape) from exc
     if not math.isfinite(out):
         raise NonFiniteInput(name, out)
     return out

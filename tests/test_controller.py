@@ -348,6 +348,8 @@ def test_bench_control_reports_ticks_without_the_reference_shaping():
 
 
 def test_safety_monitor_latches_and_holds_the_state():
+    """Measurement faults (non-finite, jump) hold the last command while latched; state
+    faults (RCM error, non-finite velocity) hold the measured state."""
     from rcmctl.control.safety import NON_FINITE_INPUT, SafetyMonitor, Stop
 
     problem = Problem.load("panda")
@@ -362,17 +364,24 @@ def test_safety_monitor_latches_and_holds_the_state():
     assert isinstance(state, ControlState) and mon.rcm_error < 1e-3
     stop = mon.check_input(bad, lam)
     assert isinstance(stop, Stop) and stop.reason == NON_FINITE_INPUT
-    np.testing.assert_array_equal(stop.q, q)  # the last finite input
+    np.testing.assert_array_equal(stop.q, q)  # nothing commanded yet: the last finite input
     q2 = kin.robot.integrate(q, np.full(kin.nv, 1e-4))
     held = mon.check_input(q2, lam)  # latched: a finite input is held, not admitted
     assert isinstance(held, Stop) and held.reason == NON_FINITE_INPUT
-    np.testing.assert_array_equal(held.q, q2)
+    np.testing.assert_array_equal(held.q, q)  # still what the stop held
     mon.clear_latch()
-    assert isinstance(mon.check_input(q, lam), ControlState)
+    assert isinstance(mon.check_input(q2, lam), ControlState)
+    q_cmd = kin.robot.integrate(q2, np.full(kin.nv, 2e-4))
+    mon.commanded(q_cmd, lam + 1e-4)
+    stop = mon.check_input(bad, lam)
+    np.testing.assert_array_equal(stop.q, q_cmd)  # the last command
+    assert stop.lam == lam + 1e-4
+    mon.reset()
     far = kin.robot.integrate(q, np.full(kin.nv, 0.01))
-    stop = mon.check_input(far, lam)
+    stop = mon.check_input(far, lam)  # the first tick after reset: no jump check
     assert isinstance(stop, Stop) and "rcm_stop 2.000 mm" in stop.reason
     assert stop.rcm_error == pytest.approx(kin.rcm_error_norm(far, lam, problem.p_trocar))
+    np.testing.assert_array_equal(stop.q, far)  # a state fault holds the measured state
     mon.reset()
     state = mon.check_input(q, lam)
     assert mon.check_velocity(state, np.zeros(kin.nv + 1)) is None
@@ -382,6 +391,75 @@ def test_safety_monitor_latches_and_holds_the_state():
     for bad_stop in (np.nan, -1.0):
         with pytest.raises(InvalidValue, match="rcm_stop"):
             SafetyMonitor(kin, problem.p_trocar, bad_stop)
+    with pytest.raises(InvalidValue, match="jump_factor"):
+        SafetyMonitor(kin, problem.p_trocar, 2e-3, jump_factor=0.0)
+
+
+def test_a_jump_in_the_measurement_is_a_latched_stop_holding_the_last_command():
+    """A measured q that moved further in one tick than jump_factor x the URDF velocity
+    limits allow stops, naming the joint; the command is the last commanded configuration
+    with zero velocity (not the glitched measurement); it stays latched, even when the
+    measurement comes back, until initialize or reset; the first tick after reset is
+    exempt."""
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    robot = kin.robot
+    ctrl = LaparoscopeController.from_problem(problem, kinematics=kin)
+    q, lam = _start(problem, kin)
+    for _ in range(5):
+        cmd = ctrl.step(q, lam)
+        q, lam = cmd.q_next, cmd.lam_next
+    last = cmd
+    limit = 3.0 * robot.velocity_limit[3] * ctrl.dt
+    glitch = q.copy()
+    glitch[3] += 1.5 * limit  # joint 4 only, beyond 3 x its velocity limit in one tick
+    stop = ctrl.step(glitch, lam)
+    d = stop.diagnostics
+    assert d.stopped and "jumped" in d.reason and "panda_joint4" in d.reason
+    np.testing.assert_array_equal(stop.q_next, last.q_next)  # the last command, not glitch
+    assert stop.lam_next == last.lam_next and not stop.qdot.any() and stop.lam_dot == 0.0
+    again = ctrl.step(q, lam)  # the measurement is back: still latched, still holding
+    assert again.diagnostics.stopped and again.diagnostics.reason == d.reason
+    np.testing.assert_array_equal(again.q_next, last.q_next)
+    ctrl.initialize(q)  # leaving it: initialize (or reset)
+    assert not ctrl.step(q, lam).diagnostics.stopped
+    # just below the bound is motion, not a jump (joint 7 turns the scope about its own
+    # axis, leaving the RCM point nearly in place)
+    v7 = 3.0 * robot.velocity_limit[6] * ctrl.dt
+    ok = q.copy()
+    ok[6] += 0.9 * v7
+    assert not ctrl.step(ok, lam).diagnostics.stopped
+    ctrl.reset()  # the first tick after reset is exempt
+    far = ok.copy()
+    far[6] += 2.0 * v7
+    assert not ctrl.step(far, lam).diagnostics.stopped
+    # a non-finite tick in between: the next measurement may have moved two ticks' worth
+    nan = far.copy()
+    nan[0] = np.nan
+    assert ctrl.step(nan, lam).diagnostics.stopped
+    ctrl.initialize(far)
+    two = far.copy()
+    two[6] += 1.5 * v7
+    assert not ctrl.step(two, lam).diagnostics.stopped
+    two[6] += 1.5 * v7
+    assert "jumped" in ctrl.step(two, lam).diagnostics.reason
+
+
+def test_jump_factor_is_configurable():
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    q, lam = _start(problem, kin)
+    ctrl = LaparoscopeController.from_problem(
+        problem, kinematics=kin, config=ControllerConfig(jump_factor=10.0)
+    )
+    ctrl.step(q, lam)
+    moved = q.copy()
+    moved[6] += 5.0 * kin.robot.velocity_limit[6] * ctrl.dt
+    assert not ctrl.step(moved, lam).diagnostics.stopped
+    with pytest.raises(InvalidValue, match="jump_factor"):
+        LaparoscopeController.from_problem(
+            problem, kinematics=kin, config=ControllerConfig(jump_factor=-1.0)
+        )
 
 
 def test_stop_command_holds_the_state_with_zero_velocity():

@@ -25,6 +25,7 @@ the limits) is the command that leaves `step`.
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -123,6 +124,10 @@ class ControllerConfig:
     k_d: float = -0.02  # < 0: deeper = smaller lambda
     # safety monitor
     rcm_stop: float = 2e-3  # [m]
+    # a measured q that moved more than jump_factor x its URDF velocity limit x dt since
+    # the last measurement is a glitch: a latched stop (real motion stays below the
+    # velocity_scale fraction of the limits)
+    jump_factor: float = 3.0
 
 
 @dataclass(frozen=True)
@@ -137,26 +142,55 @@ class Target:
 
     @classmethod
     def from_perception(cls, target: object) -> Target:
-        """From a perception target (attributes or keys x, y, D, valid, stamp), e.g.
-        `perception.depth.Target` or a line of `rcmctl perceive`'s output. D (the depth
-        error d_op - d_set) becomes `depth_error`; a missing or null D gives None (no axial
-        update). Duck-typed, so the control core never imports perception."""
+        """From a perception target: a JSON line of `rcmctl perceive`'s output (str), a dict,
+        or an object with attributes (e.g. `perception.depth.Target`), with fields x, y
+        [px], D, valid, stamp. D (the depth error d_op - d_set) becomes `depth_error`; a
+        missing or null D gives None (no axial update). Duck-typed, so the control core
+        never imports perception. Raises `InvalidValue` naming the field for a missing x or
+        y, a field that is not a number (or not a bool, for valid), or a line that is not a
+        JSON object."""
+        if isinstance(target, (str, bytes)):
+            try:
+                target = json.loads(target)
+            except ValueError as exc:
+                raise InvalidValue(
+                    f"perception target: not a JSON line ({exc}): {target!r}"
+                ) from None
+            if not isinstance(target, dict):
+                raise InvalidValue(f"perception target: expected a JSON object, got {target!r}")
 
         def get(name: str, default: object = None) -> object:
             if isinstance(target, dict):
                 return target.get(name, default)
             return getattr(target, name, default)
 
+        def number(name: str, value: object) -> float:
+            if isinstance(value, bool):
+                raise InvalidValue(
+                    f"perception target field {name!r} must be a number, got {value!r}"
+                )
+            try:
+                return float(value)  # type: ignore[arg-type]
+            except (TypeError, ValueError):
+                raise InvalidValue(
+                    f"perception target field {name!r} must be a number, got {value!r}"
+                ) from None
+
         x, y = get("x"), get("y")
         if x is None or y is None:
-            raise InvalidValue(f"perception target needs x and y [px], got {target!r}")
+            raise InvalidValue(
+                f"perception target needs x and y [px] (fields 'x', 'y'), got {target!r}"
+            )
         D = get("D")
         stamp = get("stamp")
+        valid = get("valid", True)
+        if not isinstance(valid, (bool, np.bool_)):
+            raise InvalidValue(f"perception target field 'valid' must be a bool, got {valid!r}")
         return cls(
-            pixel=(float(x), float(y)),
-            depth_error=None if D is None else float(D),
-            valid=bool(get("valid", True)),
-            stamp=None if stamp is None else float(stamp),
+            pixel=(number("x", x), number("y", y)),
+            depth_error=None if D is None else number("D", D),
+            valid=bool(valid),
+            stamp=None if stamp is None else number("stamp", stamp),
         )
 
 
@@ -304,7 +338,9 @@ class LaparoscopeController:
         options = solver_options.get(hierarchy, {}) if isinstance(hierarchy, str) else {}
         self.solver: Solver = make_solver(hierarchy, **options)  # names a bad hierarchy
         self.hierarchy = hierarchy
-        self.safety = SafetyMonitor(kinematics, self.p_trocar, cfg.rcm_stop)
+        self.safety = SafetyMonitor(
+            kinematics, self.p_trocar, cfg.rcm_stop, self.dt, cfg.jump_factor
+        )
         self.intrinsics = intrinsics
         self.obstacles = tuple(obstacles)
         robot = self.robot
@@ -419,15 +455,22 @@ class LaparoscopeController:
         """Camera-rate update: alignment (IPOPT) -> R_des, axial regulation -> lambda_target.
 
         Enters mode "track" on the first call. An invalid target (valid=False) keeps the
-        previous references and returns None. Raises `InvalidValue` without intrinsics,
-        `InvalidShape` / `NonFiniteInput` for a malformed target.
+        previous references and returns None (its pixel, depth and depth error are not
+        read). Everything is validated, and the alignment solved, before anything changes:
+        `InvalidValue` without intrinsics or for a `valid` that is not a bool,
+        `InvalidShape` / `NonFiniteInput` / `InvalidValue` for a malformed target (its
+        stamp, when given, must be finite whether the target is valid or not) or (q, lam).
         """
         if not isinstance(target, Target):
             raise InvalidValue(f"target must be a Target, got {type(target).__name__}")
         if self.intrinsics is None:
             raise InvalidValue("track needs camera intrinsics: pass intrinsics= to the controller")
         state = ControlState(self.kinematics, q, lam)
-        if target.valid:  # validate before anything changes
+        if not isinstance(target.valid, (bool, np.bool_)):
+            raise InvalidValue(f"target.valid must be a bool, got {target.valid!r}")
+        stamp = None if target.stamp is None else _validate.scalar("target.stamp", target.stamp)
+        result = None
+        if target.valid:
             pixel = _validate.vector("target.pixel", target.pixel, 2)
             depth = None if target.depth is None else _validate.scalar("target.depth", target.depth)
             if depth is not None and depth <= 0:
@@ -435,18 +478,18 @@ class LaparoscopeController:
             e_d = None
             if target.depth_error is not None:
                 e_d = _validate.scalar("target.depth_error", target.depth_error)
-            stamp = None if target.stamp is None else _validate.scalar("target.stamp", target.stamp)
+            if self._aligner is None:
+                cfg = self.config
+                self._aligner = RotationAligner(
+                    self.intrinsics, cfg.eta, cfg.alignment_regularization, cfg.working_distance
+                )
+            # from the measured camera pose only: solved before the mode and anchor change
+            result = self._aligner.align(pixel, depth, state.kinematics.T_cam_world, self.p_trocar)
         if self.mode != "track":
             self.mode = "track"
             self.reference_generator.anchor(state, self._posture_target(state))
-        if not target.valid:
+        if result is None:
             return None
-        if self._aligner is None:
-            cfg = self.config
-            self._aligner = RotationAligner(
-                self.intrinsics, cfg.eta, cfg.alignment_regularization, cfg.working_distance
-            )
-        result = self._aligner.align(pixel, depth, state.kinematics.T_cam_world, self.p_trocar)
         self.last_alignment = result
         self.reference_generator.set_targets(stamp, result.R_des if result.success else None, e_d)
         return result
@@ -496,7 +539,7 @@ class LaparoscopeController:
         return levels
 
     def _stop(self, stop: Stop, t0: float) -> Command:
-        return stop_command(
+        cmd = stop_command(
             stop.q,
             stop.lam,
             self.robot.nv,
@@ -506,16 +549,23 @@ class LaparoscopeController:
             step_time=time.perf_counter() - t0,
             lambda_target=self.reference_generator.lambda_target,
         )
+        self.safety.commanded(cmd.q_next, cmd.lam_next)
+        return cmd
 
     # -- the control tick ---------------------------------------------------------------------
     def step(self, q: ArrayLike, lam: float) -> Command:
         """One control tick: (q, lam) -> Command(q_next, qdot, lam_next, lam_dot, diagnostics).
 
         q: (nq,) measured configuration; lam: current virtual insertion coordinate.
-        Raises `InvalidShape` for a q of the wrong shape; non-finite inputs give a latched
-        stop (q_next = the last finite q; `NonFiniteInput` if none was seen yet).
+        Arguments of the wrong type or shape raise (`InvalidShape`, `InvalidValue`) before
+        anything changes; measurements that cannot be trusted are latched stops
+        (`rcmctl.control.safety`): a non-finite q or lam (`NonFiniteInput` if nothing finite
+        was seen yet) and a jump beyond `jump_factor` x the velocity limits hold the last
+        command; an RCM error above `rcm_stop` holds the measured state.
         """
         t0 = time.perf_counter()
+        if isinstance(lam, (str, bytes)):  # float() would parse "0.5"
+            raise InvalidValue(f"lam must be a number, got {lam!r}")
         if np.ndim(lam) != 0:
             raise InvalidShape("lam", (), np.shape(lam))
         try:
@@ -566,4 +616,6 @@ class LaparoscopeController:
             smoothing_fallback=fallback,
             reference_time=t_ref,
         )
-        return Command(q_next, v, lam_f + lam_dot * self.dt, lam_dot, diag)
+        lam_next = state.lam + lam_dot * self.dt
+        self.safety.commanded(q_next, lam_next)
+        return Command(q_next, v, lam_next, lam_dot, diag)

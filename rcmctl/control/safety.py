@@ -1,16 +1,27 @@
 """The safety monitor: when a tick must not move the robot, and the command it sends then.
 
-Rules (checked in this order on every `step`):
+Inputs that raise and inputs that stop: an argument of the wrong type, shape or range (a q
+of the wrong size, a lam that is no number) raises a typed error before anything changes;
+a *measurement* that cannot be trusted is a stop. Rules, checked in this order on every
+`step`:
 
-1. a non-finite q or lambda latches a stop that holds the last finite input (there is
-   none before the first finite input: `NonFiniteInput` is raised instead);
-2. while a stop is latched, every tick holds the measured state;
-3. an RCM error ||p_trocar - p_rcm(q, lambda)|| above `rcm_stop` latches a stop: the
+1. a non-finite q or lambda latches a stop (there is nothing to hold before the first
+   finite input: `NonFiniteInput` is raised instead);
+2. a jump latches a stop: a measured q that moved further since the last finite
+   measurement than the URDF velocity limits allow, |(q (-) q_last)_i| > jump_factor
+   v_max,i dt n (n: ticks since that measurement; the first tick after `reset` is
+   exempt), names the joint;
+3. while a stop is latched, every tick holds;
+4. an RCM error ||p_trocar - p_rcm(q, lambda)|| above `rcm_stop` latches a stop: the
    shaft has left the trocar further than the hierarchy may correct on its own;
-4. a non-finite velocity from the solver latches a stop.
+5. a non-finite velocity from the solver latches a stop.
 
+What a stop holds (zero velocity, `stop_command`): after a measurement fault (rules 1
+and 2) the last commanded configuration (q_next, lam_next of the last command; the last
+finite measurement if none was commanded yet), for the measurement may be wrong and must
+not become a set point, and it keeps holding it while latched; after a state fault (rules
+4 and 5) the measured state, which is trusted (the robot is not pulled anywhere).
 A latch is cleared by `reset()` (or `clear_latch()`, e.g. when a new mode is commanded).
-The stop command holds the state: q_next = q, qdot = 0, lam_next = lam, lam_dot = 0.
 """
 
 from __future__ import annotations
@@ -19,6 +30,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from rcmctl import _validate
@@ -40,7 +52,7 @@ class Stop:
     q: Vec  # (nq,) the configuration to hold
     lam: float
     reason: str
-    rcm_error: float  # [m] at the held state
+    rcm_error: float  # [m] at the input state (the last finite one)
 
 
 def stop_command(
@@ -79,54 +91,115 @@ class SafetyMonitor:
         kinematics: the controller's `RcmKinematics` (builds the tick's `ControlState`).
         p_trocar: (3,) trocar position [m].
         rcm_stop: [m] RCM error beyond which the monitor latches a stop (> 0).
+        dt: [s] control period: a measurement may move jump_factor v_max dt per tick.
+        jump_factor: (> 0) multiple of the URDF velocity limits a measurement may move at.
     """
 
-    def __init__(self, kinematics: RcmKinematics, p_trocar: ArrayLike, rcm_stop: float):
+    def __init__(
+        self,
+        kinematics: RcmKinematics,
+        p_trocar: ArrayLike,
+        rcm_stop: float,
+        dt: float = 1e-3,
+        jump_factor: float = 3.0,
+    ):
         if not (np.isfinite(rcm_stop) and rcm_stop > 0):
             raise InvalidValue(f"rcm_stop must be > 0 [m], got {rcm_stop}")
         self.kinematics = kinematics
         self.p_trocar = _validate.vector("p_trocar", p_trocar, 3)
         self.rcm_stop = float(rcm_stop)
+        self.dt = _validate.positive("dt [s]", dt)
+        self.jump_factor = _validate.positive("jump_factor", jump_factor)
+        robot = kinematics.robot
+        self._step_max = self.jump_factor * robot.velocity_limit * self.dt  # (nv,) per tick
         self.reset()
 
     def reset(self) -> None:
-        """Clear the latch and forget the last finite input."""
+        """Clear the latch and forget the last finite input and command."""
         self.latched: str | None = None
-        self._q_last: Vec | None = None
+        self._held: tuple[Vec, float] | None = None  # what a measurement-fault latch holds
+        self._q_last: Vec | None = None  # last finite measurement
         self._lam_last: float | None = None
+        self._ticks_since = 1  # ticks since the last finite measurement
+        self._q_cmd: Vec | None = None  # last command
+        self._lam_cmd: float | None = None
         self.rcm_error = 0.0  # [m] RCM error of the last finite input
 
     def clear_latch(self) -> None:
-        """Clear a latched stop (the last finite input is kept)."""
+        """Clear a latched stop (the last finite input and command are kept)."""
         self.latched = None
+        self._held = None
+
+    def commanded(self, q_next: Vec, lam_next: float) -> None:
+        """Record the command the tick returned (what a measurement-fault stop holds)."""
+        self._q_cmd, self._lam_cmd = q_next, lam_next
+
+    def _hold_last(self, reason: str) -> Stop:
+        """Latch `reason` holding the last command (the last finite measurement if there
+        was none; callers have seen one)."""
+        if self._q_cmd is not None and self._lam_cmd is not None:
+            self._held = (self._q_cmd.copy(), float(self._lam_cmd))
+        else:
+            self._held = (self._q_last.copy(), float(self._lam_last))  # type: ignore[union-attr, arg-type]
+        self.latched = reason
+        return Stop(self._held[0], self._held[1], reason, self.rcm_error)
+
+    def _jump(self, q: Vec) -> str | None:
+        """The reason of a jump stop if q moved too far since the last measurement."""
+        if self._q_last is None:
+            return None  # the first tick after reset
+        robot = self.kinematics.robot
+        dq = np.abs(np.asarray(pin.difference(robot.model, self._q_last, q)))
+        allowed = self._step_max * self._ticks_since
+        over = dq > allowed
+        if not over.any():
+            return None
+        i = int(np.argmax(np.where(over, dq / allowed, 0.0)))
+        n = self._ticks_since
+        more = int(over.sum()) - 1
+        return (
+            f"measured q jumped: joint {robot.joint_names[i]!r} moved {dq[i]:.4g} in {n} "
+            f"tick(s) of {self.dt:g} s, more than jump_factor {self.jump_factor:g} x its "
+            f"velocity limit {robot.velocity_limit[i]:g} /s allows ({allowed[i]:.4g})"
+            + (f"; {more} more joint(s) beyond their bound" if more else "")
+        )
 
     def check_input(self, q: ArrayLike, lam: float) -> ControlState | Stop:
-        """The tick's `ControlState`, or the `Stop` rules 1-3 call for.
+        """The tick's `ControlState`, or the `Stop` rules 1-4 call for.
 
-        Raises `InvalidShape` for a q of the wrong shape, `NonFiniteInput` for a
-        non-finite input before any finite one was seen.
+        Raises `InvalidShape` / `InvalidValue` for a q of the wrong shape or type (before
+        any state changes), `NonFiniteInput` for a non-finite input before any finite one
+        was seen.
         """
         try:
             state = ControlState(self.kinematics, q, lam)  # validates shape and finiteness
         except NonFiniteInput:
             if self._q_last is None or self._lam_last is None:
                 raise
-            self.latched = NON_FINITE_INPUT
-            return Stop(self._q_last, self._lam_last, self.latched, self.rcm_error)
-        self._q_last, self._lam_last = state.q.copy(), lam
+            self._ticks_since += 1
+            if self._held is None or self.latched is None:  # (a state fault gives way)
+                return self._hold_last(NON_FINITE_INPUT)
+            return Stop(self._held[0], self._held[1], self.latched, self.rcm_error)
+        jump = self._jump(state.q)
+        self._q_last, self._lam_last = state.q.copy(), state.lam
+        self._ticks_since = 1
         rcm_error = rcm_error_norm(self.p_trocar, state.p_rcm)
         self.rcm_error = rcm_error
         if self.latched is not None:
-            return Stop(state.q, lam, self.latched, rcm_error)
+            if self._held is not None:  # a measurement fault: keep holding the command
+                return Stop(self._held[0], self._held[1], self.latched, rcm_error)
+            return Stop(state.q, state.lam, self.latched, rcm_error)
+        if jump is not None:
+            return self._hold_last(jump)
         if rcm_error > self.rcm_stop:
             self.latched = (
                 f"RCM error {rcm_error * 1e3:.3f} mm > rcm_stop {self.rcm_stop * 1e3:.3f} mm"
             )
-            return Stop(state.q, lam, self.latched, rcm_error)
+            return Stop(state.q, state.lam, self.latched, rcm_error)
         return state
 
     def check_velocity(self, state: ControlState, xi_dot: Vec) -> Stop | None:
-        """A `Stop` (rule 4) if xi_dot has a non-finite entry, else None."""
+        """A `Stop` (rule 5) if xi_dot has a non-finite entry, else None."""
         if math.isfinite(xi_dot.sum()):
             return None
         self.latched = NON_FINITE_VELOCITY

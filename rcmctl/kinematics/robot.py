@@ -9,6 +9,7 @@ coordinate to q, and `Robot.angles(q)` maps back.
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -345,6 +346,11 @@ def load_robot(
         UrdfError: the URDF is missing or malformed.
         JointNotFound: a locked or overridden joint is not in the model.
     """
+    if not isinstance(name_or_path, (str, os.PathLike)):
+        raise InvalidValue(
+            f"load_robot needs a bundled robot name ({sorted(BUNDLED)}) or a URDF path, "
+            f"got {name_or_path!r}"
+        )
     share = example_robot_data_share()
     dirs = [Path(p) for p in (package_dirs or [])] + [share]
     key = str(name_or_path)
