@@ -17,6 +17,7 @@ RUNS = {
     "01_kinematics.py": ["--robot", "xarm7"],
     "02_solve_init.py": ["--grid", "5"],
     "03_embed_controller_loop.py": ["--seconds", "1.5", "--hierarchy", "pinv"],
+    "04_custom_task.py": ["--seconds", "1.5"],
     "05_compare.py": ["--duration", "0.5"],
     "06_perceive_video.py": ["--frames", "12"],
 }
