@@ -108,6 +108,24 @@ def learned_perception_options(args: argparse.Namespace) -> dict[str, object]:
     }
 
 
+def _perception_flags(args: argparse.Namespace) -> list[str]:
+    """The perception flags as typed, for the command recorded in the summary."""
+    if args.perception == "oracle":
+        return []
+    out = ["--perception surglat"]
+    if args.checkpoint is not None:
+        out.append(f"--checkpoint {args.checkpoint}")
+    if args.depth is not None:
+        out.append(f"--depth {args.depth}")
+    if args.depth_weights is not None:
+        out.append(f"--depth-weights {args.depth_weights}")
+    if args.render_size is not None:
+        out.append(f"--render-size {args.render_size[0]}x{args.render_size[1]}")
+    if args.perception_latency_ms is not None:
+        out.append(f"--perception-latency-ms {args.perception_latency_ms:g}")
+    return out
+
+
 MAX_SIMULATED = 600.0  # [s] simulated per scenario beyond which --force is needed
 WALL_PER_SIMULATED = 0.7  # [s] wall time per simulated second and method (docs/cli.md)
 
@@ -160,6 +178,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--latency-frames", type=int_at_least(0), default=0, help="oracle latency [frames]"
     )
+    add_perception_arguments(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -174,6 +193,7 @@ def run(args: argparse.Namespace) -> int:
     from rcmctl.sim.oracle import OracleConfig
     from rcmctl.sim.scene import SceneConfig, ServoConfig
 
+    check_perception_arguments(args)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise InvalidValue(f"--out {args.out!r} is an existing file; expected a folder")
@@ -193,6 +213,12 @@ def run(args: argparse.Namespace) -> int:
             latency_frames=args.latency_frames,
         ),
         scene=SceneConfig(servo=ServoConfig(bandwidth_hz=args.servo_bandwidth)),
+        perception=args.perception,
+        learned=(
+            {"checkpoint": args.checkpoint, **learned_perception_options(args)}
+            if args.perception == "surglat"
+            else {}
+        ),
     )
     command = " ".join(
         [
@@ -209,6 +235,7 @@ def run(args: argparse.Namespace) -> int:
             f"--dropout-length {args.dropout_length:g}",
             f"--latency-frames {args.latency_frames}",
             f"--servo-bandwidth {args.servo_bandwidth:g}",
+            *_perception_flags(args),
             f"--out {args.out}",
         ]
     )

@@ -139,6 +139,10 @@ class CompareSettings:
     camera_rate: float = 30.0  # [Hz]
     oracle: OracleConfig = field(default_factory=OracleConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
+    # "oracle", or "surglat": the model on rendered frames (rcmctl.sim.learned); for
+    # surglat, `learned` holds build_learned_perception's checkpoint and options
+    perception: str = "oracle"
+    learned: dict[str, Any] = field(default_factory=dict)
 
 
 def parse_scenarios(spec: str) -> tuple[str, ...]:
@@ -234,22 +238,46 @@ def run_compare(
         logs: dict[str, EpisodeLog] = {}
         for m in settings.methods:
             method = make_method(m, problem, dt)
-            oracle = OraclePerception(
-                scene.intrinsics,
-                settings.oracle,
-                seed=settings.seed,
-                working_distance=scene.config.working_distance,
-            )
+            learned, factory = None, None
+            if settings.perception == "surglat":
+                from rcmctl.sim.learned import DelayedTracking, build_learned_perception
+
+                options = dict(settings.learned)
+                learned = build_learned_perception(
+                    scene, options.pop("checkpoint", None), **options
+                )
+                perception: Any = learned
+                factory = learned.target_factory()
+                method = DelayedTracking(method, dt)
+            else:
+                perception = OraclePerception(
+                    scene.intrinsics,
+                    settings.oracle,
+                    seed=settings.seed,
+                    working_distance=scene.config.working_distance,
+                )
             t0 = time.perf_counter()
-            log = run_episode(
-                scene, scenario, method, oracle, method_name=m, camera_rate=settings.camera_rate
-            )
+            try:
+                log = run_episode(
+                    scene,
+                    scenario,
+                    method,
+                    perception,
+                    method_name=m,
+                    camera_rate=settings.camera_rate,
+                    target_factory=factory,
+                )
+            finally:
+                if learned is not None:
+                    learned.close()
             wall = time.perf_counter() - t0
             rel = f"trajectories/{sc_name}__{m}.npz"
             log.save(out / rel)
             summary = episode_summary(log, scene.kin)
             summary["wall_s"] = wall
             summary["stop_reasons"] = log.stop_reasons[:5]
+            if learned is not None:
+                summary.update(learned.summary())
             results.setdefault(sc_name, {})[m] = summary
             files.setdefault(sc_name, {})[m] = rel
             logs[m] = log
@@ -275,6 +303,8 @@ def run_compare(
         "camera_rate_hz": settings.camera_rate,
         "dt_s": dt,
         "oracle": vars(settings.oracle),
+        "perception": settings.perception,
+        "learned": {k: str(v) if isinstance(v, Path) else v for k, v in settings.learned.items()},
         "servo": vars(settings.scene.servo),
         "scenarios": list(settings.scenarios),
         "methods": list(settings.methods),
@@ -296,14 +326,23 @@ def _fmt(value: Any, fmt: str) -> str:
     return fmt.format(value)
 
 
+PERCEPTION_COLUMNS = (
+    ("perception_ms_median", "perception median [ms]", "{:.1f}"),
+    ("perception_ms_p99", "perception p99 [ms]", "{:.1f}"),
+    ("frames_dropped", "frames dropped", "{:d}"),
+)
+
+
 def summary_table(summary: dict[str, Any]) -> str:
-    """The Markdown table of a compare summary (one row per scenario and method)."""
-    head = "| scenario | method | " + " | ".join(c[1] for c in COLUMNS) + " |"
-    sep = "|---|---|" + "---:|" * len(COLUMNS)
+    """The Markdown table of a compare summary (one row per scenario and method); with
+    learned perception, also its time per frame and the frames it dropped."""
+    columns = COLUMNS + (PERCEPTION_COLUMNS if summary.get("perception") == "surglat" else ())
+    head = "| scenario | method | " + " | ".join(c[1] for c in columns) + " |"
+    sep = "|---|---|" + "---:|" * len(columns)
     rows = [head, sep]
     for sc, per in summary["results"].items():
         for m, r in per.items():
-            cells = " | ".join(_fmt(r[k], f) for k, _, f in COLUMNS)
+            cells = " | ".join(_fmt(r[k], f) for k, _, f in columns)
             rows.append(f"| {sc} | {m} | {cells} |")
     return "\n".join(rows) + "\n"
 
@@ -316,6 +355,18 @@ def _oracle_text(o: dict[str, Any]) -> str:
     )
 
 
+def _perception_text(summary: dict[str, Any]) -> str:
+    if summary.get("perception") != "surglat":
+        return f"oracle, {_oracle_text(summary['oracle'])}"
+    opts = summary.get("learned", {})
+    latency = opts.get("latency_ms")
+    return (
+        f"SurgLAT on rendered frames (checkpoint {opts.get('checkpoint') or 'the simulator one'}, "
+        f"depth {opts.get('depth', 'none')}, latency "
+        f"{'measured' if latency is None else f'{latency:g} ms'})"
+    )
+
+
 def summary_markdown(summary: dict[str, Any]) -> str:
     lines = [
         f"# rcmctl compare: {summary['problem_name']}",
@@ -325,7 +376,7 @@ def summary_markdown(summary: dict[str, Any]) -> str:
         f"Problem `{summary['problem']}`, seed {summary['seed']}, "
         f"{summary['duration_s']:g} s per scenario, physics and control at "
         f"{1.0 / summary['dt_s']:.0f} Hz, camera {summary['camera_rate_hz']:g} Hz; "
-        f"oracle perception {_oracle_text(summary['oracle'])}; joint servos "
+        f"perception {_perception_text(summary)}; joint servos "
         f"{summary['servo']['bandwidth_hz']:g} Hz, damping ratio "
         f"{summary['servo']['damping_ratio']:g}; rcmctl {summary['code']}; "
         f"{summary['machine']}.",
