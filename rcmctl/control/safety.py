@@ -149,13 +149,13 @@ class SafetyMonitor:
         if self._q_last is None:
             return None  # the first tick after reset
         robot = self.kinematics.robot
-        dq = np.abs(np.asarray(pin.difference(robot.model, self._q_last, q)))
-        allowed = self._step_max * self._ticks_since
+        dq = np.abs(pin.difference(robot.model, self._q_last, q))
+        n = self._ticks_since
+        allowed = self._step_max if n == 1 else self._step_max * n
         over = dq > allowed
         if not over.any():
             return None
         i = int(np.argmax(np.where(over, dq / allowed, 0.0)))
-        n = self._ticks_since
         more = int(over.sum()) - 1
         return (
             f"measured q jumped: joint {robot.joint_names[i]!r} moved {dq[i]:.4g} in {n} "

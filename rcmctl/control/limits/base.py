@@ -186,14 +186,15 @@ class LimitSet:
         for i, (p, sl) in enumerate(zip(parts, self._slices, strict=True)):
             if p.h.shape != self._shapes[i]:  # a limit's row count is fixed
                 raise InvalidShape(f"{self._names[i]} rows h", self._shapes[i], p.h.shape)
-            if p.G is not self._part_G[i] or p.G.flags.writeable:
-                # (constant read-only rows, e.g. joint and velocity limits, are copied once)
+            if p.G is not self._part_G[i]:
+                # constant read-only rows (joint, velocity, insertion limits) are copied once;
+                # a writeable G is kept as None: copied again every tick
                 if p.G.shape != (sl.stop - sl.start, state.n):
                     raise InvalidShape(
                         f"{self._names[i]} rows G", (sl.stop - sl.start, state.n), p.G.shape
                     )
                 self._G[sl] = p.G
-                self._part_G[i] = p.G
+                self._part_G[i] = None if p.G.flags.writeable else p.G
             self._h[sl] = p.h
             if p.labels is not self._part_labels[i] and p.labels != self._part_labels[i]:
                 if len(p.labels) != sl.stop - sl.start:

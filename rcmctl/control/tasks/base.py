@@ -8,6 +8,12 @@ Every task has a value f(xi) and a target; it exposes
 
 and a hierarchy imposes J xi_dot = v (paper Sec. IV-C: v = K e), so that e_dot = -K e.
 Tasks never see the solver; solvers see only (J, v) (`stack`).
+
+This is the public protocol: a user task subclasses `Task`, implements `error` and
+`jacobian` (reading the tick's `ControlState`: q, lam, the scope's kinematics, and any
+robot frame through `frame_pose` / `frame_jacobian`) and joins a controller through
+`LaparoscopeController(extra_tasks=[(task, level, modes)])` (docs/embedding.md). Its gain
+K must satisfy K dt <= 1 at the controller's dt.
 """
 
 from __future__ import annotations
