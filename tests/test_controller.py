@@ -342,9 +342,12 @@ def test_bench_control_reports_ticks_without_the_reference_shaping():
     assert 0.0 < d.reference_time < d.step_time
     lines = bench_control(problem, ticks=300)
     names = ["pinv 2 levels", "pinv 3 levels", "hqp 2 levels", "hqp 3 levels"]
-    for name in [*names, "PlaCo (hard RCM task)"]:
-        assert sum(line.lstrip().startswith(name) for line in lines) == 2, name
-    assert sum(line.startswith("goal ") for line in lines) == len(names)
+    for name in names:  # tick, whole step, free vs limit-active
+        assert sum(line.lstrip().startswith(name) for line in lines) == 3, name
+    assert sum(line.lstrip().startswith("PlaCo (hard RCM task)") for line in lines) == 2
+    from rcmctl.bench.control import RATIO_GOALS
+
+    assert sum(line.startswith("goal ") for line in lines) == len(RATIO_GOALS) + len(names)
 
 
 def test_safety_monitor_latches_and_holds_the_state():

@@ -67,6 +67,7 @@ def bench_control(problem: Problem, ticks: int, with_placo: bool = True) -> list
     times = {name: np.empty(ticks) for name in ctrls}
     steps = {name: np.empty(ticks) for name in ctrls}
     cpu = {name: np.empty(ticks) for name in ctrls}
+    active = {name: np.zeros(ticks, dtype=bool) for name in ctrls}  # a limit row active
     peer = ref_ctrl = None
     if with_placo:
         from rcmctl.peers.placo_rcm import PlacoRcmSolver
@@ -85,14 +86,14 @@ def bench_control(problem: Problem, ticks: int, with_placo: bool = True) -> list
     gc_was_enabled = gc.isenabled()
     gc.disable()  # like timeit: a collection pause is not the solver's (run one per frame)
     try:
-        _loop(ticks, ctrls, ref_ctrl, peer, states, times, steps, cpu, rcm_max, pixels)
+        _loop(ticks, ctrls, ref_ctrl, peer, states, times, steps, cpu, rcm_max, pixels, active)
     finally:
         if gc_was_enabled:
             gc.enable()
-    return _lines(ctrls, times, steps, cpu, rcm_max, ticks, with_placo)
+    return _lines(ctrls, times, steps, cpu, rcm_max, ticks, with_placo, active)
 
 
-def _loop(ticks, ctrls, ref_ctrl, peer, states, times, steps, cpu, rcm_max, pixels) -> None:
+def _loop(ticks, ctrls, ref_ctrl, peer, states, times, steps, cpu, rcm_max, pixels, active) -> None:
     """The timed closed loop (every solver steps once per tick, round-robin)."""
     for i in range(ticks):
         if i % CAMERA_PERIOD == CAMERA_PERIOD - 1:
@@ -112,6 +113,7 @@ def _loop(ticks, ctrls, ref_ctrl, peer, states, times, steps, cpu, rcm_max, pixe
             steps[name][i] = d.step_time
             times[name][i] = d.step_time - d.reference_time
             rcm_max[name] = max(rcm_max[name], d.rcm_error)
+            active[name][i] = bool(d.active_limits)
         if peer is not None and ref_ctrl is not None:
             cmd = ref_ctrl.step(*states["_ref"])
             states["_ref"] = (cmd.q_next, cmd.lam_next)
@@ -123,7 +125,12 @@ def _loop(ticks, ctrls, ref_ctrl, peer, states, times, steps, cpu, rcm_max, pixe
             rcm_max[name] = max(rcm_max[name], pc.diagnostics.rcm_error)
 
 
-def _lines(ctrls, times, steps, cpu, rcm_max, ticks: int, with_placo: bool) -> list[str]:
+# goals: tick median / lean PlaCo's median, and the whole step's p99 [s]
+RATIO_GOALS = {"pinv 2 levels": 0.5, "hqp 3 levels": 1.5}
+WHOLE_STEP_P99_GOAL = 3e-4
+
+
+def _lines(ctrls, times, steps, cpu, rcm_max, ticks: int, with_placo: bool, active) -> list[str]:
     warm = min(200, ticks // 10)
     lines = []
     base = np.median(times["PlaCo (hard RCM task)"][warm:]) if with_placo else None
@@ -145,15 +152,24 @@ def _lines(ctrls, times, steps, cpu, rcm_max, ticks: int, with_placo: bool) -> l
             line += f"   x{np.median(t) / base:5.2f} PlaCo"
         line += f"   p99<1ms {'yes' if np.percentile(t, 99) < 1e-3 else 'NO'}"
         lines.append(line)
+    lines.append("free ticks (no limit row active) and limit-active ticks, tick medians:")
+    for name in ctrls:
+        t, a = times[name][warm:], active[name][warm:]
+        free = f"{np.median(t[~a]) * 1e6:8.2f} us (n={int((~a).sum())})" if (~a).any() else "none"
+        busy = f"{np.median(t[a]) * 1e6:8.2f} us (n={int(a.sum())})" if a.any() else "none"
+        lines.append(f"  {name:<14s} free {free}   limit-active {busy}")
     if base is not None:
-        goals = {"pinv": 2.0, "hqp": 3.0}
-        for name in ctrls:
-            kind = name.split()[0]
+        for name, goal in RATIO_GOALS.items():
             ratio = np.median(times[name][warm:]) / base
-            whole = np.median(steps[name][warm:]) / base
-            verdict = "met" if ratio <= goals[kind] else "missed"
+            verdict = "met" if ratio <= goal else "missed"
             lines.append(
-                f"goal {name:<14s} median <= {goals[kind]:.0f}x PlaCo: {ratio:.2f}x ({verdict}); "
-                f"whole step {whole:.2f}x"
+                f"goal {name:<14s} tick median <= {goal:g}x lean PlaCo: {ratio:.2f}x ({verdict})"
             )
+    for name in ctrls:
+        p99 = np.percentile(steps[name][warm:], 99)
+        verdict = "met" if p99 < WHOLE_STEP_P99_GOAL else "missed"
+        lines.append(
+            f"goal {name:<14s} whole-step p99 < {WHOLE_STEP_P99_GOAL * 1e6:.0f} us: "
+            f"{p99 * 1e6:.0f} us ({verdict})"
+        )
     return lines
