@@ -11,9 +11,9 @@ casadi, proxsuite, coal, ruckig, mujoco or placo.
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
+from rcmctl._lazy import lazy_attributes
 from rcmctl.errors import RcmctlError
 
 __version__ = "0.1.0"
@@ -62,17 +62,7 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'rcmctl' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value  # later look-ups skip __getattr__
-    return value
-
-
-def __dir__() -> list[str]:
-    return __all__
+__getattr__, __dir__ = lazy_attributes("rcmctl", _LAZY, globals())
 
 
 if TYPE_CHECKING:

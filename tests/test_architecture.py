@@ -21,6 +21,7 @@ LAYERS: dict[str, float] = {
     "_json": 0.5,
     "_io": 0.5,
     "_progress": 0.5,
+    "_lazy": 0.5,
     "kinematics": 1,
     "control": 2,
     "initconf": 2,

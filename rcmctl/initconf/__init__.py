@@ -38,8 +38,9 @@ The names below load on first use, so `import rcmctl.initconf.config` loads no C
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from rcmctl._lazy import lazy_attributes
 
 # public name -> module that defines it
 _LAZY = {
@@ -63,17 +64,7 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'rcmctl.initconf' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value  # later look-ups skip __getattr__
-    return value
-
-
-def __dir__() -> list[str]:
-    return __all__
+__getattr__, __dir__ = lazy_attributes("rcmctl.initconf", _LAZY, globals())
 
 
 if TYPE_CHECKING:

@@ -25,7 +25,7 @@ texture, so they are never in the training data.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -136,8 +136,9 @@ def _off_centre_targets(K: Any, rng: np.random.Generator) -> Any:
     up to `OFF_CENTRE` of the image): the camera still moves about the trocar as in the
     loop, but the working tip is not held at the image centre, so the labels cover the
     whole image instead of its centre only."""
-    from rcmctl.control.controller import Target
+    from rcmctl.sim.runner import default_target_factory
 
+    target_of = default_target_factory()
     amp = OFF_CENTRE * np.array([K.width, K.height]) * rng.uniform(0.3, 1.0, 2)
     freq = rng.uniform(0.05, 0.4, (2, 2))  # [Hz] per axis, two components
     phase = rng.uniform(0, 2 * np.pi, (2, 2))
@@ -145,13 +146,8 @@ def _off_centre_targets(K: Any, rng: np.random.Generator) -> Any:
     def make(obs: Any) -> Any:
         t = obs.stamp
         offset = 0.5 * amp * np.sin(2 * np.pi * freq * t + phase).sum(axis=1)
-        return Target(
-            pixel=tuple(float(x) for x in np.asarray(obs.pixel) - offset),
-            depth=obs.depth,
-            depth_error=obs.depth_error,
-            valid=obs.valid,
-            stamp=obs.stamp,
-        )
+        target = target_of(obs)
+        return replace(target, pixel=tuple(float(x) for x in np.asarray(target.pixel) - offset))
 
     return make
 
