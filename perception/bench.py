@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
 from collections.abc import Callable, Sequence
 
@@ -137,7 +138,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    device = torch.device(args.device)
+    try:
+        device = torch.device(args.device)
+    except RuntimeError as exc:
+        print(f"perception.bench: error: --device {args.device!r}: {exc}", file=sys.stderr)
+        return 2
+    if device.type == "cuda" and not torch.cuda.is_available():
+        print(
+            f"perception.bench: error: --device {args.device!r}: this torch build "
+            f"({torch.__version__}) has no CUDA; install a CUDA build of torch "
+            "(README: make test TORCH=... TORCH_INDEX=...) or use --device cpu",
+            file=sys.stderr,
+        )
+        return 2
     print(f"torch {torch.__version__}, device {device}, threads {torch.get_num_threads()}")
     for tuned in (False, True):
         if tuned and not keep_freed_memory():

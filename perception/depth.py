@@ -187,6 +187,7 @@ class DepthAnythingEstimator:
             raise WeightsNotFound(
                 path, f"{config_file} and model.safetensors of a Depth Anything model"
             )
+        from safetensors import SafetensorError
         from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation
 
         try:
@@ -194,7 +195,7 @@ class DepthAnythingEstimator:
             self.model = DepthAnythingForDepthEstimation.from_pretrained(
                 path, local_files_only=True
             )
-        except (OSError, ValueError, KeyError) as exc:
+        except (OSError, ValueError, KeyError, SafetensorError) as exc:  # a corrupt file too
             raise WeightsNotFound(path, f"Depth Anything config and weights ({exc})") from exc
         self.model.to(device).eval()
         self.device = torch.device(device)

@@ -13,7 +13,9 @@ see the whole frame.
 
 from __future__ import annotations
 
+import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -64,10 +66,16 @@ class _ModelRunner:
         return np.array(out.box_px), out.score
 
 
-def _run(method: Any, videos: list[tuple[list[np.ndarray], np.ndarray]]) -> dict[str, Any]:
+def _run(
+    method: Any,
+    videos: list[tuple[list[np.ndarray], np.ndarray]],
+    progress: Callable[[int], None] | None = None,
+) -> dict[str, Any]:
     boxes, scores, gts, diags, per_video = [], [], [], [], []
     frames_timed, seconds = 0, 0.0
-    for frames, gt in videos:
+    for k, (frames, gt) in enumerate(videos):
+        if progress is not None:
+            progress(k)
         h, w = frames[0].shape[:2]
         diag = float(np.hypot(w, h))
         first = int(np.flatnonzero(np.isfinite(gt[:, 0]))[0])
@@ -163,8 +171,19 @@ def evaluate_split(
     results: dict[str, Any] = {
         "_meta": {"split": split, "videos": len(videos), "resolution": f"{shape[1]}x{shape[0]}"}
     }
-    for name, method in methods.items():
-        results[name] = _run(method, videos)
+    t0 = time.perf_counter()
+    for i, (name, method) in enumerate(methods.items()):
+
+        def say(k: int, name: str = name, i: int = i) -> None:
+            # progress on stderr, one line per video (the table goes to stdout at the end)
+            print(
+                f"evaluate: method {i + 1}/{len(methods)} {name}: video {k + 1}/{len(videos)} "
+                f"({time.perf_counter() - t0:.0f} s)",
+                file=sys.stderr,
+                flush=True,
+            )
+
+        results[name] = _run(method, videos, say)
     return results
 
 

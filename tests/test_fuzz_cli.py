@@ -228,3 +228,48 @@ def test_an_internal_error_is_one_line_without_traceback(monkeypatch, capsys) ->
     assert main(["info"]) == 1
     err = capsys.readouterr().err
     assert "internal error (ZeroDivisionError: a defect)" in err and "Traceback" not in err
+
+
+def test_perception_bench_on_a_cuda_device_without_cuda_is_exit_2(capsys) -> None:
+    import torch
+
+    from perception.bench import main as bench_main
+
+    if torch.cuda.is_available():
+        pytest.skip("this torch build has CUDA")
+    assert bench_main(["--device", "cuda"]) == 2
+    err = capsys.readouterr().err
+    assert "--device 'cuda'" in err and "no CUDA" in err
+
+
+def test_a_corrupt_depth_anything_file_is_a_typed_error(tmp_path: Path, capsys) -> None:
+    from perception.depth import DepthAnythingEstimator
+    from perception.errors import WeightsNotFound
+
+    (tmp_path / "config.json").write_text(json.dumps({"model_type": "depth_anything"}))
+    (tmp_path / "model.safetensors").write_bytes(b"\x00garbage" * 10)
+    with pytest.raises(WeightsNotFound, match=str(tmp_path)):
+        DepthAnythingEstimator(tmp_path)
+
+
+def test_evaluate_shows_progress_on_stderr(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    data = tmp_path / "data"
+    gen = ["generate", "--out", str(data), "--train-videos", "1", "--val-videos", "2"]
+    gen += ["--frames-min", "8", "--frames-max", "8"]
+    subprocess.run([sys.executable, "-m", "perception", *gen], check=True, capture_output=True)
+    ev = ["evaluate", "--data", str(data), "--split", "val", "--baselines", "center"]
+    proc = subprocess.run(
+        [sys.executable, "-m", "perception", *ev],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    lines = [x for x in proc.stderr.splitlines() if x.startswith("evaluate: ")]
+    assert [x.split(" (")[0] for x in lines] == [
+        "evaluate: method 1/1 Fixed centre box: video 1/2",
+        "evaluate: method 1/1 Fixed centre box: video 2/2",
+    ]
+    assert "Fixed centre box" in proc.stdout
