@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from rcmctl._io import write_text_atomic
 from rcmctl._json import dumps
 from rcmctl.control.safety import stop_command
 from rcmctl.errors import SimError
@@ -315,8 +316,8 @@ def run_compare(
         "trajectories": files,
         "plots": plots,
     }
-    (out / "summary.json").write_text(dumps(summary_all) + "\n")
-    (out / "summary.md").write_text(summary_markdown(summary_all))
+    write_text_atomic(out / "summary.json", dumps(summary_all) + "\n", "--out")
+    write_text_atomic(out / "summary.md", summary_markdown(summary_all), "--out")
     return summary_all
 
 

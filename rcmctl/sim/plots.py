@@ -15,6 +15,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from rcmctl._io import atomic_output
 from rcmctl.kinematics.camera import Intrinsics
 from rcmctl.kinematics.rcm import RcmKinematics
 from rcmctl.sim.log import EpisodeLog
@@ -30,7 +31,8 @@ def _color(method: str) -> str | None:
 def _save(fig: Figure, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     FigureCanvasAgg(fig)
-    fig.savefig(path, dpi=110)
+    with atomic_output(path, "plot") as tmp:  # a whole PNG or none
+        fig.savefig(tmp, dpi=110, format="png")
     return path
 
 
