@@ -114,9 +114,6 @@ class TrueDepth:
     def __init__(self, source: RenderedDepth):
         self.source = source
 
-    def reset(self) -> None:
-        pass
-
     def predict(self, frame: np.ndarray) -> np.ndarray:
         from perception.depth import normalize_depth
 
