@@ -36,6 +36,9 @@ def check_paths(
 ) -> None:
     """Refuse outputs that would overwrite an input or each other, or cannot be written.
 
+    An output that is a symlink is replaced by a regular file (the rename replaces the link,
+    not its target), so the link's target is never overwritten.
+
     `outputs` and `inputs` are (flag, path) pairs; a None path is skipped. Raises
     `InvalidValue` naming the flags and the path.
     """
@@ -158,12 +161,15 @@ class JsonLinesSink:
 
     def _drop_partial_line(self) -> None:
         """Cut a line the disk took only in part, so the file ends with a complete line."""
+        f, self._file = self._file, None
+        if f is None:
+            return
+        with contextlib.suppress(OSError):  # on the descriptor: the buffer may not flush
+            os.ftruncate(f.fileno(), self._good)
         with contextlib.suppress(OSError):
-            if self._file is not None:
-                self._file.close()
-                self._file = None
-            with self.path.open("r+") as f:
-                f.truncate(self._good)
+            f.close()  # re-flushes what is buffered, which the next truncate removes again
+        with contextlib.suppress(OSError):
+            os.truncate(self.path, self._good)
 
     def close(self) -> None:
         if self._file is not None:

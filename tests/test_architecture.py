@@ -53,8 +53,10 @@ def _runtime_imports(path: Path) -> list[tuple[int, str]]:
         if id(node) in typing_only:
             continue
         if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            if node.module == "rcmctl":  # from rcmctl import _validate
-                out += [(node.lineno, f"rcmctl.{a.name}") for a in node.names]
+            if node.module == "rcmctl":  # from rcmctl import _validate / a public name
+                from rcmctl import _LAZY
+
+                out += [(node.lineno, _LAZY.get(a.name, f"rcmctl.{a.name}")) for a in node.names]
             else:
                 out.append((node.lineno, node.module))
         elif isinstance(node, ast.Import):

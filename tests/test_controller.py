@@ -398,6 +398,31 @@ def test_safety_monitor_latches_and_holds_the_state():
         SafetyMonitor(kin, problem.p_trocar, 2e-3, jump_factor=0.0)
 
 
+def test_a_jump_during_a_latched_state_fault_holds_the_last_command_not_the_glitch():
+    """A latched RCM stop holds the measured state; a measurement that then jumps must
+    not become what the stop holds (review finding)."""
+    from rcmctl.control.safety import SafetyMonitor, Stop
+
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    q, lam = _start(problem, kin)
+    mon = SafetyMonitor(kin, problem.p_trocar, rcm_stop=1e-6)  # any error latches
+    far = kin.robot.integrate(q, np.full(kin.nv, 1e-4))
+    mon.check_input(q, lam)
+    q_cmd = kin.robot.integrate(q, np.full(kin.nv, 1e-5))
+    mon.commanded(q_cmd, lam)
+    stop = mon.check_input(far, lam)
+    assert isinstance(stop, Stop) and "rcm_stop" in stop.reason
+    glitch = far.copy()
+    glitch[0] += 0.5  # far beyond 3 x the velocity limit in one tick
+    held = mon.check_input(glitch, lam)
+    assert isinstance(held, Stop) and "jump" in held.reason
+    assert not np.array_equal(held.q, glitch)
+    np.testing.assert_array_equal(held.q, q_cmd)
+    q_cmd[0] += 1.0  # the caller changing its array later changes nothing held
+    np.testing.assert_array_equal(mon.check_input(glitch, lam).q, held.q)
+
+
 def test_a_jump_in_the_measurement_is_a_latched_stop_holding_the_last_command():
     """A measured q that moved further in one tick than jump_factor x the URDF velocity
     limits allow stops, naming the joint; the command is the last commanded configuration

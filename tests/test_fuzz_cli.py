@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 from rcmctl.cli import EXIT_BAD_INPUT, EXIT_INTERRUPTED, build_parser, main
 
 cv2 = pytest.importorskip("cv2", reason="perceive reads videos with OpenCV")
+PANDA_TOML = str(Path(__file__).resolve().parent.parent / "problems" / "panda.toml")
 
 # (command, flag, extra argv, the admissible range as a predicate on the parsed number)
 NUMERIC_FLAGS = [
@@ -158,39 +159,6 @@ def test_a_full_disk_leaves_the_previous_json_whole(tmp_path: Path, monkeypatch,
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json"]  # no temporary left
 
 
-def test_a_stream_that_fails_keeps_only_complete_lines(tmp_path: Path) -> None:
-    from rcmctl._io import JsonLinesSink
-    from rcmctl.errors import InvalidValue
-
-    path = tmp_path / "t.jsonl"
-    path.write_text("untouched until the first line\n")
-    sink = JsonLinesSink(path)
-    assert path.read_text() == "untouched until the first line\n"
-    sink.write('{"frame": 0}')
-    sink.write('{"frame": 1}')
-
-    class Failing:
-        def __init__(self, f):
-            self.f = f
-
-        def write(self, s):
-            self.f.write(s[: len(s) // 2])
-            self.f.flush()
-            raise OSError(28, "No space left on device")
-
-        def flush(self):
-            self.f.flush()
-
-        def close(self):
-            self.f.close()
-
-    sink._file = Failing(sink._file)
-    with pytest.raises(InvalidValue, match="2 complete lines kept"):
-        sink.write('{"frame": 2, "padding": "' + "x" * 40 + '"}')
-    sink.close()
-    assert path.read_text().splitlines() == ['{"frame": 0}', '{"frame": 1}']
-
-
 @pytest.mark.parametrize(
     "argv, fragment",
     [
@@ -200,7 +168,11 @@ def test_a_stream_that_fails_keeps_only_complete_lines(tmp_path: Path) -> None:
         ),
         (["solve-init", "--problem", "panda", "--grid", "10000"], "--force"),
         (["solve-init", "--problem", "panda", "--json", "."], "folder"),
-        (["compare", "--out", "README.md", "--duration", "0.1"], "existing file"),
+        (
+            ["solve-init", "--problem", "problems/panda.toml", "--json", "problems/panda.toml"],
+            "same file",
+        ),
+        (["compare", "--out", __file__, "--duration", "0.1"], "existing file"),
         (["compare", "--out", "x", "--duration", "1e12"], "--force"),
         (["track", "--video", "v.mp4", "--log", "l.txt"], ".npz"),
         (["info", "--problem", "no_such_problem"], "no_such_problem"),
@@ -273,3 +245,30 @@ def test_evaluate_shows_progress_on_stderr(tmp_path: Path) -> None:
         "evaluate: method 1/1 Fixed centre box: video 2/2",
     ]
     assert "Fixed centre box" in proc.stdout
+
+
+def test_a_stream_on_a_really_full_disk_keeps_only_complete_lines(tmp_path: Path) -> None:
+    """RLIMIT_FSIZE makes the kernel refuse bytes past 100 like a full disk would (the
+    buffered file fails again when it is closed)."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "t.jsonl"
+    code = f"""
+import resource, signal
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+resource.setrlimit(resource.RLIMIT_FSIZE, (100, 100))
+from rcmctl._io import JsonLinesSink
+from rcmctl.errors import InvalidValue
+sink = JsonLinesSink({str(path)!r})
+try:
+    for i in range(10):
+        sink.write('{{"frame": %d, "pad": "xxxxxxxxxxxxxxxxxxxxxxxxx"}}' % i)
+except InvalidValue as exc:
+    print(exc)
+sink.close()
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout
+    lines = path.read_text().splitlines()
+    assert f"{len(lines)} complete lines kept" in out
+    assert lines and all(json.loads(x)["pad"] for x in lines)  # every line whole

@@ -58,5 +58,6 @@ def test_an_hqp_episode_with_an_active_position_limit_repeats_exactly() -> None:
         oracle = OraclePerception(scene.intrinsics, seed=0)
         logs.append(run_episode(scene, scenario, make_method("hqp", problem, dt), oracle))
     a, b = logs
+    assert a.q[:, 6].max() > 1.25 - 1e-3  # the position limit is reached: it is active
     assert np.array_equal(a.q_cmd, b.q_cmd) and np.array_equal(a.lam_cmd, b.lam_cmd)
     assert np.array_equal(a.pixel_obs, b.pixel_obs, equal_nan=True)

@@ -69,24 +69,10 @@ def test_wheel_installs_in_a_fresh_venv_and_runs_the_documented_commands(
     work.mkdir()
     rcmctl = str(env_dir / "bin" / "rcmctl")
     env = {**os.environ, "HF_HUB_OFFLINE": "1"}
-    out = subprocess.run(
-        [rcmctl, "solve-init", "--problem", "panda"],
-        cwd=work,
-        env=env,
-        capture_output=True,
-        text=True,
-        check=True,
-    ).stdout
+    out = _run([rcmctl, "solve-init", "--problem", "panda"], work, env)
     assert "rotation score" in out and "IPOPT               Solve_Succeeded" in out, out
-    subprocess.run([py, "-c", _WRITE_VIDEO, str(work / "clip.mp4")], cwd=work, env=env, check=True)
-    subprocess.run(
-        [rcmctl, "perceive", "--video", "clip.mp4", "--out", "targets.jsonl"],
-        cwd=work,
-        env=env,
-        capture_output=True,
-        text=True,
-        check=True,
-    )
+    _run([py, "-c", _WRITE_VIDEO, str(work / "clip.mp4")], work, env)
+    _run([rcmctl, "perceive", "--video", "clip.mp4", "--out", "targets.jsonl"], work, env)
     lines = (work / "targets.jsonl").read_text().splitlines()
     assert len(lines) == 12
 

@@ -98,7 +98,12 @@ def check_perception_arguments(args: argparse.Namespace) -> None:
 
 
 def learned_perception_options(args: argparse.Namespace) -> dict[str, object]:
-    """The `rcmctl.sim.learned.LearnedPerception` options the flags set."""
+    """The `rcmctl.sim.learned.LearnedPerception` options the flags set. Also puts torch
+    on one thread: the loop's measured perception time is then one core's, not a share of
+    the cores the simulation uses too."""
+    import torch
+
+    torch.set_num_threads(1)
     return {
         "depth": "model" if args.depth_weights is not None else (args.depth or "none"),
         "depth_weights": args.depth_weights,

@@ -153,8 +153,9 @@ def _check_args(args: argparse.Namespace) -> None:
 
 
 class _Stamps:
-    """Frame stamps [s] from the container's timestamps, or from frame indices / fps where
-    the container has none (a dropped or corrupt frame then does not shift later stamps)."""
+    """Frame stamps [s]: the container's timestamps while they increase, frame index / fps
+    from the first one that does not (a container without timestamps reads 0 for every
+    frame); never decreasing, so a dropped or corrupt frame does not shift later stamps."""
 
     def __init__(self, fps: float):
         self.fps = fps
@@ -162,17 +163,16 @@ class _Stamps:
         self.use_container = True
 
     def __call__(self, cap: Any, cv2: Any, index: int) -> float:
+        stamp = index / self.fps
         if self.use_container:
             ms = cap.get(cv2.CAP_PROP_POS_MSEC)
             if math.isfinite(ms) and ms / 1e3 > self.last:
-                self.last = ms / 1e3
-                return self.last
-            if index > 0 or not (math.isfinite(ms) and ms == 0.0):
-                self.use_container = False  # not increasing: the container's stamps are unusable
+                stamp = ms / 1e3
             else:
-                self.last = 0.0
-                return 0.0
-        return index / self.fps
+                self.use_container = False
+        stamp = max(stamp, math.nextafter(self.last, math.inf)) if index else stamp
+        self.last = stamp
+        return stamp
 
 
 def run(args: argparse.Namespace) -> int:

@@ -48,6 +48,7 @@ def run(args: argparse.Namespace) -> int:
             val_seed=args.val_seed,
             frames=args.frames,
             size=args.size,
+            camera_rate=args.camera_rate,
             progress=lambda r: bar.update(1, f"{r['video']} {r['scenario']}"),
         )
     write_text_atomic(args.out / "videos.json", json.dumps(records, indent=2) + "\n", "--out")

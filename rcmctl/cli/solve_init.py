@@ -329,7 +329,12 @@ def run(args: argparse.Namespace) -> int:
     from rcmctl._io import atomic_output, check_paths, write_text_atomic
     from rcmctl.initconf import solve_initial_configuration
 
-    check_paths([("--json", args.json), ("--plot", args.plot)])
+    inputs = [("--urdf", Path(args.urdf) if args.urdf else None)]
+    if args.problem is not None:
+        from rcmctl.problem import resolve_problem_path
+
+        inputs.append(("--problem", resolve_problem_path(args.problem)))
+    check_paths([("--json", args.json), ("--plot", args.plot)], inputs)
     if args.plot is not None and args.plot.suffix.lower() not in (".png", ".pdf", ".svg"):
         raise InvalidValue(f"--plot {str(args.plot)!r}: expected a .png, .pdf or .svg file name")
     problem = problem_from_args(args)

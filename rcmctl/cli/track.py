@@ -49,6 +49,8 @@ def run(args: argparse.Namespace) -> int:
     snapshot = None if args.snapshot is None else Path(args.snapshot)
     if video.suffix.lower() not in (".mp4", ".m4v", ".mov", ".avi"):
         raise InvalidValue(f"--video {args.video!r}: expected a .mp4, .m4v, .mov or .avi file name")
+    if snapshot is not None and snapshot.suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise InvalidValue(f"--snapshot {args.snapshot!r}: expected a .png or .jpg file name")
     if log_path is not None and log_path.suffix != ".npz":
         raise InvalidValue(f"--log {args.log!r}: expected a file name ending in .npz")
     check_perception_arguments(args)
@@ -78,32 +80,36 @@ def run(args: argparse.Namespace) -> int:
         perception = OraclePerception(
             scene.intrinsics, seed=int(args.seed), working_distance=scene.config.working_distance
         )
-    with (
-        atomic_output(video, "--video") as tmp_video,
-        VideoRecorder(
-            scene,
-            tmp_video,
-            fps=args.camera_rate,
-            width=args.width,
-            height=args.height,
-            label=f"{args.method} {args.scenario} {args.perception}",
-            annotate=None if learned is None else learned.draw_overlay,
-        ) as recorder,
-        Progress(1, "track run") as bar,
-    ):
-        log = run_episode(
-            scene,
-            scenario,
-            method,
-            perception,
-            method_name=args.method,
-            camera_rate=args.camera_rate,
-            target_factory=target_factory,
-            on_frame=recorder,
-        )
-        bar.update(1, f"{args.scenario} {args.method}")
-        if snapshot is not None:
-            recorder.save_last_frame(snapshot)
+    try:
+        with (
+            atomic_output(video, "--video") as tmp_video,
+            VideoRecorder(
+                scene,
+                tmp_video,
+                fps=args.camera_rate,
+                width=args.width,
+                height=args.height,
+                label=f"{args.method} {args.scenario} {args.perception}",
+                annotate=None if learned is None else learned.draw_overlay,
+            ) as recorder,
+            Progress(1, "track run") as bar,
+        ):
+            log = run_episode(
+                scene,
+                scenario,
+                method,
+                perception,
+                method_name=args.method,
+                camera_rate=args.camera_rate,
+                target_factory=target_factory,
+                on_frame=recorder,
+            )
+            bar.update(1, f"{args.scenario} {args.method}")
+    finally:
+        if learned is not None:
+            learned.close()
+    if snapshot is not None:  # the video is whole by now, whatever happens to the image
+        recorder.save_last_frame(snapshot)
     if log_path is not None:
         log.save(log_path)
     s = episode_summary(log, scene.kin)
@@ -120,6 +126,5 @@ def run(args: argparse.Namespace) -> int:
             f"{'' if isinstance(p['latency_ms'], str) else ' ms'}; "
             f"{p['frames_dropped']} of {p['frames_perceived'] + p['frames_dropped']} frames dropped"
         )
-        learned.close()
     print(f"wrote {recorder.frames} frames to {args.video}")
     return 0

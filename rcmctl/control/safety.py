@@ -132,7 +132,7 @@ class SafetyMonitor:
 
     def commanded(self, q_next: Vec, lam_next: float) -> None:
         """Record the command the tick returned (what a measurement-fault stop holds)."""
-        self._q_cmd, self._lam_cmd = q_next, lam_next
+        self._q_cmd, self._lam_cmd = q_next.copy(), float(lam_next)  # the caller owns q_next
 
     def _hold_last(self, reason: str) -> Stop:
         """Latch `reason` holding the last command (the last finite measurement if there
@@ -186,6 +186,8 @@ class SafetyMonitor:
         rcm_error = rcm_error_norm(self.p_trocar, state.p_rcm)
         self.rcm_error = rcm_error
         if self.latched is not None:
+            if self._held is None and jump is not None:  # never hold a glitched measurement
+                return self._hold_last(jump)
             if self._held is not None:  # a measurement fault: keep holding the command
                 return Stop(self._held[0], self._held[1], self.latched, rcm_error)
             return Stop(state.q, state.lam, self.latched, rcm_error)

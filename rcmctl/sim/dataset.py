@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from rcmctl.errors import InvalidValue, PointBehindCamera
+from rcmctl.errors import InvalidValue, PointBehindCamera, SimError
 from rcmctl.kinematics.camera import project
 
 TARGET_RADIUS = 0.012  # [m] footprint of the working tip: the jaws are 12 mm long
@@ -197,11 +197,12 @@ def write_video(
             nonlocal boxes
             rgb = _degrade(renderer.rgb(), app, rng)
             stem = f"{name}_frame_{frame:04d}"
-            cv2.imwrite(
+            if not cv2.imwrite(
                 str(img_dir / f"{stem}.jpg"),
                 np.ascontiguousarray(rgb[:, :, ::-1]),
                 [cv2.IMWRITE_JPEG_QUALITY, app.jpeg_quality],
-            )
+            ):
+                raise SimError(f"cannot write {str(img_dir / stem)!r}.jpg (disk full?)")
             tip_body = int(scene_.instrument_bodies[world.target_instrument])
             box = target_box(world.target, scene_.camera_pose(), K)
             if box is not None and not scene_.line_of_sight(world.target, ignore_body=tip_body):
@@ -246,6 +247,7 @@ def write_dataset(
     val_seed: int = 900,
     frames: int = 200,
     size: tuple[int, int] = (320, 240),
+    camera_rate: float = 30.0,
     progress: Any = None,
 ) -> list[dict[str, Any]]:
     """`videos` training videos (seeds seed, seed + 1, ...) and `val_videos` held-out ones
@@ -253,6 +255,11 @@ def write_dataset(
     if videos < 0 or val_videos < 0 or videos + val_videos == 0:
         raise InvalidValue(
             f"need videos >= 0, val_videos >= 0 and at least one, got {videos}, {val_videos}"
+        )
+    if videos and seed < TRAIN_SEED_START:
+        raise InvalidValue(
+            f"training seeds start at {TRAIN_SEED_START} (episodes and tests use the seeds "
+            f"below, which must stay out of the training data), got seed {seed}"
         )
     train_seeds = range(seed, seed + videos)
     val_seeds = range(val_seed, val_seed + val_videos)
@@ -267,7 +274,17 @@ def write_dataset(
     records = []
     for split, seeds in (("train", train_seeds), ("val", val_seeds)):
         for s in seeds:
-            records.append(write_video(root, split, s, problem=problem, frames=frames, size=size))
+            records.append(
+                write_video(
+                    root,
+                    split,
+                    s,
+                    problem=problem,
+                    frames=frames,
+                    size=size,
+                    camera_rate=camera_rate,
+                )
+            )
             if progress is not None:
                 progress(records[-1])
     return records

@@ -198,15 +198,6 @@ class LearnedPerception:
         self.scene = scene
         self.intrinsics = scene.intrinsics  # the problem camera: what the controller uses
         self.working_distance = scene.config.working_distance
-        w, h = render_size or (self.intrinsics.width, self.intrinsics.height)
-        self.renderer = LaparoscopeRenderer(scene, int(w), int(h))
-        # render px -> problem px, per axis (a render of another aspect ratio is allowed)
-        self.scale = np.array(
-            [
-                self.intrinsics.width / self.renderer.width,
-                self.intrinsics.height / self.renderer.height,
-            ]
-        )
         self.depth_mode = depth
         self.latency_ms = latency_ms
         self._rendered = RenderedDepth()
@@ -221,6 +212,12 @@ class LearnedPerception:
             provider = DepthAnythingEstimator(depth_weights)
         self.tracker = tracker
         self.provider = provider
+        # the renderer last: nothing above can fail after it holds a GL context
+        w, h = render_size or (self.intrinsics.width, self.intrinsics.height)
+        self.renderer = LaparoscopeRenderer(scene, int(w), int(h))
+        # render px -> problem px, per axis (a render of another aspect ratio is allowed)
+        K, r = self.intrinsics, self.renderer
+        self.scale = np.array([K.width / r.width, K.height / r.height])
         self.pipeline = None
         if provider is not None:
             self.pipeline = AttentionTargetPipeline(
@@ -352,11 +349,9 @@ def build_learned_perception(
     """`LearnedPerception` with the SurgLAT model of `checkpoint` (default: perception's
     simulator checkpoint, trained on this testbed's rendered views). A file that is not a
     loadable SurgLAT checkpoint is an `InvalidValue` naming it and what was found;
-    `options` go to `LearnedPerception`. torch runs on one thread: the loop's perception
-    time is then that of one core, not a share of a machine the simulation also uses."""
+    `options` go to `LearnedPerception`. torch's thread count is the caller's (the
+    commands set one thread, so the loop's perception time is that of one core)."""
     try:
-        import torch
-
         from perception.checkpoint import SIM_CHECKPOINT, load_model
         from perception.errors import PerceptionError
         from perception.runtime import keep_freed_memory
@@ -376,7 +371,6 @@ def build_learned_perception(
             f"--checkpoint {str(path)!r} is not a SurgLAT checkpoint: {exc}"
         ) from exc
     keep_freed_memory()  # a streaming process (perception.runtime)
-    torch.set_num_threads(1)
     try:
         return LearnedPerception(scene, SurgLATTracker(model, color_order="bgr"), **options)
     except PerceptionError as exc:
