@@ -251,6 +251,7 @@ class AttentionTargetPipeline:
         self.tracker.reset()
         self.setpoint.reset()
         self.last = None
+        self.last_depth: tuple[float, float] | None = None  # (d_op, d_set) of the last frame
 
     def step(self, frame: np.ndarray, stamp: float) -> Target:
         out = self.tracker.step(frame)
@@ -264,6 +265,7 @@ class AttentionTargetPipeline:
             Letterbox(area.height, area.width, self.tracker.input_size),
         )
         d_set = self.setpoint.update(out.center_px, float(np.hypot(area.width, area.height)))
+        self.last_depth = (float(d_op), float(d_set))
         x, y = out.center_px
         valid = bool(
             out.score >= self.min_score and np.isfinite([x, y, d_op]).all() and area.contains(x, y)

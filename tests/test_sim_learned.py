@@ -203,3 +203,23 @@ def test_the_loop_recentres_on_what_the_shipped_model_sees_and_not_with_random_w
     _, _, _, err_random = _closed_loop(random)
     hold_random = err_random[np.arange(err_random.size) >= err_random.size // 2]
     assert np.nanmedian(hold_random) > 0.5 * err_random[0], np.nanmedian(hold_random)
+
+
+def test_compare_with_learned_depth_plots_distance_insertion_d_op_and_d_set(
+    sim_model, tmp_path: Path
+) -> None:
+    from rcmctl import Problem
+    from rcmctl.sim.compare import CompareSettings, run_compare
+
+    settings = CompareSettings(
+        scenarios=("depth_change",),
+        methods=("pinv",),
+        duration=0.4,
+        perception="surglat",
+        learned={"depth": "true", "render_size": (160, 120), "latency_ms": 20.0},
+    )
+    summary = run_compare(Problem.load("panda"), settings, tmp_path)
+    assert "depth_depth_change.png" in summary["plots"]
+    assert (tmp_path / "depth_depth_change.png").stat().st_size > 10_000
+    row = summary["results"]["depth_change"]["pinv"]
+    assert row["depth"] == "true" and row["frames_perceived"] + row["frames_dropped"] == 12

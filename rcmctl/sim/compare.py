@@ -221,7 +221,7 @@ def run_compare(
     command: str = "",
 ) -> dict[str, Any]:
     """Run every (scenario, method) pair, write all outputs to `out_dir`; return the summary."""
-    from rcmctl.sim.plots import plot_errors, plot_joints, plot_tick_times
+    from rcmctl.sim.plots import plot_depth, plot_errors, plot_joints, plot_tick_times
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -237,6 +237,7 @@ def run_compare(
             sc_name, scene.anatomy, seed=settings.seed, duration=settings.duration
         )
         logs: dict[str, EpisodeLog] = {}
+        depth_traces: dict[str, np.ndarray] = {}
         for m in settings.methods:
             method = make_method(m, problem, dt)
             learned, factory = None, None
@@ -279,6 +280,7 @@ def run_compare(
             summary["stop_reasons"] = log.stop_reasons[:5]
             if learned is not None:
                 summary.update(learned.summary())
+                depth_traces[m] = np.asarray(learned.depth_trace, dtype=float).reshape(-1, 3)
             results.setdefault(sc_name, {})[m] = summary
             files.setdefault(sc_name, {})[m] = rel
             logs[m] = log
@@ -292,6 +294,10 @@ def run_compare(
         title = f"{problem.name}: {sc_name} (seed {settings.seed})"
         plots.append(plot_errors(logs, scene.kin, out / f"errors_{sc_name}.png", title).name)
         plots.append(plot_joints(logs, scene.kin, out / f"joints_{sc_name}.png", title).name)
+        if any(len(tr) for tr in depth_traces.values()):  # learned perception with depth
+            length = scene.kin.scope.length
+            depth_png = out / f"depth_{sc_name}.png"
+            plots.append(plot_depth(logs, depth_traces, length, depth_png, title).name)
     plots.append(
         plot_tick_times(per_method, out / "tick_times.png", f"{problem.name}: tick times").name
     )

@@ -239,6 +239,7 @@ class LearnedPerception:
         self.perception_ms: list[float] = []
         self.latencies_ms: list[float] = []
         self.dropped = 0
+        self.depth_trace: list[tuple[float, float, float]] = []  # (t, d_op, d_set) per frame
         self.outputs: list[tuple[float, float, float | None, bool, float]] = []
         # ^ per perceived frame: the pipeline's (x, y, D, valid, score) in render pixels
         self.last_box: Vec | None = None  # (x0, y0, x1, y1) [problem px] of the last frame
@@ -256,6 +257,7 @@ class LearnedPerception:
             out = self.pipeline.step(frame, t)
             x, y, D, valid = out.x, out.y, out.D, out.valid
             res = self.pipeline.last
+            self.depth_trace.append((t, *self.pipeline.last_depth))
         else:
             res = self.tracker.step(frame)
             x, y = res.center_px
