@@ -22,6 +22,7 @@ import numpy as np
 from rcmctl import LaparoscopeController, Problem
 from rcmctl.control import ControlState, Limit, LimitKind, LimitRows, Task
 from rcmctl.control.tasks import InsertionTask
+from rcmctl.kinematics.rcm import skew
 
 CAMERA = "scope_camera"  # the scope's camera frame (OpenCV axes: z along the optical axis)
 
@@ -50,8 +51,7 @@ class PointInViewTask(Task):
         p, T = self._in_camera(state)
         J = state.frame_jacobian(CAMERA)  # (6, nv + 1): [linear; angular], world axes
         r = self.p_world - T.translation
-        r_x = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
-        dp = T.rotation.T @ (r_x @ J[3:] - J[:3])
+        dp = T.rotation.T @ (skew(r) @ J[3:] - J[:3])
         X, Y, Z = p
         return np.array([[1 / Z, 0.0, -X / Z**2], [0.0, 1 / Z, -Y / Z**2]]) @ dp
 

@@ -9,6 +9,9 @@ structure (its column), not its label.
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -25,33 +28,17 @@ from .conftest import make_kinematics
 CAMERA = "scope_camera"
 
 
-class PointInViewTask(Task):
-    """Keep a world point p at the image centre: f = (X / Z, Y / Z), (X, Y, Z) = p in the
-    camera frame (OpenCV), target 0, so e = -f (2,) and J = d f / d xi_dot (2, nv + 1)."""
+def _example_task() -> type[Task]:
+    """The user task of examples/04_custom_task.py: one implementation, tested here
+    (Jacobian against finite differences) and shown there."""
+    path = Path(__file__).resolve().parent.parent / "examples" / "04_custom_task.py"
+    spec = importlib.util.spec_from_file_location("example_04_custom_task", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.PointInViewTask
 
-    name = "point_in_view"
 
-    def __init__(self, point, gain: float = 2.0, weight: float = 10.0):
-        super().__init__(gain, weight=weight)
-        self.point = np.asarray(point, dtype=float)
-
-    def _in_camera(self, state: ControlState):
-        T = state.frame_pose(CAMERA)
-        return T.rotation.T @ (self.point - T.translation), T
-
-    def error(self, state: ControlState) -> np.ndarray:
-        p, _ = self._in_camera(state)
-        return -p[:2] / p[2]
-
-    def jacobian(self, state: ControlState) -> np.ndarray:
-        # p_c = R^T (p - o): d p_c = R^T ([p - o]x J_omega - J_o) xi_dot
-        p, T = self._in_camera(state)
-        J = state.frame_jacobian(CAMERA)
-        r = self.point - T.translation
-        skew_r = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
-        dp = T.rotation.T @ (skew_r @ J[3:] - J[:3])
-        X, Y, Z = p
-        return np.array([[1 / Z, 0.0, -X / Z**2], [0.0, 1 / Z, -Y / Z**2]]) @ dp
+PointInViewTask = _example_task()
 
 
 class CameraAngularSpeedLimit(Limit):
