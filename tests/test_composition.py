@@ -28,33 +28,18 @@ from .conftest import make_kinematics
 CAMERA = "scope_camera"
 
 
-def _example_task() -> type[Task]:
-    """The user task of examples/04_custom_task.py: one implementation, tested here
-    (Jacobian against finite differences) and shown there."""
+def _example():
+    """examples/04_custom_task.py: its user task and limit have one implementation, tested
+    here (the task's Jacobian against finite differences) and shown there."""
     path = Path(__file__).resolve().parent.parent / "examples" / "04_custom_task.py"
     spec = importlib.util.spec_from_file_location("example_04_custom_task", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
-    return module.PointInViewTask
+    return module
 
 
-PointInViewTask = _example_task()
-
-
-class CameraAngularSpeedLimit(Limit):
-    """|omega_i| <= w_max [rad/s] for the camera's world angular velocity (velocity kind,
-    dense rows [J_omega; -J_omega])."""
-
-    name = "camera_angular_speed"
-    kind = LimitKind.VELOCITY
-
-    def __init__(self, w_max: float):
-        self.w_max = w_max
-        self.labels = tuple(f"{self.name}:{a}:{s}" for s in ("upper", "lower") for a in "xyz")
-
-    def rows(self, state: ControlState) -> LimitRows:
-        J = state.frame_jacobian(CAMERA)[3:]
-        return LimitRows(np.vstack([J, -J]), np.full(6, self.w_max), self.labels)
+PointInViewTask: type[Task] = _example().PointInViewTask
+CameraAngularSpeedLimit: type[Limit] = _example().CameraAngularSpeedLimit
 
 
 class CameraPlaneLimit(Limit):
