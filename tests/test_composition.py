@@ -38,8 +38,9 @@ def _example():
     return module
 
 
-PointInViewTask: type[Task] = _example().PointInViewTask
-CameraAngularSpeedLimit: type[Limit] = _example().CameraAngularSpeedLimit
+_EXAMPLE = _example()
+PointInViewTask: type[Task] = _EXAMPLE.PointInViewTask
+CameraAngularSpeedLimit: type[Limit] = _EXAMPLE.CameraAngularSpeedLimit
 
 
 class CameraPlaneLimit(Limit):
