@@ -24,8 +24,8 @@ from pathlib import Path
 from typing import Any
 
 from perception.config import SurgLATConfig, TrainConfig
-from perception.data.synthetic import SyntheticConfig
-from perception.errors import ConfigFileError, PerceptionError
+from perception.data.synthetic import GENERATOR_VERSIONS, SyntheticConfig
+from perception.errors import ConfigFileError, InvalidConfig, PerceptionError
 from perception.flags import ConfigFlag, add_config_flags, apply_flags, missing_flags
 from perception.runtime import keep_freed_memory
 
@@ -44,7 +44,7 @@ class _Parsers:
 
 def _add_generate(sub: argparse._SubParsersAction) -> list[ConfigFlag]:
     p = sub.add_parser("generate", help="write a synthetic data set in the SurgAtt-1.16M layout")
-    p.add_argument("--out", required=True, help="data set root (images/ and labels/ are created)")
+    p.add_argument("--out", default="", help="data set root (images/ and labels/ are created)")
     p.add_argument(
         "--train-videos",
         type=int,
@@ -54,7 +54,29 @@ def _add_generate(sub: argparse._SubParsersAction) -> list[ConfigFlag]:
     p.add_argument(
         "--val-videos", type=int, default=6, help="videos of the val split (default: %(default)s)"
     )
+    p.add_argument(
+        "--unseen-videos",
+        type=int,
+        default=0,
+        help="videos of the 'unseen' split, written with the held-out factor ranges "
+        "(synthetic_v2.UNSEEN_RANGES; generator version 2 only) (default: %(default)s)",
+    )
     p.add_argument("--seed", type=int, default=0, help="generator seed (default: %(default)s)")
+    p.add_argument(
+        "--generator-version",
+        type=int,
+        choices=GENERATOR_VERSIONS,
+        default=GENERATOR_VERSIONS[-1],
+        help="1: the generator of the earlier tables (reproduced bit for bit); 2: robotic-"
+        "surgery appearance factors (default: %(default)s)",
+    )
+    p.add_argument(
+        "--examples",
+        default="",
+        metavar="DIR",
+        help="instead of a data set, write one example image per appearance factor of "
+        "version 2 to DIR (the pictures of docs/perception.md)",
+    )
     return add_config_flags(p, SyntheticConfig)
 
 
@@ -207,9 +229,28 @@ def _generate(args: argparse.Namespace, flags: list[ConfigFlag]) -> None:
     from perception.data.synthetic import write_split
 
     cfg = SyntheticConfig.from_dict(apply_flags({}, args, flags))
-    for split, n in (("train", args.train_videos), ("val", args.val_videos)):
+    if args.examples:
+        from perception.data.examples import write_examples
+
+        for path in write_examples(args.examples, cfg):
+            print(path)
+        return
+    if not args.out:
+        raise InvalidConfig("--out", "", "a data set root (or --examples DIR)")
+    if args.unseen_videos > 0 and args.generator_version != 2:
+        raise InvalidConfig(
+            "--unseen-videos",
+            args.unseen_videos,
+            "0 with --generator-version 1 (no held-out ranges)",
+        )
+    splits = (
+        ("train", args.train_videos, "train"),
+        ("val", args.val_videos, "train"),
+        ("unseen", args.unseen_videos, "unseen"),
+    )
+    for split, n, variant in splits:
         if n > 0:
-            names = write_split(args.out, split, n, args.seed, cfg)
+            names = write_split(args.out, split, n, args.seed, cfg, args.generator_version, variant)
             print(f"{split}: {len(names)} videos -> {Path(args.out) / 'images' / split}")
 
 

@@ -16,6 +16,7 @@ Everything is vectorised numpy / cv2; a 320 x 256 frame takes about 5 ms on one 
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -338,21 +339,53 @@ def video_seed(seed: int, split: str, index: int) -> int:
     return int(np.random.SeedSequence([seed, split_code, index]).generate_state(1)[0])
 
 
+GENERATOR_VERSIONS = (1, 2)
+VARIANTS = ("train", "unseen")
+
+
+def _check_version(version: int, variant: str) -> None:
+    if version not in GENERATOR_VERSIONS:
+        raise InvalidConfig("generator_version", version, f"one of {GENERATOR_VERSIONS}")
+    if variant not in VARIANTS:
+        raise InvalidConfig("variant", variant, f"one of {VARIANTS}")
+    if version == 1 and variant != "train":
+        raise InvalidConfig("variant", variant, "'train' (version 1 has one set of ranges)")
+
+
+def render(
+    seed: int, cfg: SyntheticConfig = SyntheticConfig(), version: int = 2, variant: str = "train"
+) -> Video:
+    """One video of generator `version` (1: `render_video`, the data of the earlier tables;
+    2: `synthetic_v2.render_video_v2` with the `variant` factor ranges)."""
+    _check_version(version, variant)
+    if version == 1:
+        return render_video(seed, cfg)
+    from perception.data import synthetic_v2
+
+    return synthetic_v2.render_video_v2(seed, cfg, synthetic_v2.VARIANTS[variant])
+
+
 def write_split(
     root: str | Path,
     split: str,
     num_videos: int,
     seed: int,
     cfg: SyntheticConfig = SyntheticConfig(),
+    version: int = 2,
+    variant: str = "train",
 ) -> list[str]:
-    """Write `num_videos` videos of `split` in the SurgAtt-1.16M layout; returns the video names."""
+    """Write `num_videos` videos of `split` in the SurgAtt-1.16M layout; returns the video names.
+
+    The split's metadata (generator version, variant, seed, config and, for version 2, the
+    factor ranges) goes to `root/generator_{split}.json`."""
     if num_videos < 1:
         raise InvalidConfig("num_videos", num_videos, "a positive integer")
+    _check_version(version, variant)
     root = Path(root)
     names = []
     for i in range(num_videos):
         name = f"synth_{split}_{i:03d}"
-        video = render_video(video_seed(seed, split, i), cfg)
+        video = render(video_seed(seed, split, i), cfg, version, variant)
         img_dir = root / "images" / split / name
         lbl_dir = root / "labels" / split / name
         img_dir.mkdir(parents=True, exist_ok=True)
@@ -367,4 +400,17 @@ def write_split(
                 f"0 {box[0]:.6f} {box[1]:.6f} {box[2]:.6f} {box[3]:.6f}\n"
             )
         names.append(name)
+    meta: dict[str, object] = {
+        "generator_version": version,
+        "variant": variant,
+        "seed": seed,
+        "split": split,
+        "videos": names,
+        "config": cfg.to_dict(),
+    }
+    if version == 2:
+        from perception.data import synthetic_v2
+
+        meta["ranges"] = synthetic_v2.VARIANTS[variant].to_dict()
+    (root / f"generator_{split}.json").write_text(json.dumps(meta, indent=2) + "\n")
     return names
