@@ -30,6 +30,7 @@ from perception.picture import PictureArea
 from perception.tracker import AttentionOutput, AttentionTracker, validate_frame
 
 EPS = 1e-6
+DEPTH_REFERENCES = ("frame", "temporal")
 
 
 @dataclass(frozen=True)
@@ -221,6 +222,205 @@ class DepthAnythingEstimator:
         return normalize_depth(inv.cpu().numpy(), inverse=True)
 
 
+FIT_QUANTILES = tuple(float(q) for q in np.linspace(10.0, 90.0, 17))
+
+
+def depth_quantiles(
+    depth: np.ndarray,
+    mask: np.ndarray | None = None,
+    quantiles: Sequence[float] = FIT_QUANTILES,
+    max_samples: int = 20_000,
+) -> np.ndarray | None:
+    """The `quantiles` [%] of a (H, W) map's finite values over `mask`, from a regular
+    subsample of at most `max_samples` pixels; None if fewer than two values."""
+    d = np.asarray(depth, dtype=np.float64)
+    if d.ndim != 2:
+        raise InvalidShape("depth", "(H, W)", d.shape)
+    qs = np.asarray(quantiles, dtype=np.float64)
+    if qs.size < 2 or not np.all((qs >= 0) & (qs <= 100)):
+        raise InvalidConfig("quantiles", tuple(qs), "at least two percentiles in [0, 100]")
+    step = max(1, int(np.sqrt(d.size / max_samples)))  # the same stride in both axes
+    sub = d[::step, ::step]
+    vals = sub[np.asarray(mask, bool)[::step, ::step]] if mask is not None else sub.ravel()
+    vals = vals[np.isfinite(vals)]
+    return np.percentile(vals, qs) if vals.size >= 2 else None
+
+
+def fit_scale_shift(
+    src: np.ndarray,
+    dst: np.ndarray,
+    src_mask: np.ndarray | None = None,
+    dst_mask: np.ndarray | None = None,
+    quantiles: Sequence[float] = FIT_QUANTILES,
+) -> tuple[float, float]:
+    """(a, b) such that a src + b matches dst in distribution: the least-squares line
+    through the pairs of their `quantiles` [%] (`depth_quantiles`, over each map's mask).
+
+    Quantiles, not pixel pairs: the two maps need not show the same scene at the same
+    pixels (the camera moves between them), and the trimmed quantile range ignores the
+    extremes (specular spots, instruments at the edge). Exactly invariant to a scale and
+    shift of src: aligning each frame's relative depth onto a reference frame's cancels
+    a monocular network's unknown per-frame scale and shift. (1, 0) when either map has
+    fewer than two values.
+    """
+    qx = depth_quantiles(src, src_mask, quantiles)
+    qy = depth_quantiles(dst, dst_mask, quantiles)
+    return _fit_quantiles(qx, qy)
+
+
+def _fit_quantiles(qx: np.ndarray | None, qy: np.ndarray | None) -> tuple[float, float]:
+    if qx is None or qy is None:
+        return 1.0, 0.0
+    if np.ptp(qx) <= EPS:
+        return 1.0, float(np.median(qy) - np.median(qx))
+    a, b = np.polyfit(qx, qy, 1)
+    return float(a), float(b)
+
+
+class TemporalDepthReference:
+    """Temporal normalisation of relative depth and the operative distance change.
+
+    Per-frame normalisation (`normalize_depth`) compares the attention region with the
+    depth range of the same frame: it says whether the attended surface is nearer or
+    farther than the rest of the view, not whether the camera came nearer. This class keeps
+    a reference frame (the first after `reset`, re-taken at a cut) and gives two signals
+    that are consistent over time:
+
+    - `align`: the frame's relative depth mapped onto the reference's by the scale and
+      shift that best map its tissue region (outside the attention box) onto the
+      reference's, matched in distribution (`fit_scale_shift`, so the camera may move
+      between the two): a monocular network's unknown per-frame scale and shift cancel,
+      and a change of the attended region against the tissue around it shows in d_op.
+      It cannot show a change of distance that moves the whole view alike (the tissue
+      under the box comes nearer with the rest): for relative inverse depth, such a change
+      is itself a change of scale, which the alignment cancels with the network's.
+    - `update`: the operative distance relative to the reference, rho = z_t / z_ref, from
+      the image scale change (looming) of the attended surface: the reference patch
+      around the attention centre is registered onto the frame by an affine ECC
+      (`cv2.findTransformECC`), rho = 1 / sqrt(det A). Pixels nearer than the attended
+      surface (instruments in front of it, by the aligned relative depth) are masked out
+      of the registration. When the registration fails, its correlation falls below
+      `min_correlation`, or the attention leaves the registered patch, the reference is
+      re-taken there and the ratio chained, so rho keeps its meaning.
+
+    Args:
+        patch_fraction: side of the reference patch as a fraction of the picture's shorter side.
+        min_correlation: ECC correlation below which the reference is re-taken.
+        near_band: pixels whose aligned depth is more than this below d_op are masked out.
+        iterations: at most this many ECC iterations per frame.
+        work_size: the registration runs on the picture downscaled to at most this side [px].
+    """
+
+    def __init__(
+        self,
+        patch_fraction: float = 0.3,
+        min_correlation: float = 0.8,
+        near_band: float = 0.15,
+        iterations: int = 50,
+        work_size: int = 320,
+    ):
+        if not 0.05 <= patch_fraction <= 1.0:
+            raise InvalidConfig("patch_fraction", patch_fraction, "in [0.05, 1]")
+        if not 0.0 < min_correlation < 1.0:
+            raise InvalidConfig("min_correlation", min_correlation, "in (0, 1)")
+        if not near_band > 0:
+            raise InvalidConfig("near_band", near_band, "> 0")
+        self.patch_fraction = float(patch_fraction)
+        self.min_correlation = float(min_correlation)
+        self.near_band = float(near_band)
+        self.iterations = int(iterations)
+        self.work_size = int(work_size)
+        self.reset()
+
+    def reset(self) -> None:
+        self.ref_depth: np.ndarray | None = None  # (H, W) reference relative depth
+        self._ref_q: np.ndarray | None = None  # its quantiles outside the attention box
+        self._patch: np.ndarray | None = None  # reference grey patch
+        self._warp: np.ndarray | None = None  # (2, 3) ref patch -> frame
+        self._base = 1.0  # rho at the current reference patch
+        self.rho = 1.0
+        self.correlation = float("nan")
+        self.rereferenced = 0
+
+    def align(self, depth_norm: np.ndarray, box_px: Sequence[float]) -> np.ndarray:
+        """The frame's relative depth in the reference's scale (the first call sets it)."""
+        d = np.asarray(depth_norm, dtype=np.float64)
+        if self.ref_depth is None or self.ref_depth.shape != d.shape:
+            self.ref_depth = d.copy()
+            self._ref_q = depth_quantiles(d, self._tissue(d.shape, box_px))
+            return d
+        a, b = _fit_quantiles(depth_quantiles(d, self._tissue(d.shape, box_px)), self._ref_q)
+        return a * d + b
+
+    @staticmethod
+    def _tissue(shape: tuple[int, ...], box_px: Sequence[float]) -> np.ndarray:
+        """The picture outside the attention box (all of it if the box covers it)."""
+        mask = np.ones(shape[:2], bool)
+        x0, y0, x1, y1 = (round(float(v)) for v in box_px)
+        mask[max(0, y0) : max(0, y1), max(0, x0) : max(0, x1)] = False
+        if mask.sum() < 16:
+            mask[:] = True
+        return mask
+
+    def _take_reference(
+        self, gray: np.ndarray, center: tuple[float, float], depth: np.ndarray, d_op: float
+    ) -> None:
+        h, w = gray.shape
+        side = max(16, int(self.patch_fraction * min(h, w)))
+        x0 = int(np.clip(round(center[0] - side / 2), 0, max(0, w - side)))
+        y0 = int(np.clip(round(center[1] - side / 2), 0, max(0, h - side)))
+        self._patch = gray[y0 : y0 + side, x0 : x0 + side].copy()
+        self._warp = np.array([[1.0, 0.0, x0], [0.0, 1.0, y0]], np.float32)
+
+    def update(
+        self, gray: np.ndarray, center: tuple[float, float], depth: np.ndarray, d_op: float
+    ) -> float:
+        """rho = z_t / z_ref of the attended surface for this frame. gray: (H, W) picture;
+        center: attention centre [px] in it; depth: aligned relative depth (larger =
+        farther), d_op its operative depth."""
+        g = np.asarray(gray, dtype=np.float32)
+        depth = np.asarray(depth)
+        f = min(1.0, self.work_size / max(g.shape))  # register at most work_size wide
+        if f < 1.0:
+            size = (max(1, round(g.shape[1] * f)), max(1, round(g.shape[0] * f)))
+            g = cv2.resize(g, size, interpolation=cv2.INTER_AREA)
+            depth = cv2.resize(depth.astype(np.float32), size, interpolation=cv2.INTER_NEAREST)
+            center = (center[0] * f, center[1] * f)
+        if self._patch is None:
+            self._take_reference(g, center, depth, d_op)
+            self.rho = self._base
+            return self.rho
+        assert self._warp is not None
+        warp = self._warp.copy()
+        criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, self.iterations, 1e-5)
+        # the frame's pixels nearer than the attended surface take no part
+        mask = (depth >= d_op - self.near_band).astype(np.uint8)
+        if mask.shape != g.shape or mask.mean() < 0.3:
+            mask = None
+        try:
+            cc, warp = cv2.findTransformECC(
+                self._patch, g, warp, cv2.MOTION_AFFINE, criteria, mask, 5
+            )
+        except cv2.error:
+            cc = float("nan")
+        det = float(np.linalg.det(warp[:, :2].astype(np.float64)))
+        side = self._patch.shape[0]
+        mid = warp.astype(np.float64) @ np.array([side / 2, side / 2, 1.0])
+        scale = np.sqrt(abs(det)) if det > 0 else float("nan")
+        lost = not (np.isfinite(cc) and cc >= self.min_correlation and np.isfinite(scale))
+        if not lost:
+            self._warp = warp
+            self.rho = self._base / scale
+            self.correlation = float(cc)
+            # the attention left the registered patch: re-take the reference there
+            lost = bool(np.abs(np.asarray(center) - mid[:2]).max() > 0.35 * side * scale)
+        if lost:
+            self._base = self.rho
+            self.rereferenced += 1
+            self._take_reference(g, center, depth, d_op)
+        return self.rho
+
+
 class AttentionTargetPipeline:
     """frame -> tracker -> depth -> Target(x, y, D = d_op - d_set, valid, stamp).
 
@@ -229,6 +429,16 @@ class AttentionTargetPipeline:
     the tracker's `picture` argument; the API default is "full"). The depth model sees the
     same picture area as the tracker (the crop, letterboxed like the tracker's input), so
     black borders take no part in the depth normalisation nor in d_op.
+
+    depth_reference: "frame" (the paper's D = d_op - d_set, each frame normalised on
+    its own) or "temporal": the depth map aligned onto a reference frame's
+    (`TemporalDepthReference.align`; d_op in that common scale) and
+    D = rho - rho_set, where rho = z_t / z_ref is the operative distance relative to the
+    reference frame's (`TemporalDepthReference.update`) and rho_set = 1 + (d_set - d_near):
+    the reference distance at rest, up to 1 + (d_far - d_near) times it when the
+    attention moves fast. D then has the oracle's convention (relative distance error,
+    larger = farther). The reference is the first frame after `reset`, re-taken at a cut
+    (the tracker's frame_index 0).
     """
 
     def __init__(
@@ -238,11 +448,19 @@ class AttentionTargetPipeline:
         setpoint: MotionSetpoint,
         min_score: float = 0.05,
         picture: object = None,
+        depth_reference: str = "frame",
+        reference: TemporalDepthReference | None = None,
     ):
+        if depth_reference not in DEPTH_REFERENCES:
+            raise InvalidConfig("depth_reference", depth_reference, f"one of {DEPTH_REFERENCES}")
         self.tracker = tracker
         self.depth = depth
         self.setpoint = setpoint
         self.min_score = min_score
+        self.depth_reference = depth_reference
+        self.reference = None
+        if depth_reference == "temporal":
+            self.reference = reference or TemporalDepthReference()
         if picture is not None:
             tracker.set_picture(picture)
         self.last: AttentionOutput | None = None
@@ -252,6 +470,9 @@ class AttentionTargetPipeline:
         self.setpoint.reset()
         self.last = None
         self.last_depth: tuple[float, float] | None = None  # (d_op, d_set) of the last frame
+        self.last_rho: float | None = None  # z_t / z_ref of the last frame ("temporal")
+        if self.reference is not None:
+            self.reference.reset()
 
     def step(self, frame: np.ndarray, stamp: float) -> Target:
         out = self.tracker.step(frame)
@@ -259,15 +480,28 @@ class AttentionTargetPipeline:
         h, w = frame.shape[:2]
         area = out.picture if out.picture is not None else PictureArea.full(h, w)
         picture = area.crop(frame)
+        depth_map = self.depth.predict(picture)
+        x, y = out.center_px
+        local = (x - area.x0, y - area.y0)  # the attention centre and box in the picture
+        box = np.asarray(out.box_px, dtype=np.float64) - [area.x0, area.y0, area.x0, area.y0]
+        ref = self.reference
+        if ref is not None:
+            if out.frame_index == 0:  # the tracker restarted: a cut, a new picture
+                ref.reset()
+            depth_map = ref.align(depth_map, box)
         d_op = operative_depth(
-            out.heatmap,
-            self.depth.predict(picture),
-            Letterbox(area.height, area.width, self.tracker.input_size),
+            out.heatmap, depth_map, Letterbox(area.height, area.width, self.tracker.input_size)
         )
         d_set = self.setpoint.update(out.center_px, float(np.hypot(area.width, area.height)))
         self.last_depth = (float(d_op), float(d_set))
-        x, y = out.center_px
         valid = bool(
             out.score >= self.min_score and np.isfinite([x, y, d_op]).all() and area.contains(x, y)
         )
-        return Target(x=x, y=y, D=d_op - d_set, valid=valid, stamp=float(stamp))
+        D = d_op - d_set
+        if ref is not None:
+            if valid:  # a low-score centre would re-take the reference on noise
+                gray = cv2.cvtColor(picture, cv2.COLOR_BGR2GRAY)
+                ref.update(gray, local, depth_map, d_op)
+            self.last_rho = ref.rho
+            D = ref.rho - (1.0 + d_set - self.setpoint.envelope.d_near)
+        return Target(x=x, y=y, D=float(D), valid=valid, stamp=float(stamp))

@@ -19,6 +19,7 @@ recompute them from the .npz files (RCM error from the joint logs through
 
 from __future__ import annotations
 
+import math
 import os
 import platform
 import subprocess
@@ -278,9 +279,14 @@ def run_compare(
             summary = episode_summary(log, scene.kin)
             summary["wall_s"] = wall
             summary["stop_reasons"] = log.stop_reasons[:5]
+            # camera-to-target distance along the optical axis relative to its start
+            ratio = log.depth_gt / log.depth_gt[0] if len(log.depth_gt) else np.array([])
+            ratio = ratio[np.isfinite(ratio)]
+            summary["distance_ratio_min"] = float(ratio.min()) if ratio.size else math.nan
+            summary["distance_ratio_max"] = float(ratio.max()) if ratio.size else math.nan
             if learned is not None:
                 summary.update(learned.summary())
-                depth_traces[m] = np.asarray(learned.depth_trace, dtype=float).reshape(-1, 3)
+                depth_traces[m] = np.asarray(learned.depth_trace, dtype=float).reshape(-1, 5)
             results.setdefault(sc_name, {})[m] = summary
             files.setdefault(sc_name, {})[m] = rel
             logs[m] = log

@@ -18,12 +18,21 @@ Depth providers (perception's `DepthEstimator` protocol, larger = farther):
   from the render: relative inverse depth with an unknown scale (log-uniform in
   [0.5, 2]) and shift (up to 20 % of the range) per frame, a Gaussian blur (sigma 2 px at
   320 px width) and 2 % noise; the pipeline's percentile normalisation, operative depth,
-  envelope and motion setpoint then run as on a real video, and no metric depth reaches
-  the controller;
+  envelope and motion setpoint then run as on a real video, with perception's temporal
+  depth reference (`depth_reference="temporal"`: the maps aligned onto a reference
+  frame's, D = rho - rho_set from the looming of the attended surface,
+  `perception.depth.TemporalDepthReference`), and no metric depth reaches the controller;
 - `TrueDepth`: the render's metric depth, normalised (an upper bound); with it the metric
-  depth at the target also reaches the controller as `Target.depth`;
-- a Depth Anything model from a local folder (`perception.depth.DepthAnythingEstimator`);
+  depth at the target also reaches the controller as `Target.depth`, and D is the same
+  relative distance error from metric depth: rho = z_op / z_op(reference frame), z_op the
+  attention-weighted metric depth;
+- a Depth Anything model from a local folder (`perception.depth.DepthAnythingEstimator`),
+  with the temporal reference as for mono;
 - none: D is not used and axial regulation is off.
+
+As with the oracle, D reaches the controller only in scenarios that regulate depth
+(`WorldState.depth_regulation`, depth_change): in the others the axial regulation is off
+for every perception, so the comparison with the oracle is on the same control.
 
 This module imports torch and OpenCV (through perception) only when it is used: it
 belongs to the sim glue, behind the `perception` extra; the control core never imports it.
@@ -221,7 +230,11 @@ class LearnedPerception:
         self.pipeline = None
         if provider is not None:
             self.pipeline = AttentionTargetPipeline(
-                tracker, provider, MotionSetpoint(DepthEnvelope(d_near, d_far)), min_score=min_score
+                tracker,
+                provider,
+                MotionSetpoint(DepthEnvelope(d_near, d_far)),
+                min_score=min_score,
+                depth_reference="frame" if depth == "true" else "temporal",
             )
         self.min_score = float(min_score)
         self.reset()
@@ -239,13 +252,19 @@ class LearnedPerception:
         self.perception_ms: list[float] = []
         self.latencies_ms: list[float] = []
         self.dropped = 0
-        self.depth_trace: list[tuple[float, float, float]] = []  # (t, d_op, d_set) per frame
+        # (t, d_op, d_set, rho, D) per perceived frame; rho = perceived z_t / z_ref
+        self.depth_trace: list[tuple[float, float, float, float, float]] = []
+        self._z_ref: float | None = None  # "true": the reference frame's metric z_op
+        self._last_rho = 1.0
         self.outputs: list[tuple[float, float, float | None, bool, float]] = []
         # ^ per perceived frame: the pipeline's (x, y, D, valid, score) in render pixels
         self.last_box: Vec | None = None  # (x0, y0, x1, y1) [problem px] of the last frame
 
-    def observe(self, t: float, target: Vec, T_cam: Any, **_: object) -> Observation:
-        """Render the frame at time t, perceive it; the ground truth is not used."""
+    def observe(
+        self, t: float, target: Vec, T_cam: Any, *, depth_regulation: bool = False, **_: object
+    ) -> Observation:
+        """Render the frame at time t, perceive it; the ground truth is not used.
+        `depth_regulation`: the scenario regulates depth (D is reported, as by the oracle)."""
         if t < self._busy_until - 1e-9:
             self.dropped += 1
             return Observation(t, self._last_pixel.copy(), None, None, False, "dropped")
@@ -257,7 +276,12 @@ class LearnedPerception:
             out = self.pipeline.step(frame, t)
             x, y, D, valid = out.x, out.y, out.D, out.valid
             res = self.pipeline.last
-            self.depth_trace.append((t, *self.pipeline.last_depth))
+            d_op, d_set = self.pipeline.last_depth
+            rho = self.pipeline.last_rho
+            if self.depth_mode == "true":
+                rho = self._metric_rho(res, valid)
+                D = rho - (1.0 + d_set - self.pipeline.setpoint.envelope.d_near)
+            self.depth_trace.append((t, d_op, d_set, float(rho), float(D)))
         else:
             res = self.tracker.step(frame)
             x, y = res.center_px
@@ -272,6 +296,8 @@ class LearnedPerception:
         self.outputs.append(
             (float(x), float(y), None if D is None else float(D), bool(valid), score)
         )
+        if not depth_regulation:
+            D = None  # the scenario does not regulate depth: axial regulation off
         self.last_box = np.asarray(res.box_px, dtype=float) * np.tile(self.scale, 2)
         pixel = np.array([x, y], dtype=float) * self.scale
         h, w = self.intrinsics.height, self.intrinsics.width
@@ -291,6 +317,26 @@ class LearnedPerception:
             valid,
             reason,
         )
+
+    def _metric_rho(self, res: Any, valid: bool) -> float:
+        """--depth true: z_op / z_op(reference frame), z_op the attention-weighted metric
+        depth (the reference: the first valid frame after reset or a cut)."""
+        from perception.depth import operative_depth
+        from perception.geometry import Letterbox
+
+        z = self._rendered.get().astype(np.float64)
+        if res.picture is not None:
+            z = res.picture.crop(z[..., None])[..., 0]
+        z_op = operative_depth(
+            res.heatmap, z, Letterbox(z.shape[0], z.shape[1], self.tracker.input_size)
+        )
+        if res.frame_index == 0:
+            self._z_ref = None
+        if valid and math.isfinite(z_op) and z_op > 0:
+            if self._z_ref is None:
+                self._z_ref = z_op
+            self._last_rho = z_op / self._z_ref
+        return self._last_rho
 
     def _metric_at(self, pixel: Vec) -> float | None:
         z = self._rendered.get()

@@ -136,27 +136,32 @@ def plot_depth(
     title: str,
 ) -> Path:
     """The axial regulation over time, per method: the camera-to-target distance along the
-    optical axis (the render's depth at the true target) relative to its start, the
-    insertion depth (1 - lambda) L, and perception's d_op and d_set (`traces`: (t, d_op,
-    d_set) rows per camera frame, from `LearnedPerception.depth_trace`)."""
-    fig = Figure(figsize=(9, 7.5), layout="constrained")
-    ax_z, ax_ins, ax_d = fig.subplots(3, 1, sharex=True)
+    optical axis (the render's depth at the true target) relative to its start, with the
+    distance ratio perception measured (rho, dashed); the insertion depth (1 - lambda) L;
+    perception's d_op and d_set; and the depth error D it reported (`traces`: (t, d_op,
+    d_set, rho, D) rows per perceived frame, from `LearnedPerception.depth_trace`)."""
+    fig = Figure(figsize=(9, 9.5), layout="constrained")
+    ax_z, ax_ins, ax_d, ax_e = fig.subplots(4, 1, sharex=True)
     for method, log in logs.items():
         c = _color(method)
         z = log.depth_gt
-        ax_z.plot(log.frame_t, z / z[0], color=c, lw=1.0, label=method)
+        ax_z.plot(log.frame_t, z / z[0], color=c, lw=1.0, label=f"{method} true")
         ax_ins.plot(log.t, 1e3 * (1.0 - log.lam) * scope_length, color=c, lw=1.0, label=method)
         tr = traces.get(method)
         if tr is not None and len(tr):
+            ax_z.plot(tr[:, 0], tr[:, 3], color=c, lw=1.0, ls="--", label=f"{method} perceived")
             ax_d.plot(tr[:, 0], tr[:, 1], color=c, lw=1.0, label=f"{method} d_op")
             ax_d.plot(tr[:, 0], tr[:, 2], color=c, lw=1.0, ls="--", label=f"{method} d_set")
+            ax_e.plot(tr[:, 0], tr[:, 4], color=c, lw=1.0, label=f"{method} D")
     for band in (0.75, 1.25):
         ax_z.axhline(band, color="k", ls=":", lw=0.8)
+    ax_e.axhline(0.0, color="k", ls=":", lw=0.8)
     ax_z.set_ylabel("distance / initial")
     ax_ins.set_ylabel("insertion depth [mm]")
     ax_d.set_ylabel("normalised depth")
-    ax_d.set_xlabel("time [s]")
-    for ax in (ax_z, ax_ins, ax_d):
+    ax_e.set_ylabel("D (> 0: too far)")
+    ax_e.set_xlabel("time [s]")
+    for ax in (ax_z, ax_ins, ax_d, ax_e):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="best")
     ax_z.set_title(title)
