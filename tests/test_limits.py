@@ -76,7 +76,7 @@ def test_hull_distances_are_conservative_against_the_meshes(name):
             if not isinstance(g.geometry, coal.BVHModelBase) or d.distance <= 0:
                 continue
             o = next(o for o in problem.obstacles if o.name == obs_name)
-            M = kin.robot.data.oMi[g.parentJoint] * g.placement
+            M = state.pinocchio_data().oMi[g.parentJoint] * g.placement
             mesh_d = coal.distance(
                 g.geometry,
                 coal.Transform3s(M.rotation, M.translation),

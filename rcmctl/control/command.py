@@ -1,4 +1,10 @@
-"""What one control tick returns: the joint `Command` and its `Diagnostics`."""
+"""What one control tick returns: the joint `Command` and its `Diagnostics`.
+
+Both are frozen dataclasses. The controller's tick builds them through `_new` (the
+instance dict filled in one update instead of the frozen `__init__`'s one
+`object.__setattr__` per field: about 0.5 us instead of 3.7 us a tick); the result is the
+same object the constructor gives (same fields, equality, repr, immutability).
+"""
 
 from __future__ import annotations
 
@@ -30,6 +36,14 @@ class Diagnostics:
     # peer solver fed the same references does not pay
     reference_time: float = 0.0
 
+    @classmethod
+    def _new(cls, fields: dict) -> Diagnostics:
+        """A `Diagnostics` of every field in `fields` (the controller's fast path: the
+        caller passes all 13 fields, checked by tests/test_controller.py)."""
+        out = object.__new__(cls)
+        out.__dict__.update(fields)
+        return out
+
 
 @dataclass(frozen=True)
 class Command:
@@ -40,3 +54,17 @@ class Command:
     lam_next: float
     lam_dot: float
     diagnostics: Diagnostics
+
+    @classmethod
+    def _new(
+        cls, q_next: Vec, qdot: Vec, lam_next: float, lam_dot: float, diagnostics: Diagnostics
+    ) -> Command:
+        """`Command(...)` without the frozen `__init__`'s per-field cost (see the module)."""
+        out = object.__new__(cls)
+        d = out.__dict__
+        d["q_next"] = q_next
+        d["qdot"] = qdot
+        d["lam_next"] = lam_next
+        d["lam_dot"] = lam_dot
+        d["diagnostics"] = diagnostics
+        return out

@@ -26,19 +26,20 @@ the limits) is the command that leaves `step`.
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
-import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 if TYPE_CHECKING:
     from rcmctl.problem import Problem
 
 from rcmctl import _validate
+from rcmctl.control import kernel
 from rcmctl.control.alignment import AlignmentResult, RotationAligner
 from rcmctl.control.axial import AxialRegulator
 from rcmctl.control.command import Command, Diagnostics
@@ -53,14 +54,21 @@ from rcmctl.control.limits import (
 )
 from rcmctl.control.references import ReferenceGenerator, References
 from rcmctl.control.safety import SafetyMonitor, Stop, stop_command
-from rcmctl.control.solvers import Solution, Solver, make_solver
-from rcmctl.control.state import ControlState
-from rcmctl.control.tasks import InsertionTask, OrientationTask, PostureTask, RcmTask, Task
+from rcmctl.control.solvers import HierarchyProblem, PinvSolver, Solution, Solver, make_solver
+from rcmctl.control.state import ControlState, kernel_model
+from rcmctl.control.tasks import (
+    InsertionTask,
+    OrientationTask,
+    PostureTask,
+    RcmTask,
+    Task,
+    stack,
+)
 from rcmctl.errors import InvalidShape, InvalidValue
 from rcmctl.kinematics.camera import Intrinsics
 from rcmctl.kinematics.obstacles import Obstacle
 from rcmctl.kinematics.rcm import RcmKinematics
-from rcmctl.kinematics.rotation import orientation_angle
+from rcmctl.kinematics.tolerances import GRAM_RANK_RTOL
 
 # the controller's I/O types, importable from here (rcmctl maps its public names here)
 __all__ = [
@@ -393,7 +401,38 @@ class LaparoscopeController:
         )
         self._aligner: RotationAligner | None = None
         self.last_alignment: AlignmentResult | None = None
+        self._init_kernel(limits[0], limits[1], limits[2])  # type: ignore[arg-type]
         self.reset()
+
+    def _init_kernel(
+        self, joint: JointPositionLimit, velocity: VelocityLimit, insertion: InsertionLimit
+    ) -> None:
+        """The tick's kernel data: the packed robot, the built-in limits' constants, the
+        row buffers and the task codes of the level programs (see `step`)."""
+        km = kernel_model(self.kinematics)
+        self._km = km
+        nv = self.robot.nv
+        n = nv + 1
+        self._lim_consts = (
+            joint._bound, joint._sign, joint._q_rows, joint.gain / joint.dt, velocity.vmax,
+            insertion.lambda_min, insertion.lambda_max, insertion.gain / insertion.dt,
+        )  # fmt: skip
+        rows = 3 + 3 + 1 + 1 + nv  # the most rows of a built-in program
+        self._J = np.zeros((rows, n))
+        self._v = np.zeros(rows)
+        self._lev = np.zeros(5, dtype=np.int64)
+        self._P = np.zeros(kernel.N_PARAMS)
+        self._P[kernel.PR_PT0 : kernel.PR_PT0 + 3] = self.p_trocar
+        self._codes = {
+            id(self._rcm): kernel.T_RCM,
+            id(self._orient): kernel.T_ORIENT,
+            id(self._axis): kernel.T_AXIS,
+            id(self._insert): kernel.T_INSERT,
+            id(self._posture): kernel.T_POSTURE,
+        }
+        self._programs: dict[tuple, NDArray[np.int64]] = {}
+        self._active = np.empty(0, dtype=np.int64)  # sized at the first tick's layout
+        self._qn = np.empty(self.robot.nq)
 
     # -- construction from a problem file ---------------------------------------------------
     @classmethod
@@ -583,39 +622,145 @@ class LaparoscopeController:
         refs, fallback = gen.advance(self.mode)
         t_ref = time.perf_counter() - t_ref
         self._refs = refs
-        levels = self.apply_references(refs)
-        sol: Solution = self.solver.solve(levels, self._limit_set, state)
-        xi = sol.xi_dot
-        stop = self.safety.check_velocity(state, xi)
-        if stop is not None:
-            return self._stop(stop, t0)
+        sol, xi = self._solve(refs, state)
+        if not math.isfinite(xi.sum()):
+            stop = self.safety.check_velocity(state, xi)
+            if stop is not None:
+                return self._stop(stop, t0)
         nv = self.robot.nv
         v = xi[:nv].copy()
-        q_next = np.asarray(pin.integrate(self.robot.model, state.q, v * self.dt))
+        q_next = self._qn.copy()
+        kernel.integrate(self._km.JT, state.q, xi, self.dt, q_next)
         lam_dot = float(xi[nv])
-        R_cam = state.kinematics.R_cam_world
         if self.mode == "track":
-            orient_err = orientation_angle(R_cam, gen.R_des, refs.axis_only)
+            orient_err = kernel.orientation_error(state.kb, gen.R_des, refs.axis_only)
         else:
-            orient_err = orientation_angle(R_cam, gen.R_hold, axis_only=True)
+            orient_err = kernel.orientation_error(state.kb, gen.R_hold, True)
         min_d = None
         if self.collision is not None and self.collision.last_distances:
             min_d = float(self.collision.last_distances[0].distance)
-        diag = Diagnostics(
-            mode=self.mode,
-            rcm_error=self.safety.rcm_error,
-            orientation_error=orient_err,
-            active_limits=sol.active_limits,
-            residuals=sol.residuals,
-            level_status=sol.status,
-            step_time=time.perf_counter() - t0,
-            stopped=False,
-            reason="",
-            lambda_target=gen.lambda_target,
-            min_distance=min_d,
-            smoothing_fallback=fallback,
-            reference_time=t_ref,
-        )
         lam_next = state.lam + lam_dot * self.dt
         self.safety.commanded(q_next, lam_next)
-        return Command(q_next, v, lam_next, lam_dot, diag)
+        diag = Diagnostics._new(
+            {
+                "mode": self.mode,
+                "rcm_error": self.safety.rcm_error,
+                "orientation_error": float(orient_err),
+                "active_limits": sol.active_limits,
+                "residuals": sol.residuals,
+                "level_status": sol.status,
+                "step_time": time.perf_counter() - t0,
+                "stopped": False,
+                "reason": "",
+                "lambda_target": gen.lambda_target,
+                "min_distance": min_d,
+                "smoothing_fallback": fallback,
+                "reference_time": t_ref,
+            }
+        )
+        return Command._new(q_next, v, lam_next, lam_dot, diag)
+
+    def _solve(self, refs: References, state: ControlState) -> tuple[Solution, Vec]:
+        """The tick's solve: the built-in tasks' rows of the mode's levels in one kernel
+        call (`kernel.build_rows`), the extra tasks' rows appended level by level, the
+        built-in limits' h in one kernel call (`kernel.limit_h`) and the other limits'
+        rows (collision, extra limits) from their objects; then `kernel.pinv_solve` (pinv)
+        or the HQP cascade on those rows."""
+        levels = self._builtin_levels(refs)  # sets the tasks' targets
+        key = (*[id(t) for level in levels for t in level], len(levels))
+        prog = self._programs.get(key)
+        if prog is None:
+            prog = self._programs[key] = np.array(
+                [
+                    (k, self._codes[id(t)], int(len(level) > 1))
+                    for k, level in enumerate(levels)
+                    for t in level
+                ],
+                dtype=np.int64,
+            )
+        P = self._P
+        orient = self._axis if refs.mode == "initialize" or refs.axis_only else self._orient
+        P[kernel.PR_KRCM] = self._rcm.gain
+        P[kernel.PR_WRCM] = self._rcm.weight
+        P[kernel.PR_KORI] = self._orient.gain
+        P[kernel.PR_KAXIS] = self._axis.gain
+        P[kernel.PR_MAXW] = orient.max_speed or 0.0
+        P[kernel.PR_KINS] = self._insert.gain
+        P[kernel.PR_LREF] = self._insert.lambda_target
+        P[kernel.PR_LFF] = refs.lambda_dot_ff
+        P[kernel.PR_KPOST] = self._posture.gain
+        omega_ff = orient.feedforward
+        P[kernel.PR_ORI_FF] = 0.0 if omega_ff is None else 1.0
+        v_ff = refs.v_ff
+        P[kernel.PR_POST_FF] = 0.0 if v_ff is None else 1.0
+        km = self._km
+        J, v, lev = self._J, self._v, self._lev
+        m = kernel.build_rows(
+            prog, state.kb, km.JT, state.q, state.lam, P, orient.R_des, refs.q_ref,
+            km.zeros_nv if v_ff is None else v_ff,
+            _ZERO3 if omega_ff is None else omega_ff, J, v, lev,
+        )  # fmt: skip
+        L = len(levels)
+        ls = self._limit_set
+        if ls.laid_out_for == state.n:
+            kernel.limit_h(state.q, state.lam, *self._lim_consts, ls.h_buffer)
+            rows = ls.rows(state, skip=3)
+        else:
+            rows = ls.rows(state)
+            self._active = np.empty(rows.size, dtype=np.int64)
+        if self.extra_tasks:
+            J, v, lev, L = self._with_extra_tasks(refs.mode, state, J, v, lev, L)
+            m = int(lev[L])
+        if isinstance(self.solver, PinvSolver):
+            t0 = time.perf_counter()
+            xi = np.empty(state.n)
+            res, scales = np.empty(L), np.empty(L)
+            sv = self.solver
+            nact, flags = kernel.pinv_solve(
+                J[:m], v[:m], lev[: L + 1], rows.G, rows.h, sv.scale_rows(rows), sv.damping,
+                sv.threshold, GRAM_RANK_RTOL, _ACTIVE_TOL, xi, res, scales, self._active,
+            )  # fmt: skip
+            sol = PinvSolver.solution(
+                rows, xi, res, scales, self._active, nact, flags, time.perf_counter() - t0
+            )
+            return sol, xi
+        bounds = lev[: L + 1].tolist()
+        problem = HierarchyProblem(
+            tuple(J[bounds[k] : bounds[k + 1]] for k in range(L)),
+            tuple(v[bounds[k] : bounds[k + 1]] for k in range(L)),
+            rows,
+            state.n,
+        )
+        sol = self.solver.solve_problem(problem)
+        return sol, sol.xi_dot
+
+    def _with_extra_tasks(self, mode: str, state: ControlState, J, v, lev, L: int):
+        """(J, v, lev, levels) with the extra tasks of `mode` joined (`join_extra_tasks`'
+        rule): a task of an existing level appended to its rows (weighted: the level then
+        has several tasks; the built-in rows are unchanged, their weights being in place
+        already), tasks past the last level stacked into new levels (`stack`)."""
+        bounds = lev[: L + 1].tolist()
+        Js = [J[bounds[k] : bounds[k + 1]] for k in range(L)]
+        vs = [v[bounds[k] : bounds[k + 1]] for k in range(L)]
+        below: dict[int, list[Task]] = {}
+        for e in self.extra_tasks:
+            if mode not in e.modes:
+                continue
+            if e.level < L:
+                w = e.task.weight
+                Js[e.level] = np.vstack([Js[e.level], np.multiply(e.task.jacobian(state), w)])
+                vs[e.level] = np.concatenate([vs[e.level], np.multiply(e.task.velocity(state), w)])
+            else:
+                below.setdefault(e.level, []).append(e.task)
+        for k in sorted(below):
+            Jt, vt = stack(below[k], state)
+            Js.append(Jt)
+            vs.append(vt)
+        sizes = [x.shape[0] for x in Js]
+        lev_out = np.zeros(len(Js) + 1, dtype=np.int64)
+        np.cumsum(sizes, out=lev_out[1:])
+        return np.vstack(Js), np.concatenate(vs), lev_out, len(Js)
+
+
+_ZERO3 = np.zeros(3)
+_ACTIVE_TOL = 1e-6  # `limits.active_rows`' default tolerance

@@ -30,14 +30,14 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import pinocchio as pin
 from numpy.typing import ArrayLike, NDArray
 
 from rcmctl import _validate
+from rcmctl.control import kernel
 from rcmctl.control.command import Command, Diagnostics
-from rcmctl.control.state import ControlState
+from rcmctl.control.state import ControlState, kernel_model
 from rcmctl.errors import InvalidValue, NonFiniteInput
-from rcmctl.kinematics.rcm import RcmKinematics, rcm_error_norm
+from rcmctl.kinematics.rcm import RcmKinematics
 
 Vec = NDArray[np.float64]
 
@@ -112,6 +112,8 @@ class SafetyMonitor:
         self.jump_factor = _validate.positive("jump_factor", jump_factor)
         robot = kinematics.robot
         self._step_max = self.jump_factor * robot.velocity_limit * self.dt  # (nv,) per tick
+        self._JT = kernel_model(kinematics).JT
+        self._dq = np.empty(robot.nv)
         self.reset()
 
     def reset(self) -> None:
@@ -145,22 +147,22 @@ class SafetyMonitor:
         return Stop(self._held[0], self._held[1], reason, self.rcm_error)
 
     def _jump(self, q: Vec) -> str | None:
-        """The reason of a jump stop if q moved too far since the last measurement."""
+        """The reason of a jump stop if q moved too far since the last measurement
+        (`kernel.jump`)."""
         if self._q_last is None:
             return None  # the first tick after reset
-        robot = self.kinematics.robot
-        dq = np.abs(pin.difference(robot.model, self._q_last, q))
         n = self._ticks_since
-        allowed = self._step_max if n == 1 else self._step_max * n
-        over = dq > allowed
-        if not over.any():
+        i, count = kernel.jump(self._JT, self._q_last, q, self._step_max, n, self._dq)
+        if i < 0:
             return None
-        i = int(np.argmax(np.where(over, dq / allowed, 0.0)))
-        more = int(over.sum()) - 1
+        robot = self.kinematics.robot
+        dq = self._dq
+        allowed = self._step_max[i] * n
+        more = count - 1
         return (
             f"measured q jumped: joint {robot.joint_names[i]!r} moved {dq[i]:.4g} in {n} "
             f"tick(s) of {self.dt:g} s, more than jump_factor {self.jump_factor:g} x its "
-            f"velocity limit {robot.velocity_limit[i]:g} /s allows ({allowed[i]:.4g})"
+            f"velocity limit {robot.velocity_limit[i]:g} /s allows ({allowed:.4g})"
             + (f"; {more} more joint(s) beyond their bound" if more else "")
         )
 
@@ -181,9 +183,9 @@ class SafetyMonitor:
                 return self._hold_last(NON_FINITE_INPUT)
             return Stop(self._held[0], self._held[1], self.latched, self.rcm_error)
         jump = self._jump(state.q)
-        self._q_last, self._lam_last = state.q.copy(), state.lam
+        self._q_last, self._lam_last = state.q, state.lam  # the state's own copy of q
         self._ticks_since = 1
-        rcm_error = rcm_error_norm(self.p_trocar, state.p_rcm)
+        rcm_error = kernel.rcm_error_norm(state.kb, state.lam, self.p_trocar)
         self.rcm_error = rcm_error
         if self.latched is not None:
             if self._held is None and jump is not None:  # never hold a glitched measurement

@@ -48,6 +48,7 @@ from enum import StrEnum
 import numpy as np
 from numpy.typing import NDArray
 
+from rcmctl.control import kernel
 from rcmctl.control.state import ControlState
 from rcmctl.errors import InvalidShape, InvalidValue
 
@@ -178,12 +179,31 @@ class LimitSet:
     def __len__(self) -> int:
         return len(self.limits)
 
-    def rows(self, state: ControlState) -> LimitRows:
-        parts = [lim.rows(state) for lim in self.limits]
-        if self._G.shape[1] != state.n or len(self._slices) != len(parts):
-            self._layout(parts, state.n)
+    @property
+    def laid_out_for(self) -> int:
+        """The n (nv + 1) the buffers are laid out for (0 before the first `rows`)."""
+        return int(self._G.shape[1]) if self._slices else 0
+
+    @property
+    def h_buffer(self) -> Vec:
+        """The stacked h (after the first `rows`): `rows(state, skip=k)` leaves the rows of
+        the first k limits as the caller wrote them here."""
+        return self._h
+
+    def rows(self, state: ControlState, skip: int = 0) -> LimitRows:
+        """The stacked rows at the state. `skip` > 0 (after a first full call) leaves the
+        first `skip` limits' parts as they are in the buffers: a caller that computes their
+        h itself (the controller's kernel, for the constant-G built-in limits) writes it
+        into `h_buffer` first."""
+        if skip and self._G.shape[1] == state.n and len(self._slices) == len(self.limits):
+            parts = [lim.rows(state) for lim in self.limits[skip:]]
+        else:
+            skip = 0
+            parts = [lim.rows(state) for lim in self.limits]
+            if self._G.shape[1] != state.n or len(self._slices) != len(parts):
+                self._layout(parts, state.n)
         changed = False
-        for i, (p, sl) in enumerate(zip(parts, self._slices, strict=True)):
+        for i, (p, sl) in enumerate(zip(parts, self._slices[skip:], strict=True), skip):
             if p.h.shape != self._shapes[i]:  # a limit's row count is fixed
                 raise InvalidShape(f"{self._names[i]} rows h", self._shapes[i], p.h.shape)
             if p.G is not self._part_G[i]:
@@ -236,6 +256,14 @@ def active_rows(
         return ()
     if Gx is None:
         Gx = rows.G @ xi_dot
-    hit = np.flatnonzero(Gx - rows.h >= -tol * (1.0 + np.abs(rows.h)))
-    # a padding row (G = 0) cannot be active: 0 <= h
-    return tuple(rows.labels[i] for i in hit if rows.G[i].any())
+    # a padding row (G = 0) cannot be active: 0 <= h (`kernel.active_rows`)
+    idx = np.empty(rows.size, dtype=np.int64)
+    k = kernel.active_rows(
+        np.ascontiguousarray(rows.G, dtype=float),
+        np.ascontiguousarray(rows.h, dtype=float),
+        np.ascontiguousarray(Gx, dtype=float),
+        float(tol),
+        idx,
+    )
+    labels = rows.labels
+    return tuple([labels[i] for i in idx[:k].tolist()])

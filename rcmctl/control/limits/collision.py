@@ -27,6 +27,7 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from rcmctl import _validate
+from rcmctl.control import kernel
 from rcmctl.control.limits.base import INACTIVE, Limit, LimitKind, LimitRows
 from rcmctl.control.state import ControlState
 from rcmctl.errors import InvalidValue, UrdfError
@@ -205,6 +206,8 @@ class CollisionChecker:
         self._near = np.zeros((len(self.geoms), len(self.obstacles)), dtype=bool)
         self._skip_margin = np.full(len(self.geoms), -1.0)  # per geometry, skipped pairs
         self._near_margin = np.full(len(self.geoms), -1.0)  # per geometry, kept pairs
+        self._dq = np.empty(robot.nv)
+        self._motion = np.empty(len(self.geoms))
         self._request = coal.DistanceRequest()
         self._result = coal.DistanceResult()
 
@@ -240,12 +243,15 @@ class CollisionChecker:
         of g's skipped pairs (>= broad_margin when computed): no skipped pair can have come
         within d_influence (conservative, no false skip). Otherwise it is recomputed.
         """
-        data = self.robot.data
         if self._q_broad is not None and self._cache_ok:
-            dq = pin.difference(self.robot.model, self._q_broad, state.q)
-            motion = self._levers @ np.abs(dq)
-            if np.all(motion < self._skip_margin):
+            motion = self._motion
+            reuse, _ = kernel.broad_motion(
+                state.model.JT, self._q_broad, state.q, self._levers, self._skip_margin,
+                self._near_margin, self._dq, motion,
+            )  # fmt: skip
+            if reuse:
                 return self._near, motion
+        data = state.pinocchio_data()
         centers = np.empty((len(self.geoms), 3))
         for j, ids, c in zip(self._joints, self._joint_geoms, self._geom_centers, strict=True):
             M = data.oMi[j]
@@ -258,6 +264,18 @@ class CollisionChecker:
         self._q_broad = state.q.copy()
         return self._near, np.zeros(len(self.geoms))
 
+    def idle(self, state: ControlState) -> bool:
+        """True when no pair can be within d_influence at the state without a narrow
+        phase (the cached broad phase holds and no geometry moved as far as its kept
+        pairs' margin): `distances` would return [] (one kernel call)."""
+        if self._q_broad is None or not self._cache_ok or not self.geoms or not self.obstacles:
+            return False
+        reuse, near = kernel.broad_motion(
+            state.model.JT, self._q_broad, state.q, self._levers, self._skip_margin,
+            self._near_margin, self._dq, self._motion,
+        )  # fmt: skip
+        return reuse and not near
+
     def distances(
         self, state: ControlState, all_pairs: bool = False, max_candidates: int | None = None
     ) -> list[Distance]:
@@ -266,10 +284,11 @@ class CollisionChecker:
         `max_candidates` caps the narrow phase to the pairs with the smallest bounding-
         sphere lower bounds (for a caller that keeps only the closest few pairs).
 
-        Reads joint placements and Jacobians from the state's pinocchio data (computed by
-        `ControlState`), so it costs no extra forward kinematics.
+        Reads joint placements and Jacobians from the state's pinocchio data
+        (`ControlState.pinocchio_data`: one forward-kinematics pass, only on a tick that
+        needs the narrow phase or a new broad phase).
         """
-        model, data = self.robot.model, self.robot.data
+        model = self.robot.model
         n = state.n
         out: list[Distance] = []
         if not self.geoms or not self.obstacles:
@@ -284,6 +303,7 @@ class CollisionChecker:
             rows = np.flatnonzero(motion >= self._near_margin)
             if not rows.size:
                 return out
+        data = state.pinocchio_data()
         if not all_pairs and (max_candidates is None or int(near[rows].sum()) > max_candidates):
             # the broad phase keeps a margin for its cache; the narrow phase only needs the
             # pairs whose current bounding sphere is within d_influence (below the cap, GJK
@@ -373,7 +393,11 @@ class CollisionLimit(Limit):
 
     def rows(self, state: ControlState) -> LimitRows:
         # narrow phase on the 2 max_pairs pairs with the smallest sphere bounds, keep max_pairs
-        ds = self.checker.distances(state, max_candidates=2 * self.max_pairs)[: self.max_pairs]
+        if self.checker.idle(state):
+            ds = []
+        else:
+            ds = self.checker.distances(state, max_candidates=2 * self.max_pairs)
+            ds = ds[: self.max_pairs]
         self.last_distances = ds
         if not ds:  # the common case far from every obstacle: constant (read-only) rows
             if self._idle is None or self._idle.G.shape[1] != state.n:

@@ -6,6 +6,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rcmctl import _validate
+from rcmctl.control import kernel
 from rcmctl.control.limits.base import Limit, LimitKind, LimitRows
 from rcmctl.control.state import ControlState
 
@@ -29,6 +30,6 @@ class InsertionLimit(Limit):
         self.labels = (f"{self.name}:lambda_max", f"{self.name}:lambda_min")
 
     def rows(self, state: ControlState) -> LimitRows:
-        k = self.gain / self.dt
-        h = np.array([k * (self.lambda_max - state.lam), k * (state.lam - self.lambda_min)])
-        return LimitRows(self._G, np.maximum(h, 0.0), self.labels)
+        h = np.empty(2)
+        kernel.insertion_h(state.lam, self.lambda_min, self.lambda_max, self.gain / self.dt, h, 0)
+        return LimitRows(self._G, h, self.labels)

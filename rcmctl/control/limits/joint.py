@@ -6,6 +6,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rcmctl import _validate
+from rcmctl.control import kernel
 from rcmctl.control.limits.base import Limit, LimitKind, LimitRows
 from rcmctl.control.state import ControlState
 from rcmctl.errors import InvalidValue
@@ -46,7 +47,7 @@ class JointPositionLimit(Limit):
         # rows as h = k (bound - sign q): upper bounds with +1, lower bounds with -1
         self._bound = np.concatenate([self.upper, -self.lower])
         self._sign = np.concatenate([np.ones(m), -np.ones(m)])
-        self._q_rows = np.concatenate([self.q_idx, self.q_idx])
+        self._q_rows = np.concatenate([self.q_idx, self.q_idx]).astype(np.int64)
         self._G = np.zeros((2 * m, robot.nv + 1))
         self._G[np.arange(m), finite] = 1.0
         self._G[m + np.arange(m), finite] = -1.0
@@ -57,5 +58,8 @@ class JointPositionLimit(Limit):
         )
 
     def rows(self, state: ControlState) -> LimitRows:
-        h = (self.gain / self.dt) * (self._bound - self._sign * state.q[self._q_rows])
-        return LimitRows(self._G, np.maximum(h, 0.0, out=h), self.labels)
+        h = np.empty(self._bound.shape[0])
+        kernel.joint_damper_h(
+            state.q, self._bound, self._sign, self._q_rows, self.gain / self.dt, h, 0
+        )
+        return LimitRows(self._G, h, self.labels)

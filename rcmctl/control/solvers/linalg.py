@@ -6,6 +6,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import lapack
 
+from rcmctl.control import kernel
 from rcmctl.kinematics.tolerances import GRAM_RANK_RTOL
 
 Vec = NDArray[np.float64]
@@ -28,31 +29,17 @@ def damped_pinv(
     Singular-value-dependent damping (Maciejewski & Klein): with A = U S V^T,
     A^# = V diag(s / (s^2 + mu^2)) U^T, mu^2 = damping^2 (1 - (s / threshold)^2) for
     s < threshold, 0 above; singular values below rank_tol * max(1, s_max) are dropped
-    (`GRAM_RANK_RTOL`: they come from eigenvalues of A A^T).
-    Computed from the symmetric eigen-decomposition A A^T = U S^2 U^T (`eigh`; m <= 7
-    rows: cheaper than an SVD), with V_r = A^T U_r / s_r and
-    A^# = A^T U diag(1 / (s^2 + mu^2)) U^T.
+    (`GRAM_RANK_RTOL`: they come from eigenvalues of A A^T). The arithmetic is the
+    control kernel's (`kernel.damped_pinv`, which `PinvSolver` runs); V_r is read off
+    its row-space projector V_r V_r^T.
     """
-    m = A.shape[0]
-    if m == 1:  # one row: closed form
-        a = A[0]
-        s2 = float(a @ a)
-        s_ = np.sqrt(s2)
-        if s_ <= rank_tol:
-            return np.zeros((A.shape[1], 1)), np.zeros((A.shape[1], 0))
-        mu2 = damping**2 * (1.0 - (s_ / threshold) ** 2) if s_ < threshold else 0.0
-        return (a / (s2 + mu2))[:, None], (a / s_)[:, None]
-    s2, U = eigh(A @ A.T)
-    AtU = A.T @ U
-    if s2[0] >= threshold**2 and s2[0] > rank_tol**2 * max(1.0, float(s2[-1])):
-        # full rank, every singular value above the threshold: no damping, nothing dropped
-        # (the general expressions below reduce to these)
-        return (AtU * (1.0 / s2)) @ U.T, AtU / np.sqrt(s2)
-    keep = s2 > rank_tol**2 * max(1.0, float(s2[-1]))
-    s2 = np.where(keep, s2, 0.0)
-    mu2 = damping**2 * np.maximum(1.0 - s2 / threshold**2, 0.0)  # 0 for s >= threshold
-    inv = keep / (s2 + mu2 + ~keep)
-    return (AtU * inv) @ U.T, AtU[:, keep] / np.sqrt(s2[keep])
+    A = np.ascontiguousarray(A, dtype=float)
+    m, n = A.shape
+    Ap = np.empty((n, m))
+    P = np.empty((n, n))
+    kernel.damped_pinv(A, float(damping), float(threshold), float(rank_tol), Ap, P, True)
+    w, W = eigh(P)
+    return Ap, W[:, w > 0.5]
 
 
 def null_basis(J: Vec, Z: Vec | None, n: int, rank_tol: float = GRAM_RANK_RTOL) -> Vec:

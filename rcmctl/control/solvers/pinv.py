@@ -7,10 +7,11 @@ import time
 import numpy as np
 from numpy.typing import NDArray
 
-from rcmctl.control.limits import LimitKind, active_rows
-from rcmctl.control.solvers.base import HierarchyProblem, Solution, Solver, level_residuals
-from rcmctl.control.solvers.linalg import damped_pinv
+from rcmctl.control import kernel
+from rcmctl.control.limits import LimitKind, LimitRows
+from rcmctl.control.solvers.base import HierarchyProblem, Solution, Solver
 from rcmctl.errors import InvalidValue
+from rcmctl.kinematics.tolerances import GRAM_RANK_RTOL
 
 Vec = NDArray[np.float64]
 
@@ -37,6 +38,8 @@ class PinvSolver(Solver):
     projection. pinv cannot hold the `box`, `general` and `collision` kinds (nor, in
     `"all"`, a row with h < 0, e.g. a collision row asking to move away): rows still
     violated are reported in `active_limits`.
+
+    The arithmetic is the control kernel's (`kernel.pinv_solve`, `kernel.damped_pinv`).
     """
 
     name = "pinv"
@@ -58,58 +61,54 @@ class PinvSolver(Solver):
         self._mask_kinds: tuple[LimitKind, ...] | None = None
         self._mask = np.zeros(0, dtype=int)  # indices of the velocity-kind rows
 
-    @staticmethod
-    def _scale(G: Vec, h: Vec, parts: list[Vec], scales: list[float], n: int) -> Vec:
-        """Priority-ordered scaling of the level contributions (see the class docstring)."""
-        xi = np.zeros(n)
-        for k, part in enumerate(parts):
-            gd = G @ part
-            room = np.maximum(h - G @ xi, 0.0)
-            over = gd > room
-            if np.any(over):
-                scales[k] = min(max(float(np.min(room[over] / gd[over])), 0.0), 1.0)
-            xi = xi + scales[k] * part
-        return xi
+    def scale_rows(self, rows: LimitRows) -> NDArray[np.int64]:
+        """Indices of the rows the levels are scaled to (see the class docstring)."""
+        if self.limit_mode == "none" or not rows.size:
+            return _NO_ROWS
+        if self.limit_mode == "all":
+            return np.flatnonzero(rows.h >= 0.0).astype(np.int64)
+        if rows.kinds is not self._mask_kinds:
+            sel = [i for i, k in enumerate(rows.kinds) if k is LimitKind.VELOCITY]
+            self._mask = np.array(sel, dtype=np.int64)
+            self._mask_kinds = rows.kinds
+        return self._mask
 
     def solve_problem(self, problem: HierarchyProblem) -> Solution:
         t0 = time.perf_counter()
         n = problem.n
-        last = len(problem.jacobians) - 1
-        xi = np.zeros(n)
-        N: Vec | None = None  # None: the identity (level 1 projects nothing)
-        parts = []
-        for k, (J, v) in enumerate(zip(problem.jacobians, problem.velocities, strict=True)):
-            A = J if N is None else J @ N
-            A_pinv, V = damped_pinv(A, self.damping, self.threshold)
-            dxi = A_pinv @ (v - J @ xi) if k else A_pinv @ v
-            xi = xi + dxi
-            parts.append(dxi)
-            if k < last:  # the last level's null space is not needed
-                N = (np.eye(n) if N is None else N) - V @ V.T
-        status = ["solved"] * len(parts)
+        Js = problem.jacobians
+        sizes = [J.shape[0] for J in Js]
+        lev = np.zeros(len(Js) + 1, dtype=np.int64)
+        np.cumsum(sizes, out=lev[1:])
+        J = np.ascontiguousarray(np.vstack(Js), dtype=float)
+        v = np.ascontiguousarray(np.concatenate(problem.velocities), dtype=float)
         rows = problem.limits
-        scales = [1.0] * len(parts)
-        Gx = rows.G @ xi if rows.size else None
-        if self.limit_mode != "none" and Gx is not None:
-            if rows.kinds is not self._mask_kinds:
-                if self.limit_mode == "velocity":
-                    sel = [i for i, k in enumerate(rows.kinds) if k is LimitKind.VELOCITY]
-                    self._mask = np.array(sel, dtype=int)
-                self._mask_kinds = rows.kinds
-            sel = self._mask if self.limit_mode == "velocity" else rows.h >= 0.0
-            h = rows.h[sel]
-            if np.any(Gx[sel] > h):  # only then scale (the unscaled result is the common case)
-                xi = self._scale(rows.G[sel], h, parts, scales, n)
-                Gx = rows.G @ xi
-        if not np.isfinite(xi.sum()):
-            xi = np.zeros(n)
-            Gx = None if Gx is None else np.zeros(rows.size)
-            status = ["failed"] * len(status)
+        G = rows.G if rows.size else np.zeros((0, n))
+        h = rows.h if rows.size else np.zeros(0)
+        xi, res, scales, active = (
+            np.empty(n), np.empty(len(Js)), np.empty(len(Js)), np.empty(h.shape[0], np.int64)
+        )  # fmt: skip
+        nact, flags = kernel.pinv_solve(
+            J, v, lev, np.ascontiguousarray(G, dtype=float), np.ascontiguousarray(h, dtype=float),
+            self.scale_rows(rows), self.damping, self.threshold, GRAM_RANK_RTOL, ACTIVE_TOL,
+            xi, res, scales, active,
+        )  # fmt: skip
+        return self.solution(rows, xi, res, scales, active, nact, flags, time.perf_counter() - t0)
+
+    @staticmethod
+    def solution(rows, xi, res, scales, active, nact, flags, solve_time) -> Solution:
+        """The `Solution` of a `kernel.pinv_solve` call."""
+        status = ("failed",) if flags & kernel.F_FAILED else ("solved",)
+        labels = rows.labels
         return Solution(
             xi,
-            level_residuals(problem, xi),
-            active_rows(rows, xi, Gx),
-            tuple(status),
-            time.perf_counter() - t0,
-            tuple(scales),
+            tuple(res.tolist()),
+            tuple([labels[i] for i in active[:nact].tolist()]) if nact else (),
+            status * res.shape[0],
+            solve_time,
+            tuple(scales.tolist()),
         )
+
+
+ACTIVE_TOL = 1e-6  # `limits.active_rows`' default tolerance
+_NO_ROWS = np.zeros(0, dtype=np.int64)

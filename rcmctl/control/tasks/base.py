@@ -18,7 +18,6 @@ K must satisfy K dt <= 1 at the controller's dt.
 
 from __future__ import annotations
 
-import math
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 
@@ -26,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rcmctl import _validate
+from rcmctl.control import kernel
 from rcmctl.control.state import ControlState
 from rcmctl.errors import InvalidValue
 
@@ -58,15 +58,62 @@ class Task(ABC):
     def jacobian(self, state: ControlState) -> Vec: ...
 
     def velocity(self, state: ControlState) -> Vec:
-        """v = K e + v_ff, scaled down to ||v|| <= max_speed when a saturation is set."""
-        v = self.gain * self.error(state)
-        if self.feedforward is not None:
-            v = v + self.feedforward
-        if self.max_speed is not None:
-            norm = math.sqrt(float(v @ v))
-            if norm > self.max_speed:
-                v *= self.max_speed / norm
+        """v = K e + v_ff, scaled down to ||v|| <= max_speed when a saturation is set
+        (`kernel.task_velocity`)."""
+        e = np.ascontiguousarray(self.error(state), dtype=float)
+        ff = self.feedforward
+        v = np.empty(e.shape[0])
+        kernel.task_velocity(
+            e,
+            float(self.gain),
+            e if ff is None else np.ascontiguousarray(ff, dtype=float),
+            ff is not None,
+            0.0 if self.max_speed is None else float(self.max_speed),
+            v,
+        )
         return v
+
+
+class KernelTask(Task):
+    """A built-in task whose rows come from the control kernel (`kernel.task_rows`):
+    subclasses say which task (`code`) and fill its parameters (`_params`)."""
+
+    code = -1
+
+    def _params(self, state: ControlState) -> tuple:
+        """(P, R_ref, q_ref, v_ff, ff) for `kernel.task_rows`."""
+        raise NotImplementedError
+
+    def rows(self, state: ControlState) -> tuple[Vec, Vec, Vec]:
+        """(J, e, v) of the task at the state, unweighted."""
+        P, R_ref, q_ref, v_ff, ff = self._params(state)
+        m = kernel.TASK_ROWS[self.code]
+        if m < 0:
+            m = state.nv
+        J = np.empty((m, state.n))
+        e = np.empty(max(m, 3))
+        v = np.empty(m)
+        model = state.model
+        kernel.task_rows(
+            self.code, state.kb, model.JT, state.q, state.lam, P, R_ref,
+            state.q if q_ref is None else q_ref,
+            model.zeros_nv if v_ff is None else v_ff,
+            _ZERO3 if ff is None else ff,
+            J, v, 0, 1.0, e,
+        )  # fmt: skip
+        return J, e[:m], v
+
+    def error(self, state: ControlState) -> Vec:
+        return self.rows(state)[1]
+
+    def jacobian(self, state: ControlState) -> Vec:
+        return self.rows(state)[0]
+
+    def velocity(self, state: ControlState) -> Vec:
+        return self.rows(state)[2]
+
+
+_ZERO3 = np.zeros(3)
 
 
 Level = Sequence[Task]

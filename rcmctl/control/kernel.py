@@ -1,0 +1,864 @@
+"""The control tick's numbers, compiled: kinematics, task rows, limit rows, the pinv solve.
+
+One implementation of each equation of the tick: the built-in tasks (`RcmTask`,
+`OrientationTask`, `InsertionTask`, `PostureTask`), the built-in limits
+(`JointPositionLimit`, `VelocityLimit`, `InsertionLimit`), `ControlState`'s kinematics
+and `PinvSolver` are Python objects of the public protocol whose numbers come from the
+functions below; the controller's tick calls the fused entries (`build_rows`,
+`limit_h`, `pinv_solve`) once each instead of one Python call per object. User tasks
+and limits run in Python on top (their rows are appended to the kernel's).
+
+The functions are numba-compiled (`rcmctl.control._jit`: cached per user) or, without
+numba or with RCMCTL_NO_JIT=1, the same functions run as plain Python (much slower;
+tested lockstep against the compiled path).
+
+The robot is data: `pack_robot` packs the pinocchio model's joint table (type, parent,
+q and v index, placement, axis; revolute, prismatic and continuous joints) and the two
+scope frames into float arrays, so one compiled kernel serves every robot.
+
+Layouts (row-major flat blocks):
+
+    kinematics buffer kb (`kin_size(nv)`):
+        p_ee (3) | p_cam (3) | R_base (9) | R_cam (9) | J_p_ee (3 x nv) | J_p_cam (3 x nv)
+        | J_omega (3 x nv) | oMi (12 per joint: R 9, p 3) | z (3 per joint: world axis)
+    joint table JT (nv, 19): type (0 revolute, 1 prismatic, 2 continuous), parent joint,
+        idx_q, idx_v, placement R (9), placement p (3), axis (3)
+    frames FR (2, 13): scope_base, scope_camera: parent joint, placement R (9), p (3)
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rcmctl.control._jit import njit
+
+Vec = NDArray[np.float64]
+
+# kinematics buffer offsets
+P_EE, P_CAM, R_BASE, R_CAM, J_START = 0, 3, 6, 15, 24
+# joint types
+REVOLUTE, PRISMATIC, CONTINUOUS = 0.0, 1.0, 2.0
+# task codes of a level program (`build_rows`)
+T_RCM, T_ORIENT, T_AXIS, T_INSERT, T_POSTURE = 0, 1, 2, 3, 4
+TASK_ROWS = (3, 3, 2, 1, -1)  # rows per task (posture: nv)
+# parameter vector P of `build_rows`
+(
+    PR_PT0,
+    PR_PT1,
+    PR_PT2,
+    PR_KRCM,
+    PR_WRCM,
+    PR_KORI,
+    PR_MAXW,
+    PR_KAXIS,
+    PR_KINS,
+    PR_LREF,
+    PR_LFF,
+    PR_KPOST,
+    PR_ORI_FF,
+    PR_POST_FF,
+    PR_RCM_MAX,
+    PR_INS_MAX,
+    PR_POST_MAX,
+) = range(17)
+N_PARAMS = 17
+EPS = float(np.finfo(float).eps)
+PREC2 = EPS ** (1.0 / 3.0)  # pinocchio TaylorSeriesExpansion<double>::precision<2>()
+PREC3 = EPS ** (1.0 / 4.0)  # precision<3>()
+# pinv_solve flags
+F_FAILED = 1
+
+
+def kin_size(nv: int) -> int:
+    """Length of the kinematics buffer of a robot with nv (1-DoF) joints."""
+    return J_START + 9 * nv + 15 * (nv + 1)
+
+
+def pack_robot(model, frame_base: int, frame_camera: int) -> tuple[Vec, Vec]:
+    """(JT, FR): the joint table and the scope frames of a pinocchio model (see the module
+    docstring); every joint must be revolute, prismatic or continuous (`Robot` checks)."""
+    from rcmctl.kinematics.robot import _CONTINUOUS, _PRISMATIC, _REVOLUTE
+    from rcmctl.kinematics.symbolic import _joint_axis
+
+    nj = model.njoints
+    JT = np.zeros((nj - 1, 19))
+    for j in range(1, nj):
+        jm = model.joints[j]
+        kind = jm.shortname()
+        ang, lin = _joint_axis(jm, model.nq)
+        if kind in _PRISMATIC:
+            typ, axis = PRISMATIC, lin
+        elif kind in _CONTINUOUS:
+            typ, axis = CONTINUOUS, ang
+        elif kind in _REVOLUTE:
+            typ, axis = REVOLUTE, ang
+        else:  # pragma: no cover - Robot rejects other joints
+            raise ValueError(f"unsupported joint {kind}")
+        M = model.jointPlacements[j]
+        JT[j - 1, 0] = typ
+        JT[j - 1, 1] = model.parents[j]
+        JT[j - 1, 2] = jm.idx_q
+        JT[j - 1, 3] = jm.idx_v
+        JT[j - 1, 4:13] = np.asarray(M.rotation).reshape(9)
+        JT[j - 1, 13:16] = M.translation
+        JT[j - 1, 16:19] = axis
+    FR = np.zeros((2, 13))
+    for r, fid in enumerate((frame_base, frame_camera)):
+        f = model.frames[fid]
+        FR[r, 0] = f.parentJoint
+        FR[r, 1:10] = np.asarray(f.placement.rotation).reshape(9)
+        FR[r, 10:13] = f.placement.translation
+    return JT, FR
+
+
+# ---------------------------------------------------------------------------------------
+# kinematics
+# ---------------------------------------------------------------------------------------
+@njit
+def fk(q, JT, FR, kb):
+    """Forward kinematics and the LOCAL_WORLD_ALIGNED Jacobians of the scope frames into kb.
+
+    oMi[j] = oMi[parent] * placement_j * M_j(q): revolute R = c I + s [a]x + (1 - c) a a^T
+    (c, s = cos q, sin q; a continuous joint stores (c, s) in q), prismatic p = a q.
+    Jacobian column of a revolute joint at point p: [z x (p - o_j); z], prismatic [z; 0]
+    (z: the joint axis in world). J_omega: the shaft's (scope_base's) angular rows."""
+    nv = JT.shape[0]
+    nj = nv + 1
+    OM = J_START + 9 * nv
+    OZ = OM + 12 * nj
+    for a in range(12):
+        kb[OM + a] = 0.0
+    kb[OM] = 1.0
+    kb[OM + 4] = 1.0
+    kb[OM + 8] = 1.0
+    RJ = np.empty(9)
+    RL = np.empty(9)
+    for j in range(1, nj):
+        r = j - 1
+        typ = JT[r, 0]
+        par = int(JT[r, 1])
+        iq = int(JT[r, 2])
+        a0, a1, a2 = JT[r, 16], JT[r, 17], JT[r, 18]
+        l0, l1, l2 = JT[r, 13], JT[r, 14], JT[r, 15]
+        if typ == PRISMATIC:
+            for a in range(9):
+                RL[a] = JT[r, 4 + a]
+            d0, d1, d2 = a0 * q[iq], a1 * q[iq], a2 * q[iq]
+            l0 = l0 + JT[r, 4] * d0 + JT[r, 5] * d1 + JT[r, 6] * d2
+            l1 = l1 + JT[r, 7] * d0 + JT[r, 8] * d1 + JT[r, 9] * d2
+            l2 = l2 + JT[r, 10] * d0 + JT[r, 11] * d1 + JT[r, 12] * d2
+        else:
+            if typ == CONTINUOUS:
+                c, s = q[iq], q[iq + 1]
+            else:
+                c, s = math.cos(q[iq]), math.sin(q[iq])
+            omc = 1.0 - c
+            RJ[0] = c + omc * a0 * a0
+            RJ[1] = -s * a2 + omc * a0 * a1
+            RJ[2] = s * a1 + omc * a0 * a2
+            RJ[3] = s * a2 + omc * a1 * a0
+            RJ[4] = c + omc * a1 * a1
+            RJ[5] = -s * a0 + omc * a1 * a2
+            RJ[6] = -s * a1 + omc * a2 * a0
+            RJ[7] = s * a0 + omc * a2 * a1
+            RJ[8] = c + omc * a2 * a2
+            for a in range(3):
+                for b in range(3):
+                    RL[3 * a + b] = (
+                        JT[r, 4 + 3 * a] * RJ[b]
+                        + JT[r, 5 + 3 * a] * RJ[3 + b]
+                        + JT[r, 6 + 3 * a] * RJ[6 + b]
+                    )
+        p9 = OM + 12 * par
+        c9 = OM + 12 * j
+        for a in range(3):
+            r0, r1, r2 = kb[p9 + 3 * a], kb[p9 + 3 * a + 1], kb[p9 + 3 * a + 2]
+            kb[c9 + 9 + a] = kb[p9 + 9 + a] + r0 * l0 + r1 * l1 + r2 * l2
+            for b in range(3):
+                kb[c9 + 3 * a + b] = r0 * RL[b] + r1 * RL[3 + b] + r2 * RL[6 + b]
+        for a in range(3):
+            kb[OZ + 3 * j + a] = (
+                kb[c9 + 3 * a] * a0 + kb[c9 + 3 * a + 1] * a1 + kb[c9 + 3 * a + 2] * a2
+            )
+    # scope frames: oMf = oMi[parent] * placement
+    for f in range(2):
+        pj = OM + 12 * int(FR[f, 0])
+        op = P_EE if f == 0 else P_CAM
+        oR = R_BASE if f == 0 else R_CAM
+        for a in range(3):
+            s = kb[pj + 9 + a]
+            for k in range(3):
+                s += kb[pj + 3 * a + k] * FR[f, 10 + k]
+            kb[op + a] = s
+            for b in range(3):
+                s = 0.0
+                for k in range(3):
+                    s += kb[pj + 3 * a + k] * FR[f, 1 + 3 * k + b]
+                kb[oR + 3 * a + b] = s
+    # Jacobians
+    OJE = J_START
+    OJC = J_START + 3 * nv
+    OJW = J_START + 6 * nv
+    for a in range(9 * nv):
+        kb[J_START + a] = 0.0
+    for f in range(2):
+        j = int(FR[f, 0])
+        oJ = OJE if f == 0 else OJC
+        opf = P_EE if f == 0 else P_CAM
+        while j > 0:
+            r = j - 1
+            iv = int(JT[r, 3])
+            oz = OZ + 3 * j
+            oo = OM + 12 * j + 9
+            if JT[r, 0] == PRISMATIC:
+                for a in range(3):
+                    kb[oJ + a * nv + iv] = kb[oz + a]
+            else:
+                if f == 0:
+                    for a in range(3):
+                        kb[OJW + a * nv + iv] = kb[oz + a]
+                d0 = kb[opf] - kb[oo]
+                d1 = kb[opf + 1] - kb[oo + 1]
+                d2 = kb[opf + 2] - kb[oo + 2]
+                kb[oJ + iv] = kb[oz + 1] * d2 - kb[oz + 2] * d1
+                kb[oJ + nv + iv] = kb[oz + 2] * d0 - kb[oz] * d2
+                kb[oJ + 2 * nv + iv] = kb[oz] * d1 - kb[oz + 1] * d0
+            j = int(JT[r, 1])
+
+
+@njit
+def rcm_error_norm(kb, lam, p_trocar):
+    """||p_trocar - p_rcm||, p_rcm = p_ee + lam (p_cam - p_ee)."""
+    s = 0.0
+    for a in range(3):
+        e = p_trocar[a] - (kb[P_EE + a] + lam * (kb[P_CAM + a] - kb[P_EE + a]))
+        s += e * e
+    return math.sqrt(s)
+
+
+@njit
+def difference(JT, q0, q1, out):
+    """q1 (-) q0 on the tangent space (pinocchio.difference) into out (nv,)."""
+    for r in range(JT.shape[0]):
+        iq = int(JT[r, 2])
+        iv = int(JT[r, 3])
+        if JT[r, 0] == CONTINUOUS:
+            c0, s0 = q0[iq], q0[iq + 1]
+            c1, s1 = q1[iq], q1[iq + 1]
+            out[iv] = math.atan2(c0 * s1 - s0 * c1, c0 * c1 + s0 * s1)
+        else:
+            out[iv] = q1[iq] - q0[iq]
+
+
+@njit
+def integrate(JT, q, v, dt, out):
+    """q (+) v dt (pinocchio.integrate of the step v dt) into out (nq,)."""
+    for r in range(JT.shape[0]):
+        iq = int(JT[r, 2])
+        iv = int(JT[r, 3])
+        w = v[iv] * dt
+        if JT[r, 0] == CONTINUOUS:
+            c, s = q[iq], q[iq + 1]
+            cw, sw = math.cos(w), math.sin(w)
+            c1 = cw * c - sw * s
+            s1 = sw * c + cw * s
+            f = (3.0 - (c1 * c1 + s1 * s1)) / 2.0
+            out[iq] = c1 * f
+            out[iq + 1] = s1 * f
+        else:
+            out[iq] = q[iq] + w
+
+
+@njit
+def jump(JT, q_last, q, step_max, n_ticks, dq):
+    """Safety rule 2: (index of the joint furthest beyond its bound or -1, number of joints
+    beyond); dq (nv,) receives |q (-) q_last|, the bound is step_max n_ticks."""
+    difference(JT, q_last, q, dq)
+    worst = -1
+    ratio = 0.0
+    count = 0
+    for i in range(dq.shape[0]):
+        dq[i] = abs(dq[i])
+        allowed = step_max[i] if n_ticks == 1 else step_max[i] * n_ticks
+        if dq[i] > allowed:
+            count += 1
+            if dq[i] / allowed > ratio:
+                ratio = dq[i] / allowed
+                worst = i
+    return worst, count
+
+
+@njit
+def broad_motion(JT, q_broad, q, levers, skip_margin, near_margin, dq, motion):
+    """The collision broad phase's reuse test (`CollisionChecker._broad_phase`): motion_g
+    = sum_i levers[g, i] |(q (-) q_broad)_i| into motion; returns (every geometry moved
+    less than its skipped pairs' margin: the broad phase still holds, some geometry moved
+    at least its kept pairs' margin: the narrow phase has work)."""
+    difference(JT, q_broad, q, dq)
+    reuse = True
+    near = False
+    for g in range(levers.shape[0]):
+        s = 0.0
+        for i in range(dq.shape[0]):
+            s += levers[g, i] * abs(dq[i])
+        motion[g] = s
+        if not (s < skip_margin[g]):
+            reuse = False
+        if s >= near_margin[g]:
+            near = True
+    return reuse, near
+
+
+# ---------------------------------------------------------------------------------------
+# rotations (pinocchio's log3 / Jlog3, with their Taylor and singular branches)
+# ---------------------------------------------------------------------------------------
+@njit
+def _theta_axis(i0, val, Rn, axis):
+    i1 = (i0 + 1) % 3
+    i2 = (i0 + 2) % 3
+    s = math.sqrt(val + EPS + EPS * EPS) * (1.0 if Rn[i2, i1] >= Rn[i1, i2] else -1.0)
+    axis[i0] = s / 2.0
+    axis[i1] = 1.0 / (2.0 * s) * (Rn[i1, i0] + Rn[i0, i1])
+    axis[i2] = 1.0 / (2.0 * s) * (Rn[i2, i0] + Rn[i0, i2])
+    w = 1.0 / (2.0 * s) * (Rn[i2, i1] - Rn[i1, i2])
+    nrm = math.sqrt(axis[0] * axis[0] + axis[1] * axis[1] + axis[2] * axis[2])
+    angle = 2.0 * math.atan2(nrm, w)
+    for k in range(3):
+        axis[k] /= nrm
+    return angle
+
+
+@njit
+def log3(R, out):
+    """pinocchio::log3 of the 3 x 3 R: the rotation vector into out (3,); returns theta."""
+    Rn = np.empty((3, 3))
+    c0 = math.sqrt(R[0, 0] ** 2 + R[1, 0] ** 2 + R[2, 0] ** 2)
+    c1 = math.sqrt(R[0, 1] ** 2 + R[1, 1] ** 2 + R[2, 1] ** 2)
+    for a in range(3):
+        Rn[a, 0] = R[a, 0] / c0
+        Rn[a, 1] = R[a, 1] / c1
+    Rn[0, 2] = Rn[1, 0] * Rn[2, 1] - Rn[2, 0] * Rn[1, 1]
+    Rn[1, 2] = Rn[2, 0] * Rn[0, 1] - Rn[0, 0] * Rn[2, 1]
+    Rn[2, 2] = Rn[0, 0] * Rn[1, 1] - Rn[1, 0] * Rn[0, 1]
+    x0 = Rn[1, 1] * Rn[2, 2] - Rn[2, 1] * Rn[1, 2]
+    x1 = Rn[2, 1] * Rn[0, 2] - Rn[0, 1] * Rn[2, 2]
+    x2 = Rn[0, 1] * Rn[1, 2] - Rn[1, 1] * Rn[0, 2]
+    Rn[0, 0], Rn[1, 0], Rn[2, 0] = x0, x1, x2
+    tr = Rn[0, 0] + Rn[1, 1] + Rn[2, 2]
+    cos_v = (tr - 1.0) / 2.0
+    w0 = 0.5 * (Rn[2, 1] - Rn[1, 2])
+    w1 = 0.5 * (Rn[0, 2] - Rn[2, 0])
+    w2 = 0.5 * (Rn[1, 0] - Rn[0, 1])
+    if cos_v >= -1.0 + PREC2:
+        acos_exp = math.sqrt(2.0 * (1.0 - cos_v) + EPS * EPS)
+        if tr <= 3.0 - PREC2:
+            theta = math.acos(cos_v) if tr >= -1.0 + PREC2 else math.pi - acos_exp
+        else:
+            theta = acos_exp
+        n2 = w0 * w0 + w1 * w1 + w2 * w2
+        t = theta / math.sin(theta) if theta >= PREC2 else 1.0 + n2 / 6.0 + n2 * n2 * 3.0 / 40.0
+        out[0] = t * w0
+        out[1] = t * w1
+        out[2] = t * w2
+        return theta
+    # theta near pi: the axis from the largest diagonal entry
+    v0 = 2.0 * Rn[0, 0] - tr + 1.0
+    v1 = 2.0 * Rn[1, 1] - tr + 1.0
+    v2 = 2.0 * Rn[2, 2] - tr + 1.0
+    if v0 >= v1:
+        i0 = 0 if v0 >= v2 else 2
+    else:
+        i0 = 1 if v1 >= v2 else 2
+    val = v0 if i0 == 0 else (v1 if i0 == 1 else v2)
+    axis = np.empty(3)
+    theta = _theta_axis(i0, val, Rn, axis)
+    for k in range(3):
+        out[k] = theta * axis[k]
+    return theta
+
+
+@njit
+def jlog3(theta, w, Jl):
+    """pinocchio::Jlog3(theta, log) into Jl (3, 3)."""
+    st, ct = math.sin(theta), math.cos(theta)
+    st_1mct = st / (1.0 - ct)
+    if theta < PREC3:
+        alpha = 1.0 / 12.0 + theta * theta / 720.0
+        diag = 0.5 * (2.0 - theta * theta / 6.0)
+    else:
+        alpha = 1.0 / (theta * theta) - st_1mct / (2.0 * theta)
+        diag = 0.5 * (theta * st_1mct)
+    for i in range(3):
+        for j in range(3):
+            Jl[i, j] = alpha * w[i] * w[j]
+        Jl[i, i] += diag
+    Jl[0, 1] -= 0.5 * w[2]
+    Jl[0, 2] += 0.5 * w[1]
+    Jl[1, 0] += 0.5 * w[2]
+    Jl[1, 2] -= 0.5 * w[0]
+    Jl[2, 0] -= 0.5 * w[1]
+    Jl[2, 1] += 0.5 * w[0]
+
+
+@njit
+def _E(R_des, kb, E):
+    """E = R_des R_cam^T."""
+    for a in range(3):
+        for b in range(3):
+            E[a, b] = (
+                R_des[a, 0] * kb[R_CAM + 3 * b]
+                + R_des[a, 1] * kb[R_CAM + 3 * b + 1]
+                + R_des[a, 2] * kb[R_CAM + 3 * b + 2]
+            )
+
+
+@njit
+def orientation_error(kb, R_des, axis_only):
+    """The controller's orientation error [rad]: ||log(R_des R_cam^T)||, or (axis_only)
+    atan2(||a x a_des||, a . a_des) of the optical axes (`kinematics.rotation`)."""
+    if axis_only:
+        a0, a1, a2 = kb[R_CAM + 2], kb[R_CAM + 5], kb[R_CAM + 8]
+        b0, b1, b2 = R_des[0, 2], R_des[1, 2], R_des[2, 2]
+        c0, c1, c2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+        return math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), a0 * b0 + a1 * b1 + a2 * b2)
+    E = np.empty((3, 3))
+    _E(R_des, kb, E)
+    w = np.empty(3)
+    log3(E, w)
+    return math.sqrt(w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+
+
+# ---------------------------------------------------------------------------------------
+# task rows: J (m, nv + 1), error e (m,) and v = sat(K e + v_ff) (m,), written at row r0
+# ---------------------------------------------------------------------------------------
+@njit
+def _velocity(e, gain, ff, use_ff, max_speed, v, r0, m, w):
+    """v[r0:r0+m] = w sat(gain e + ff, max_speed) (max_speed <= 0: no saturation)."""
+    s = 0.0
+    for i in range(m):
+        x = gain * e[i]
+        if use_ff:
+            x = x + ff[i]
+        v[r0 + i] = x
+        s += x * x
+    if max_speed > 0.0:
+        nrm = math.sqrt(s)
+        if nrm > max_speed:
+            f = max_speed / nrm
+            for i in range(m):
+                v[r0 + i] *= f
+    if w != 1.0:
+        for i in range(m):
+            v[r0 + i] *= w
+
+
+@njit
+def task_velocity(e, gain, ff, use_ff, max_speed, v):
+    """v = sat(gain e + ff, max_speed) (`Task.velocity`; max_speed <= 0: none)."""
+    _velocity(e, gain, ff, use_ff, max_speed, v, 0, e.shape[0], 1.0)
+
+
+@njit
+def task_rows(code, kb, JT, q, lam, P, R_ref, q_ref, v_ff, omega_ff, J, v, r0, w, e):
+    """One built-in task's rows at row r0 of (J, v), scaled by w; its unweighted error into
+    e (m,). Returns m. See the task classes for the equations."""
+    nv = JT.shape[0]
+    n = nv + 1
+    OJE = J_START
+    OJC = J_START + 3 * nv
+    OJW = J_START + 6 * nv
+    if code == T_RCM:  # e = p_trocar - p_rcm, J = [(1 - lam) J_p_ee + lam J_p_cam, p_cam - p_ee]
+        for a in range(3):
+            d = kb[P_CAM + a] - kb[P_EE + a]
+            e[a] = P[PR_PT0 + a] - (kb[P_EE + a] + lam * d)
+            for k in range(nv):
+                J[r0 + a, k] = w * ((1.0 - lam) * kb[OJE + a * nv + k] + lam * kb[OJC + a * nv + k])
+            J[r0 + a, nv] = w * d
+        _velocity(e, P[PR_KRCM], omega_ff, False, P[PR_RCM_MAX], v, r0, 3, w)
+        return 3
+    if code == T_ORIENT:  # e = log(R_ref R_cam^T), J = Jlog3 [J_omega, 0]
+        E = np.empty((3, 3))
+        _E(R_ref, kb, E)
+        theta = log3(E, e)
+        Jl = np.empty((3, 3))
+        jlog3(theta, e, Jl)
+        for a in range(3):
+            for k in range(nv):
+                J[r0 + a, k] = w * (
+                    Jl[a, 0] * kb[OJW + k]
+                    + Jl[a, 1] * kb[OJW + nv + k]
+                    + Jl[a, 2] * kb[OJW + 2 * nv + k]
+                )
+            J[r0 + a, nv] = 0.0
+        _velocity(e, P[PR_KORI], omega_ff, P[PR_ORI_FF] != 0.0, P[PR_MAXW], v, r0, 3, w)
+        return 3
+    if code == T_AXIS:  # e = T^T (a x a_des), J = -T^T [a_des]x [a]x [J_omega, 0]
+        a0, a1, a2 = kb[R_CAM + 2], kb[R_CAM + 5], kb[R_CAM + 8]
+        b0, b1, b2 = R_ref[0, 2], R_ref[1, 2], R_ref[2, 2]
+        c0, c1, c2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+        # [a_des]x [a]x = a a_des^T - (a_des . a) I
+        dot = a0 * b0 + a1 * b1 + a2 * b2
+        A = np.empty((3, 3))
+        av = (a0, a1, a2)
+        bv = (b0, b1, b2)
+        for i in range(3):
+            for j in range(3):
+                A[i, j] = av[i] * bv[j] - (dot if i == j else 0.0)
+        for r in range(2):
+            e[r] = R_ref[0, r] * c0 + R_ref[1, r] * c1 + R_ref[2, r] * c2
+            m0 = -(R_ref[0, r] * A[0, 0] + R_ref[1, r] * A[1, 0] + R_ref[2, r] * A[2, 0])
+            m1 = -(R_ref[0, r] * A[0, 1] + R_ref[1, r] * A[1, 1] + R_ref[2, r] * A[2, 1])
+            m2 = -(R_ref[0, r] * A[0, 2] + R_ref[1, r] * A[1, 2] + R_ref[2, r] * A[2, 2])
+            for k in range(nv):
+                J[r0 + r, k] = w * (
+                    m0 * kb[OJW + k] + m1 * kb[OJW + nv + k] + m2 * kb[OJW + 2 * nv + k]
+                )
+            J[r0 + r, nv] = 0.0
+        _velocity(e, P[PR_KAXIS], omega_ff, P[PR_ORI_FF] != 0.0, P[PR_MAXW], v, r0, 2, w)
+        return 2
+    if code == T_INSERT:  # e = lambda_ref - lambda, J = [0 .. 0, 1]
+        e[0] = P[PR_LREF] - lam
+        for k in range(n):
+            J[r0, k] = 0.0
+        J[r0, nv] = w
+        x = P[PR_KINS] * e[0] + P[PR_LFF]
+        mx = P[PR_INS_MAX]
+        if mx > 0.0 and abs(x) > mx:
+            x *= mx / abs(x)
+        v[r0] = w * x if w != 1.0 else x
+        return 1
+    # posture: e = q_ref (-) q, J = [I, 0]
+    difference(JT, q, q_ref, e)
+    for i in range(nv):
+        for k in range(n):
+            J[r0 + i, k] = 0.0
+        J[r0 + i, i] = w
+    _velocity(e, P[PR_KPOST], v_ff, P[PR_POST_FF] != 0.0, P[PR_POST_MAX], v, r0, nv, w)
+    return nv
+
+
+@njit
+def build_rows(prog, kb, JT, q, lam, P, R_ref, q_ref, v_ff, omega_ff, J, v, lev):
+    """Every built-in task's rows of a level program into (J, v): prog (k, 3) holds
+    (level, task code, weighted) per task, in level order; a task of a level with
+    several tasks has its rows scaled by its weight (the RCM's P[PR_WRCM], 1 for the
+    others), as `tasks.stack` does. lev (levels + 1) receives the row offsets."""
+    nv = JT.shape[0]
+    e = np.empty(max(nv, 3))
+    r = 0
+    cur = -1
+    for t in range(prog.shape[0]):
+        level = prog[t, 0]
+        while cur < level:
+            cur += 1
+            lev[cur] = r
+        code = prog[t, 1]
+        w = 1.0
+        if prog[t, 2] != 0 and code == T_RCM:
+            w = P[PR_WRCM]
+        r += task_rows(code, kb, JT, q, lam, P, R_ref, q_ref, v_ff, omega_ff, J, v, r, w, e)
+    lev[cur + 1] = r
+    return r
+
+
+# ---------------------------------------------------------------------------------------
+# limit right-hand sides (the rows G are constant)
+# ---------------------------------------------------------------------------------------
+@njit
+def joint_damper_h(q, bound, sign, q_rows, k, h, r0):
+    """h = max(k (bound - sign q[q_rows]), 0) at rows r0.. (JointPositionLimit)."""
+    for i in range(bound.shape[0]):
+        x = k * (bound[i] - sign[i] * q[q_rows[i]])
+        h[r0 + i] = x if x > 0.0 else 0.0
+
+
+@njit
+def insertion_h(lam, lam_min, lam_max, k, h, r0):
+    """[max(k (lambda_max - lam), 0), max(k (lam - lambda_min), 0)] at rows r0, r0 + 1."""
+    x = k * (lam_max - lam)
+    y = k * (lam - lam_min)
+    h[r0] = x if x > 0.0 else 0.0
+    h[r0 + 1] = y if y > 0.0 else 0.0
+
+
+@njit
+def limit_h(q, lam, bound, sign, q_rows, kj, vmax, lam_min, lam_max, ki, h):
+    """The built-in limits' h in the controller's order: joint position dampers (2 m),
+    joint and lambda velocity (2 (nv + 1): vmax, then vmax), insertion range (2)."""
+    m = bound.shape[0]
+    joint_damper_h(q, bound, sign, q_rows, kj, h, 0)
+    n = vmax.shape[0]
+    for i in range(n):
+        h[m + i] = vmax[i]
+        h[m + n + i] = vmax[i]
+    insertion_h(lam, lam_min, lam_max, ki, h, m + 2 * n)
+    return m + 2 * n + 2
+
+
+# ---------------------------------------------------------------------------------------
+# the pinv solve
+# ---------------------------------------------------------------------------------------
+@njit
+def _cholesky(M, L, shift):
+    """L L^T = M - shift I (lower L); False if a pivot is not positive."""
+    m = M.shape[0]
+    for j in range(m):
+        s = M[j, j] - shift
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not (s > 0.0):
+            return False
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, m):
+            s = M[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / d
+    return True
+
+
+@njit
+def damped_pinv(A, damping, thr, rtol, Ap, VVt, need_V):
+    """Damped pseudo-inverse A^# (n, m) into Ap and, when need_V, the projector V V^T
+    (n, n) onto A's row space into VVt (`solvers.linalg.damped_pinv`'s rules: one row in
+    closed form; else the eigen-decomposition of A A^T, singular values below rank_tol
+    max(1, s_max) dropped, mu^2 = damping^2 (1 - (s / threshold)^2) below the threshold).
+    The undamped full-rank case is certified without eigenvectors: A A^T - threshold^2 I
+    positive definite (its Cholesky factorisation exists) means s_min > threshold, and
+    then A^# = A^T (A A^T)^-1 by Cholesky. Returns 1 when the certificate held."""
+    m, n = A.shape
+    if m == 1:
+        s2 = 0.0
+        for k in range(n):
+            s2 += A[0, k] * A[0, k]
+        s_ = math.sqrt(s2)
+        if s_ <= rtol:
+            for k in range(n):
+                Ap[k, 0] = 0.0
+            if need_V:
+                VVt[:, :] = 0.0
+            return 0
+        mu2 = damping * damping * (1.0 - (s_ / thr) ** 2) if s_ < thr else 0.0
+        for k in range(n):
+            Ap[k, 0] = A[0, k] / (s2 + mu2)
+        if need_V:
+            for i in range(n):
+                for k in range(n):
+                    VVt[i, k] = (A[0, i] / s_) * (A[0, k] / s_)
+        return 0
+    M = np.empty((m, m))
+    tr = 0.0
+    for i in range(m):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(n):
+                s += A[i, k] * A[j, k]
+            M[i, j] = s
+            M[j, i] = s
+        tr += M[i, i]
+    L = np.zeros((m, m))
+    if thr * thr > rtol * rtol * max(1.0, tr) and _cholesky(M, L, thr * thr):
+        _cholesky(M, L, 0.0)
+        # X = M^-1 A (m, n), column by column; A^# = X^T, V V^T = A^T X
+        X = np.empty((m, n))
+        for k in range(n):
+            for i in range(m):
+                s = A[i, k]
+                for j in range(i):
+                    s -= L[i, j] * X[j, k]
+                X[i, k] = s / L[i, i]
+            for i in range(m - 1, -1, -1):
+                s = X[i, k]
+                for j in range(i + 1, m):
+                    s -= L[j, i] * X[j, k]
+                X[i, k] = s / L[i, i]
+        for k in range(n):
+            for i in range(m):
+                Ap[k, i] = X[i, k]
+        if need_V:
+            for i in range(n):
+                for k in range(i + 1):
+                    s = 0.0
+                    for r in range(m):
+                        s += A[r, i] * X[r, k]
+                    VVt[i, k] = s
+                    VVt[k, i] = s
+        return 1
+    w, U = np.linalg.eigh(M)
+    AtU = np.zeros((n, m))
+    for k in range(n):
+        for i in range(m):
+            s = 0.0
+            for r in range(m):
+                s += A[r, k] * U[r, i]
+            AtU[k, i] = s
+    wmax = max(1.0, w[m - 1])
+    inv = np.empty(m)
+    scal = np.empty(m)  # 1 / s for the kept directions, 0 for the dropped ones
+    if w[0] >= thr * thr and w[0] > rtol * rtol * wmax:
+        for i in range(m):
+            inv[i] = 1.0 / w[i]
+            scal[i] = 1.0 / math.sqrt(w[i])
+    else:
+        for i in range(m):
+            keep = w[i] > rtol * rtol * wmax
+            s2 = w[i] if keep else 0.0
+            mu2 = damping * damping * max(1.0 - s2 / (thr * thr), 0.0)
+            inv[i] = (1.0 if keep else 0.0) / (s2 + mu2 + (0.0 if keep else 1.0))
+            scal[i] = 1.0 / math.sqrt(s2) if keep else 0.0
+    for k in range(n):
+        for j in range(m):
+            s = 0.0
+            for i in range(m):
+                s += AtU[k, i] * inv[i] * U[j, i]
+            Ap[k, j] = s
+    if need_V:
+        for a in range(n):
+            for b in range(a + 1):
+                s = 0.0
+                for i in range(m):
+                    s += AtU[a, i] * scal[i] * AtU[b, i] * scal[i]
+                VVt[a, b] = s
+                VVt[b, a] = s
+    return 0
+
+
+@njit
+def pinv_solve(J, v, lev, G, h, scale_rows, damping, thr, rtol, tol, xi, res, scales, active):
+    """`PinvSolver.solve_problem` on levels J[lev[k]:lev[k+1]], v (same rows) and limits
+    G xi <= h.
+
+    xi_k = xi_{k-1} + (J_k N_{k-1})^# (v_k - J_k xi_{k-1}), N_k = N_{k-1} - V_k V_k^T;
+    then, if any row in `scale_rows` (indices; the velocity-kind rows, or every row with
+    h >= 0) is exceeded, the priority-ordered scaling of the contributions (see
+    `PinvSolver`). Writes xi (n,), res (levels,) = ||J_k xi - v_k||, scales (levels,) and
+    the indices of the active or violated rows (G xi >= h - tol (1 + |h|), G row non-zero)
+    into active; returns (number of active rows, flags: F_FAILED for a non-finite xi,
+    then set to 0)."""
+    n = J.shape[1]
+    L = lev.shape[0] - 1
+    mG = h.shape[0]
+    parts = np.zeros((L, n))
+    N = np.zeros((n, n))
+    for i in range(n):
+        N[i, i] = 1.0
+        xi[i] = 0.0
+    VVt = np.zeros((n, n))
+    for k in range(L):
+        r0, r1 = lev[k], lev[k + 1]
+        m = r1 - r0
+        A = np.empty((m, n))
+        rhs = np.empty(m)
+        for i in range(m):
+            s = v[r0 + i]
+            for c in range(n):
+                if k == 0:
+                    A[i, c] = J[r0 + i, c]
+                else:
+                    t = 0.0
+                    for d in range(n):
+                        t += J[r0 + i, d] * N[d, c]
+                    A[i, c] = t
+                    s -= J[r0 + i, c] * xi[c]
+            rhs[i] = s
+        Ap = np.empty((n, m))
+        need_V = k < L - 1
+        damped_pinv(A, damping, thr, rtol, Ap, VVt, need_V)
+        for c in range(n):
+            s = 0.0
+            for i in range(m):
+                s += Ap[c, i] * rhs[i]
+            parts[k, c] = s
+            xi[c] += s
+        if need_V:
+            for a in range(n):
+                for b in range(n):
+                    N[a, b] -= VVt[a, b]
+        scales[k] = 1.0
+    Gx = np.empty(mG)
+    for r in range(mG):
+        s = 0.0
+        for c in range(n):
+            s += G[r, c] * xi[c]
+        Gx[r] = s
+    over = False
+    for i in range(scale_rows.shape[0]):
+        r = scale_rows[i]
+        if Gx[r] > h[r]:
+            over = True
+            break
+    if over:
+        x = np.zeros(n)
+        ns = scale_rows.shape[0]
+        for k in range(L):
+            mn = np.inf
+            hit = False
+            for i in range(ns):
+                r = scale_rows[i]
+                gd = 0.0
+                gx = 0.0
+                for c in range(n):
+                    gd += G[r, c] * parts[k, c]
+                    gx += G[r, c] * x[c]
+                room = h[r] - gx
+                if room < 0.0:
+                    room = 0.0
+                if gd > room:
+                    hit = True
+                    ratio = room / gd
+                    if ratio < mn:
+                        mn = ratio
+            if hit:
+                scales[k] = min(max(mn, 0.0), 1.0)
+            for c in range(n):
+                x[c] = x[c] + scales[k] * parts[k, c]
+        for c in range(n):
+            xi[c] = x[c]
+        for r in range(mG):
+            s = 0.0
+            for c in range(n):
+                s += G[r, c] * xi[c]
+            Gx[r] = s
+    flags = 0
+    tot = 0.0
+    for c in range(n):
+        tot += xi[c]
+    if not math.isfinite(tot):
+        for c in range(n):
+            xi[c] = 0.0
+        for r in range(mG):
+            Gx[r] = 0.0
+        flags = F_FAILED
+    for k in range(L):
+        s2 = 0.0
+        for i in range(lev[k], lev[k + 1]):
+            s = -v[i]
+            for c in range(n):
+                s += J[i, c] * xi[c]
+            s2 += s * s
+        res[k] = math.sqrt(s2)
+    nact = active_rows(G, h, Gx, tol, active)
+    return nact, flags
+
+
+@njit
+def active_rows(G, h, Gx, tol, active):
+    """Indices of the rows with Gx - h >= -tol (1 + |h|) and a non-zero G row into active;
+    returns their number (`limits.active_rows`)."""
+    nact = 0
+    n = G.shape[1]
+    for r in range(h.shape[0]):
+        if Gx[r] - h[r] >= -tol * (1.0 + abs(h[r])):
+            nz = False
+            for c in range(n):
+                if G[r, c] != 0.0:
+                    nz = True
+                    break
+            if nz:
+                active[nact] = r
+                nact += 1
+    return nact

@@ -1,0 +1,295 @@
+"""The compiled control kernel (rcmctl.control.kernel): its numbers against pinocchio and
+independent formulas, the plain-Python fallback lockstep with the compiled path, and the
+per-user compile cache."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from rcmctl.control import _jit, kernel
+from rcmctl.control.command import Diagnostics
+from rcmctl.control.controller import LaparoscopeController, Target
+from rcmctl.control.state import ControlState, kernel_model
+from rcmctl.problem import Problem
+
+from .conftest import make_kinematics
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _random_q(robot, rng):
+    lo = np.where(robot.continuous, -np.pi, robot.lower)
+    hi = np.where(robot.continuous, np.pi, robot.upper)
+    return robot.configuration(lo + rng.uniform(size=robot.nv) * (hi - lo))
+
+
+@pytest.mark.parametrize("name", ["panda", "xarm7", "kinova"])
+def test_fk_matches_pinocchio(name):
+    """The kernel's FK and LOCAL_WORLD_ALIGNED Jacobians of the scope frames equal
+    pinocchio's (revolute, prismatic and continuous joints: kinova has three)."""
+    kin = make_kinematics(name)
+    robot = kin.robot
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(30):
+        q = _random_q(robot, rng)
+        st = ControlState(kin, q, 0.6)
+        ref = kin.state(q)
+        ks = st.kinematics
+        for a, b in [
+            (ks.p_ee, ref.p_ee),
+            (ks.p_cam, ref.p_cam),
+            (ks.R_base_world, ref.R_base_world),
+            (ks.R_cam_world, ref.R_cam_world),
+            (ks.J_p_ee, ref.J_p_ee),
+            (ks.J_p_cam, ref.J_p_cam),
+            (ks.J_omega, ref.J_omega),
+        ]:
+            worst = max(worst, float(np.abs(a - b).max()))
+        np.testing.assert_allclose(st.J_rcm, ref.jacobian(0.6), atol=1e-12)
+    assert worst < 1e-12
+
+
+@pytest.mark.parametrize("name", ["panda", "kinova"])
+def test_difference_and_integrate_match_pinocchio(name):
+    robot = make_kinematics(name).robot
+    JT = kernel_model(make_kinematics(name)).JT
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        q0, q1 = _random_q(robot, rng), _random_q(robot, rng)
+        d = np.empty(robot.nv)
+        kernel.difference(JT, q0, q1, d)
+        np.testing.assert_allclose(d, pin.difference(robot.model, q0, q1), atol=1e-12)
+        v = rng.normal(size=robot.nv)
+        out = np.empty(robot.nq)
+        kernel.integrate(JT, q0, v, 1e-3, out)
+        np.testing.assert_allclose(out, pin.integrate(robot.model, q0, v * 1e-3), atol=1e-15)
+
+
+def test_log3_and_jlog3_match_pinocchio_on_every_branch():
+    """Nominal, small-angle (Taylor) and near-pi (singular) branches of pinocchio's log3,
+    and Jlog3's Taylor branch."""
+    rng = np.random.default_rng(2)
+    w = np.empty(3)
+    Jl = np.empty((3, 3))
+    for angle in [1e-12, 1e-7, 1e-3, 0.5, 2.0, 3.0, np.pi - 1e-4, np.pi - 1e-7, np.pi]:
+        for _ in range(20):
+            axis = rng.normal(size=3)
+            R = pin.exp3(axis / np.linalg.norm(axis) * angle)
+            theta = kernel.log3(R, w)
+            ref = pin.log3(R)
+            # near pi the rotation vector is only defined up to its sign's rounding
+            assert min(np.abs(w - ref).max(), np.abs(w + ref).max()) < 1e-7
+            kernel.jlog3(theta, w, Jl)
+            if angle < 3.0:
+                np.testing.assert_allclose(Jl, pin.Jlog3(R), atol=1e-9)
+
+
+def _svd_damped_pinv(A, damping, thr, rtol):
+    """The damped pseudo-inverse from the SVD (an independent formula)."""
+    U, s, Vt = np.linalg.svd(A, full_matrices=False)
+    if A.shape[0] == 1:
+        keep = s > rtol
+    else:
+        keep = s**2 > rtol**2 * max(1.0, s.max() ** 2)
+    mu2 = np.where(s < thr, damping**2 * (1 - (s / thr) ** 2), 0.0)
+    f = np.where(keep, s / (s**2 + mu2), 0.0)
+    V = Vt[keep].T
+    return (Vt.T * f) @ U.T, V @ V.T
+
+
+@pytest.mark.parametrize("kind", ["full rank", "damped", "rank deficient", "one row"])
+def test_damped_pinv_matches_the_svd_formula(kind):
+    """Both branches of the kernel's damped pinv (the Cholesky certificate of the
+    undamped full-rank case, the eigen-decomposition otherwise)."""
+    rng = np.random.default_rng(3)
+    n = 8
+    for _ in range(200):
+        m = 1 if kind == "one row" else int(rng.integers(2, 8))
+        s = np.exp(rng.uniform(np.log(0.1), np.log(50.0), m))
+        if kind == "damped":
+            s[rng.integers(m)] = rng.uniform(1e-3, 5e-3)
+        elif kind == "rank deficient":
+            s[rng.integers(m)] = 0.0
+        U, _ = np.linalg.qr(rng.normal(size=(m, m)))
+        V, _ = np.linalg.qr(rng.normal(size=(n, m)))
+        A = np.ascontiguousarray((U * s) @ V.T)
+        Ap, P = np.empty((n, m)), np.empty((n, n))
+        kernel.damped_pinv(A, 1e-3, 1e-2, 1e-7, Ap, P, True)
+        Ap_ref, P_ref = _svd_damped_pinv(A, 1e-3, 1e-2, 1e-7)
+        # the damped band's Gram matrix A A^T has condition (s_max / s_min)^2 ~ 1e9 here:
+        # its eigenvectors, and so A^# and the projector, carry eps times that
+        tol = 1e-6 if kind == "damped" else 1e-9
+        np.testing.assert_allclose(Ap, Ap_ref, atol=tol * max(1.0, np.abs(Ap_ref).max()))
+        np.testing.assert_allclose(P, P_ref, atol=tol)
+
+
+def test_diagnostics_of_the_fast_path_equal_the_constructor():
+    """The tick's `Diagnostics._new` fills every field: the object equals one built by
+    the dataclass constructor from its fields."""
+    problem = Problem.load("panda")
+    ctrl = LaparoscopeController.from_problem(problem, hierarchy="pinv")
+    q = problem.q0_configuration(ctrl.robot)
+    lam = ctrl.kinematics.lambda_at(q, ctrl.p_trocar).lam
+    d = ctrl.step(q, lam).diagnostics
+    fields = dataclasses.asdict(d)
+    assert set(fields) == {f.name for f in dataclasses.fields(Diagnostics)}
+    assert Diagnostics(**fields) == d
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        d.mode = "x"  # type: ignore[misc]
+
+
+_LOOP = """
+import json, math, sys
+import numpy as np
+from rcmctl.control import _jit
+from rcmctl.control.controller import ControllerConfig, LaparoscopeController, Target
+from rcmctl.problem import Problem
+from rcmctl.sim.compare import with_position_limits
+
+hierarchy, ticks = sys.argv[1], int(sys.argv[2])
+problem = with_position_limits(Problem.load("panda"), ["panda_joint7=-2.8973,1.25"])
+kin = problem.kinematics()
+ctrl = LaparoscopeController.from_problem(
+    problem, hierarchy=hierarchy, kinematics=kin,
+    config=ControllerConfig(velocity_scale=0.1, track_posture=True))
+q = problem.q0_configuration(kin.robot)
+lam = kin.lambda_at(q, np.asarray(problem.p_trocar)).lam
+rng = np.random.default_rng(5)
+out = []
+for i in range(ticks):
+    if i % 25 == 0:
+        pix = (320 + 150 * math.sin(0.3 * i), 240 + 100 * math.cos(0.2 * i))
+        ctrl.track(Target(pixel=pix, depth_error=0.02 * math.sin(0.01 * i), stamp=i * 1e-3), q, lam)
+    cmd = ctrl.step(q, lam)
+    out.append([*cmd.qdot.tolist(), cmd.lam_dot, len(cmd.diagnostics.active_limits)])
+    q, lam = cmd.q_next, cmd.lam_next
+print(json.dumps({"jit": _jit.ENABLED, "rows": out}))
+"""
+
+
+def _run_loop(hierarchy: str, ticks: int, no_jit: bool) -> dict:
+    env = dict(os.environ)
+    env["RCMCTL_NO_JIT"] = "1" if no_jit else "0"
+    res = subprocess.run(
+        [sys.executable, "-c", _LOOP, hierarchy, str(ticks)],
+        capture_output=True, text=True, env=env, cwd=ROOT, check=True,
+    )  # fmt: skip
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("hierarchy", ["pinv", "hqp"])
+def test_plain_python_fallback_is_lockstep_with_the_compiled_kernel(hierarchy):
+    """RCMCTL_NO_JIT=1 runs the same kernel functions as plain Python: a closed loop with
+    the joint, velocity and insertion rows active gives the same commands as the compiled
+    kernel. Tolerance 1e-8: the compiled code fuses and reorders floating-point operations
+    (LLVM), and the eigensolver's (and ProxQP's) response to a last-bit change of its input
+    reaches ~1e-9 on rare ticks (docs/benchmarks.md, the probe's yardstick)."""
+    if not _jit.ENABLED:
+        pytest.skip("numba is not available: only the plain-Python path exists")
+    ticks = 300
+    fast = _run_loop(hierarchy, ticks, no_jit=False)
+    slow = _run_loop(hierarchy, ticks, no_jit=True)
+    assert fast["jit"] and not slow["jit"]
+    a, b = np.array(fast["rows"]), np.array(slow["rows"])
+    assert a[:, -1].sum() > 50  # limit rows were active on many ticks
+    np.testing.assert_allclose(a[:, :-1], b[:, :-1], rtol=0, atol=1e-8)
+    assert np.array_equal(a[:, -1], b[:, -1])
+
+
+def test_cache_directory_is_per_user(tmp_path):
+    """Without NUMBA_CACHE_DIR the compiled kernels go to $XDG_CACHE_HOME/rcmctl/numba."""
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env["XDG_CACHE_HOME"] = str(tmp_path / "xdg")
+    env["RCMCTL_NO_JIT"] = "0"
+    code = "from rcmctl.control import _jit; import numba; print(numba.config.CACHE_DIR)"
+    res = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+    )
+    assert Path(res.stdout.strip()) == tmp_path / "xdg" / "rcmctl" / "numba"
+
+
+def test_two_processes_compiling_at_once_both_succeed(tmp_path):
+    """Two processes compile the same cached function into an empty cache directory at
+    the same time (numba writes each cache file under a temporary name and renames it):
+    both succeed, and a third process loads the result from the cache."""
+    if not _jit.ENABLED:
+        pytest.skip("numba is not available")
+    mod = tmp_path / "kmod.py"
+    mod.write_text(
+        textwrap.dedent(
+            """
+            from rcmctl.control._jit import njit
+
+            @njit
+            def f(x):
+                s = 0.0
+                for i in range(x.shape[0]):
+                    s += x[i] * x[i]
+                return s
+            """
+        )
+    )
+    code = (
+        "import sys, numpy as np; sys.path.insert(0, sys.argv[1]); import kmod; "
+        "print(kmod.f(np.arange(4.0)), len(kmod.f.stats.cache_hits))"
+    )
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"), RCMCTL_NO_JIT="0")
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE, env=env, text=True
+        )
+        for _ in range(2)
+    ]
+    outs = [p.communicate(timeout=120)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs)
+    assert all(o.split()[0] == "14.0" for o in outs)
+    third = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path)],
+        capture_output=True, text=True, env=env, check=True,
+    )  # fmt: skip
+    assert third.stdout.split() == ["14.0", "1"]  # loaded from the cache
+    assert list((tmp_path / "cache").rglob("*.nbi"))
+
+
+def test_no_jit_switch_runs_plain_python():
+    env = dict(os.environ, RCMCTL_NO_JIT="1")
+    code = "from rcmctl.control import _jit, kernel; print(_jit.ENABLED, type(kernel.fk).__name__)"
+    res = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+    )
+    assert res.stdout.split() == ["False", "function"]
+
+
+def test_a_tick_with_a_user_task_keeps_the_builtin_rows():
+    """With an extra task in a built-in level, the built-in rows of the kernel are those
+    of the protocol objects (`Task.jacobian` / `velocity` through `stack`)."""
+    from rcmctl.control.solvers import build
+    from rcmctl.control.tasks import PostureTask
+
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    extra = PostureTask(kin.robot.model, kin.robot.neutral(), gain=1.0)
+    extra.weight = 0.01
+    ctrl = LaparoscopeController.from_problem(
+        problem, hierarchy="pinv", kinematics=kin, extra_tasks=[(extra, 1, ("track",))]
+    )
+    q = problem.q0_configuration(kin.robot)
+    lam = kin.lambda_at(q, ctrl.p_trocar).lam
+    ctrl.track(Target(pixel=(300.0, 260.0)), q, lam)
+    cmd = ctrl.step(q, lam)
+    state = ControlState(kin, q, lam)
+    levels = ctrl.apply_references(ctrl.references)
+    ref = ctrl.solver.solve_problem(build(levels, ctrl._limit_set, state))
+    np.testing.assert_allclose(cmd.qdot, ref.xi_dot[:-1], atol=1e-12)
+    assert len(levels[1]) == 2
