@@ -31,6 +31,7 @@ from perception.tracker import AttentionOutput, AttentionTracker, validate_frame
 
 EPS = 1e-6
 DEPTH_REFERENCES = ("frame", "temporal")
+PERCENTILE_SAMPLES = 40_000  # normalize_depth's percentiles from at most about this many pixels
 
 
 @dataclass(frozen=True)
@@ -55,21 +56,31 @@ def normalize_depth(
     """Robust per-frame normalisation to [0, 1] with larger = farther.
 
     depth: (H, W). inverse=True for inverse-depth / disparity maps (Depth Anything), which are
-    flipped. Percentiles are taken over `mask` (all pixels if None); values are clipped.
+    flipped. Percentiles are taken over `mask` (all pixels if None), on a regular subsample
+    of at most about PERCENTILE_SAMPLES pixels for large maps; values are clipped.
     """
-    d = np.asarray(depth, dtype=np.float64)
+    d = np.asarray(depth)
+    if d.dtype not in (np.float32, np.float64):  # float32 maps stay float32
+        d = d.astype(np.float64)
     if d.ndim != 2 or d.size == 0:
         raise InvalidShape("depth", "(H, W) non-empty", d.shape)
     if not 0.0 <= lo_pct < hi_pct <= 100.0:
         raise InvalidConfig("lo_pct/hi_pct", (lo_pct, hi_pct), "0 <= lo_pct < hi_pct <= 100")
-    vals = d[mask] if mask is not None else d.ravel()
+    step = max(1, int(np.sqrt(d.size / PERCENTILE_SAMPLES)))  # a regular subsample
+    sub = d[::step, ::step]
+    vals = sub[np.asarray(mask, bool)[::step, ::step]] if mask is not None else sub.ravel()
     vals = vals[np.isfinite(vals)]
     if vals.size == 0:
         return np.full(d.shape, 0.5)
     lo, hi = np.percentile(vals, [lo_pct, hi_pct])
-    out = np.clip((d - lo) / max(hi - lo, EPS), 0.0, 1.0)
-    out = np.where(np.isfinite(out), out, 0.5)
-    return 1.0 - out if inverse else out
+    out = d - d.dtype.type(lo)
+    out *= d.dtype.type(1.0 / max(hi - lo, EPS))
+    np.clip(out, 0.0, 1.0, out=out)
+    if inverse:
+        np.subtract(1.0, out, out=out)
+    if vals.size < sub.size or not np.isfinite(out).all():  # NaN stays NaN through clip
+        out[~np.isfinite(out)] = 0.5
+    return out
 
 
 def operative_depth(attention: np.ndarray, depth_norm: np.ndarray, letterbox: Letterbox) -> float:

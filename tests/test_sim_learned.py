@@ -42,8 +42,8 @@ def test_mono_depth_is_invariant_to_its_unknown_scale_and_shift() -> None:
     frame = np.zeros((*src.metric.shape, 3), np.uint8)
     a.reset(), b.reset()
     expected = normalize_depth(1.0 / src.metric.astype(np.float64), inverse=True)
-    np.testing.assert_allclose(a.predict(frame), expected, atol=1e-9)  # ... the same D~
-    np.testing.assert_allclose(b.predict(frame), expected, atol=1e-9)
+    np.testing.assert_allclose(a.predict(frame), expected, atol=1e-5)  # ... the same D~ (float32)
+    np.testing.assert_allclose(b.predict(frame), expected, atol=1e-5)
     np.testing.assert_allclose(
         TrueDepth(src).predict(frame),
         normalize_depth(src.metric.astype(np.float64), inverse=False),
@@ -223,3 +223,71 @@ def test_compare_with_learned_depth_plots_distance_insertion_d_op_and_d_set(
     assert (tmp_path / "depth_depth_change.png").stat().st_size > 10_000
     row = summary["results"]["depth_change"]["pinv"]
     assert row["depth"] == "true" and row["frames_perceived"] + row["frames_dropped"] == 12
+
+
+def test_mono_depth_perceives_a_real_change_of_distance(sim_model) -> None:
+    """depth_change with the camera held still: the tissue (and the target on it) comes
+    30 % nearer in 3 s. The temporal depth reference must see it in the simulated
+    monocular depth's frames (per-frame normalised d_op barely moves: docs/benchmarks.md),
+    and D reaches the controller only when the scenario regulates depth."""
+    from perception.tracker import SurgLATTracker
+    from rcmctl import Problem
+    from rcmctl.kinematics.camera import project
+    from rcmctl.sim.learned import LearnedPerception
+    from rcmctl.sim.scenarios import make_scenario
+    from rcmctl.sim.scene import Scene
+
+    scene = Scene(Problem.load("panda"))
+    learned = LearnedPerception(
+        scene, SurgLATTracker(sim_model, color_order="bgr"), depth="mono", render_size=(320, 240)
+    )
+    scenario = make_scenario("depth_change", scene.anatomy, seed=0, duration=3.0)
+    scene.reset()
+    learned.reset()
+    try:
+        ratios = []
+        for k, t in enumerate(np.arange(0.0, 2.0, 1.0 / 30.0)):
+            world = scenario.world(t)
+            scenario.apply(scene, world)
+            scene.forward_kinematics()
+            learned._busy_until = -np.inf  # every frame perceived: the open-loop signal
+            obs = learned.observe(t, world.target, scene.camera_pose(), depth_regulation=k > 0)
+            ratios.append(project(world.target, scene.camera_pose(), scene.intrinsics)[1])
+            if k == 0:
+                assert obs.depth_error is None  # not regulated: no D, as with the oracle
+    finally:
+        learned.close()
+    true_ratio = ratios[-1] / ratios[0]
+    _t, _d_op, d_set, rho, D = learned.depth_trace[-1]
+    assert true_ratio < 0.8  # the tissue came > 20 % nearer
+    assert rho == pytest.approx(true_ratio, abs=0.05)
+    assert obs.valid and obs.depth_error == pytest.approx(D)
+    assert D == pytest.approx(rho - (1.0 + d_set - 0.3))  # relative distance error, d_near 0.3
+    assert obs.depth is None  # no metric depth reaches the controller with mono
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["pinv", "hqp"])
+def test_mono_depth_holds_the_working_distance_in_depth_change(
+    sim_model, method: str, tmp_path: Path
+) -> None:
+    """The issue's metric goal: the camera-to-target distance along the optical axis stays
+    within 25 % of its start with --depth mono, and leaves that band with --depth none."""
+    from rcmctl import Problem
+    from rcmctl.sim.compare import CompareSettings, run_compare
+
+    ratio = {}
+    for depth in ("mono", "none"):
+        settings = CompareSettings(
+            scenarios=("depth_change",),
+            methods=(method,),
+            duration=10.0,
+            perception="surglat",
+            learned={"depth": depth, "latency_ms": 30.0},
+        )
+        row = run_compare(Problem.load("panda"), settings, tmp_path / depth)["results"]
+        r = row["depth_change"][method]
+        ratio[depth] = (r["distance_ratio_min"], r["distance_ratio_max"])
+        assert r["rcm_max_mm"] <= 0.5 and r["stopped_ticks"] == 0
+    assert 0.75 <= ratio["mono"][0] and ratio["mono"][1] <= 1.25, ratio
+    assert ratio["none"][0] < 0.75, ratio

@@ -62,9 +62,11 @@ def add_perception_arguments(p: argparse.ArgumentParser) -> None:
         "--depth",
         choices=["mono", "true", "none"],
         default=None,
-        help="surglat's depth for D: simulated monocular, the render's metric depth "
-        "(normalised per frame, as perception does), or none (default: no axial regulation; "
-        "per-frame normalised depth does not hold the working distance, docs/benchmarks.md)",
+        help="surglat's depth for D in scenarios that regulate depth (depth_change): "
+        "simulated monocular relative depth with perception's temporal depth reference "
+        "(default; D from the looming of the attended surface against the first frame), "
+        "the render's metric depth (the upper bound; also back-projects the target), or "
+        "none (no axial regulation)",
     )
     g.add_argument(
         "--depth-weights", type=Path, default=None, help="local Depth Anything folder (surglat)"
@@ -105,7 +107,7 @@ def learned_perception_options(args: argparse.Namespace) -> dict[str, object]:
 
     torch.set_num_threads(1)
     return {
-        "depth": "model" if args.depth_weights is not None else (args.depth or "none"),
+        "depth": "model" if args.depth_weights is not None else (args.depth or "mono"),
         "depth_weights": args.depth_weights,
         "render_size": args.render_size,
         "latency_ms": args.perception_latency_ms,

@@ -98,17 +98,18 @@ class SimulatedMonoDepth:
         import cv2
 
         cfg = self.config
-        z = np.maximum(np.asarray(metric, dtype=np.float64), 1e-4)
-        inv = 1.0 / z
+        z = np.maximum(np.asarray(metric, dtype=np.float32), np.float32(1e-4))
+        inv = np.float32(1.0) / z  # float32 throughout: a network's output, and cheap
         lo, hi = np.log(cfg.scale_range[0]), np.log(cfg.scale_range[1])
         s = math.exp(self.rng.uniform(lo, hi))
         span = float(inv.max() - inv.min()) or 1.0
         b = self.rng.uniform(-cfg.shift_fraction, cfg.shift_fraction) * s * span
-        rel = s * inv + b
+        rel = np.float32(s) * inv + np.float32(b)
         sigma = cfg.blur_sigma_at_320 * rel.shape[1] / 320.0
         if sigma > 0:
             rel = cv2.GaussianBlur(rel, (0, 0), sigmaX=sigma, sigmaY=sigma)
-        rel = rel + self.rng.normal(0.0, cfg.noise * s * span, rel.shape)
+        noise = self.rng.standard_normal(rel.shape, dtype=np.float32)
+        rel += np.float32(cfg.noise * s * span) * noise
         return rel
 
     def predict(self, frame: np.ndarray) -> np.ndarray:
