@@ -379,7 +379,8 @@ class LaparoscopeController:
                 *((f"extra task {e.task.name!r} gain", e.task.gain) for e in self.extra_tasks),
             ],
         )
-        # tasks (targets are set per tick by `apply_references`)
+        # tasks (the tick reads its targets from the references; `apply_references` sets them
+        # on these objects for a caller that evaluates them through the protocol)
         self._rcm = RcmTask(self.p_trocar, rcm_gain / self.dt, cfg.rcm_weight)
         self._orient = OrientationTask(
             np.eye(3), cfg.k_orientation, max_speed=cfg.max_angular_speed
@@ -433,6 +434,7 @@ class LaparoscopeController:
         self._programs: dict[tuple, NDArray[np.int64]] = {}
         self._active = np.empty(0, dtype=np.int64)  # sized at the first tick's layout
         self._qn = np.empty(self.robot.nq)
+        self._pinv = isinstance(self.solver, PinvSolver)
 
     # -- construction from a problem file ---------------------------------------------------
     @classmethod
@@ -603,14 +605,17 @@ class LaparoscopeController:
         command; an RCM error above `rcm_stop` holds the measured state.
         """
         t0 = time.perf_counter()
-        if isinstance(lam, (str, bytes)):  # float() would parse "0.5"
-            raise InvalidValue(f"lam must be a number, got {lam!r}")
-        if np.ndim(lam) != 0:
-            raise InvalidShape("lam", (), np.shape(lam))
-        try:
-            lam_f = float(lam)  # type: ignore[arg-type]
-        except (TypeError, ValueError):
-            raise InvalidValue(f"lam must be a number, got {lam!r}") from None
+        if lam.__class__ is float:
+            lam_f: float = lam
+        else:
+            if isinstance(lam, (str, bytes)):  # float() would parse "0.5"
+                raise InvalidValue(f"lam must be a number, got {lam!r}")
+            if np.ndim(lam) != 0:
+                raise InvalidShape("lam", (), np.shape(lam))
+            try:
+                lam_f = float(lam)  # type: ignore[arg-type]
+            except (TypeError, ValueError):
+                raise InvalidValue(f"lam must be a number, got {lam!r}") from None
         admitted = self.safety.check_input(q, lam_f)
         if isinstance(admitted, Stop):
             return self._stop(admitted, t0)
@@ -622,20 +627,23 @@ class LaparoscopeController:
         refs, fallback = gen.advance(self.mode)
         t_ref = time.perf_counter() - t_ref
         self._refs = refs
-        sol, xi = self._solve(refs, state)
-        if not math.isfinite(xi.sum()):
-            stop = self.safety.check_velocity(state, xi)
-            if stop is not None:
-                return self._stop(stop, t0)
-        nv = self.robot.nv
-        v = xi[:nv].copy()
         q_next = self._qn.copy()
-        kernel.integrate(self._km.JT, state.q, xi, self.dt, q_next)
-        lam_dot = float(xi[nv])
-        if self.mode == "track":
-            orient_err = kernel.orientation_error(state.kb, gen.R_des, refs.axis_only)
+        if self.mode == "track":  # the orientation diagnostic's goal
+            R_goal, axis_only = gen.R_des, refs.axis_only
         else:
-            orient_err = kernel.orientation_error(state.kb, gen.R_hold, True)
+            R_goal, axis_only = gen.R_hold, True
+        sol, xi, orient_err = self._solve(refs, state, q_next, R_goal, axis_only)
+        if orient_err is None:
+            if not math.isfinite(xi.sum()):  # (pinv_solve zeroes a non-finite result)
+                stop = self.safety.check_velocity(state, xi)
+                if stop is not None:
+                    return self._stop(stop, t0)
+            orient_err = kernel.finish(
+                self._km.JT, state.q, xi, self.dt, q_next, state.kb, R_goal, axis_only
+            )
+        nv = self._km.nv
+        v = xi[:nv].copy()
+        lam_dot = float(xi[nv])
         min_d = None
         if self.collision is not None and self.collision.last_distances:
             min_d = float(self.collision.last_distances[0].distance)
@@ -660,17 +668,21 @@ class LaparoscopeController:
         )
         return Command._new(q_next, v, lam_next, lam_dot, diag)
 
-    def _solve(self, refs: References, state: ControlState) -> tuple[Solution, Vec]:
+    def _solve(
+        self, refs: References, state: ControlState, q_next: Vec, R_goal: Vec, axis_only: bool
+    ) -> tuple[Solution, Vec, float | None]:
         """The tick's solve: the built-in tasks' rows of the mode's levels in one kernel
         call (`kernel.build_rows`), the extra tasks' rows appended level by level, the
         built-in limits' h in one kernel call (`kernel.limit_h`) and the other limits'
         rows (collision, extra limits) from their objects; then `kernel.pinv_solve` (pinv)
-        or the HQP cascade on those rows."""
-        levels = self._builtin_levels(refs)  # sets the tasks' targets
-        key = (*[id(t) for level in levels for t in level], len(levels))
-        prog = self._programs.get(key)
-        if prog is None:
-            prog = self._programs[key] = np.array(
+        or the HQP cascade on those rows. pinv without extra tasks runs as one kernel call
+        (`kernel.pinv_tick`: rows, solve, q_next and the orientation error to R_goal);
+        returns (solution, xi_dot, that error, or None when the caller computes it)."""
+        pk = (refs.mode, refs.axis_only)
+        entry = self._programs.get(pk)
+        if entry is None:  # the mode's level program, from the policy (`_builtin_levels`)
+            levels = self._builtin_levels(refs)
+            prog = np.array(
                 [
                     (k, self._codes[id(t)], int(len(level) > 1))
                     for k, level in enumerate(levels)
@@ -678,40 +690,65 @@ class LaparoscopeController:
                 ],
                 dtype=np.int64,
             )
+            orient = self._axis if refs.mode == "initialize" or refs.axis_only else self._orient
+            entry = self._programs[pk] = (prog, len(levels), orient)
+        prog, L, orient = entry
+        # the tasks' targets and feedforward as `_builtin_levels` sets them, read from refs
         P = self._P
-        orient = self._axis if refs.mode == "initialize" or refs.axis_only else self._orient
         P[kernel.PR_KRCM] = self._rcm.gain
         P[kernel.PR_WRCM] = self._rcm.weight
         P[kernel.PR_KORI] = self._orient.gain
         P[kernel.PR_KAXIS] = self._axis.gain
         P[kernel.PR_MAXW] = orient.max_speed or 0.0
         P[kernel.PR_KINS] = self._insert.gain
-        P[kernel.PR_LREF] = self._insert.lambda_target
+        P[kernel.PR_LREF] = refs.lambda_ref
         P[kernel.PR_LFF] = refs.lambda_dot_ff
         P[kernel.PR_KPOST] = self._posture.gain
-        omega_ff = orient.feedforward
+        omega_ff = None if orient is self._axis else refs.omega_ff
         P[kernel.PR_ORI_FF] = 0.0 if omega_ff is None else 1.0
         v_ff = refs.v_ff
         P[kernel.PR_POST_FF] = 0.0 if v_ff is None else 1.0
         km = self._km
         J, v, lev = self._J, self._v, self._lev
-        m = kernel.build_rows(
-            prog, state.kb, km.JT, state.q, state.lam, P, orient.R_des, refs.q_ref,
-            km.zeros_nv if v_ff is None else v_ff,
-            _ZERO3 if omega_ff is None else omega_ff, J, v, lev,
-        )  # fmt: skip
-        L = len(levels)
         ls = self._limit_set
+        if self._pinv and not self.extra_tasks and ls.laid_out_for == state.n:
+            rows = ls.rows(state, skip=3)  # collision and extra limits (Python)
+            t0 = time.perf_counter()
+            xi = np.empty(state.n)
+            res, scales = np.empty(L), np.empty(L)
+            sv = self.solver
+            nact, flags, err = kernel.pinv_tick(
+                prog, state.kb, km.JT, state.q, state.lam, P, refs.R_ref, refs.q_ref,
+                km.zeros_nv if v_ff is None else v_ff,
+                _ZERO3 if omega_ff is None else omega_ff, J, v, lev, *self._lim_consts,
+                rows.G, rows.h, sv.scale_rows(rows), sv.damping, sv.threshold,
+                GRAM_RANK_RTOL, _ACTIVE_TOL, xi, res, scales, self._active,
+                self.dt, q_next, R_goal, axis_only,
+            )  # fmt: skip
+            sol = PinvSolver.solution(
+                rows, xi, res, scales, self._active, nact, flags, time.perf_counter() - t0
+            )
+            return sol, xi, err
         if ls.laid_out_for == state.n:
-            kernel.limit_h(state.q, state.lam, *self._lim_consts, ls.h_buffer)
+            m = kernel.build_tick(
+                prog, state.kb, km.JT, state.q, state.lam, P, refs.R_ref, refs.q_ref,
+                km.zeros_nv if v_ff is None else v_ff,
+                _ZERO3 if omega_ff is None else omega_ff, J, v, lev,
+                *self._lim_consts, ls.h_buffer,
+            )  # fmt: skip
             rows = ls.rows(state, skip=3)
-        else:
+        else:  # the first tick lays the limit rows out
+            m = kernel.build_rows(
+                prog, state.kb, km.JT, state.q, state.lam, P, refs.R_ref, refs.q_ref,
+                km.zeros_nv if v_ff is None else v_ff,
+                _ZERO3 if omega_ff is None else omega_ff, J, v, lev,
+            )  # fmt: skip
             rows = ls.rows(state)
             self._active = np.empty(rows.size, dtype=np.int64)
         if self.extra_tasks:
             J, v, lev, L = self._with_extra_tasks(refs.mode, state, J, v, lev, L)
             m = int(lev[L])
-        if isinstance(self.solver, PinvSolver):
+        if self._pinv:
             t0 = time.perf_counter()
             xi = np.empty(state.n)
             res, scales = np.empty(L), np.empty(L)
@@ -723,7 +760,7 @@ class LaparoscopeController:
             sol = PinvSolver.solution(
                 rows, xi, res, scales, self._active, nact, flags, time.perf_counter() - t0
             )
-            return sol, xi
+            return sol, xi, None
         bounds = lev[: L + 1].tolist()
         problem = HierarchyProblem(
             tuple(J[bounds[k] : bounds[k + 1]] for k in range(L)),
@@ -732,7 +769,7 @@ class LaparoscopeController:
             state.n,
         )
         sol = self.solver.solve_problem(problem)
-        return sol, sol.xi_dot
+        return sol, sol.xi_dot, None
 
     def _with_extra_tasks(self, mode: str, state: ControlState, J, v, lev, L: int):
         """(J, v, lev, levels) with the extra tasks of `mode` joined (`join_extra_tasks`'

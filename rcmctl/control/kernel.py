@@ -124,11 +124,17 @@ def fk(q, JT, FR, kb):
     oMi[j] = oMi[parent] * placement_j * M_j(q): revolute R = c I + s [a]x + (1 - c) a a^T
     (c, s = cos q, sin q; a continuous joint stores (c, s) in q), prismatic p = a q.
     Jacobian column of a revolute joint at point p: [z x (p - o_j); z], prismatic [z; 0]
-    (z: the joint axis in world). J_omega: the shaft's (scope_base's) angular rows."""
+    (z: the joint axis in world). J_omega: the shaft's (scope_base's) angular rows.
+    Returns False (kb untouched) when q has a non-finite entry."""
     nv = JT.shape[0]
     nj = nv + 1
     OM = J_START + 9 * nv
     OZ = OM + 12 * nj
+    finite = 0.0
+    for i in range(q.shape[0]):
+        finite += q[i]
+    if not math.isfinite(finite):
+        return False
     for a in range(12):
         kb[OM + a] = 0.0
     kb[OM] = 1.0
@@ -227,6 +233,7 @@ def fk(q, JT, FR, kb):
                 kb[oJ + nv + iv] = kb[oz + 2] * d0 - kb[oz] * d2
                 kb[oJ + 2 * nv + iv] = kb[oz] * d1 - kb[oz + 1] * d0
             j = int(JT[r, 1])
+    return True
 
 
 @njit
@@ -310,6 +317,14 @@ def broad_motion(JT, q_broad, q, levers, skip_margin, near_margin, dq, motion):
         if s >= near_margin[g]:
             near = True
     return reuse, near
+
+
+@njit
+def admit(JT, q_last, q, step_max, n_ticks, dq, kb, lam, p_trocar):
+    """`jump` and `rcm_error_norm` of a tick's input in one call: (worst joint or -1,
+    joints beyond their bound, RCM error)."""
+    worst, count = jump(JT, q_last, q, step_max, n_ticks, dq)
+    return worst, count, rcm_error_norm(kb, lam, p_trocar)
 
 
 # ---------------------------------------------------------------------------------------
@@ -598,6 +613,24 @@ def limit_h(q, lam, bound, sign, q_rows, kj, vmax, lam_min, lam_max, ki, h):
     return m + 2 * n + 2
 
 
+@njit
+def build_tick(
+    prog, kb, JT, q, lam, P, R_ref, q_ref, v_ff, omega_ff, J, v, lev,
+    bound, sign, q_rows, kj, vmax, lam_min, lam_max, ki, h,
+):  # fmt: skip
+    """`build_rows` and `limit_h` in one call (the controller's tick); returns the rows."""
+    limit_h(q, lam, bound, sign, q_rows, kj, vmax, lam_min, lam_max, ki, h)
+    return build_rows(prog, kb, JT, q, lam, P, R_ref, q_ref, v_ff, omega_ff, J, v, lev)
+
+
+@njit
+def finish(JT, q, xi, dt, q_next, kb, R_goal, axis_only):
+    """The tick's command and its orientation diagnostic: q_next = q (+) xi[:nv] dt
+    (`integrate`); returns `orientation_error(kb, R_goal, axis_only)`."""
+    integrate(JT, q, xi, dt, q_next)
+    return orientation_error(kb, R_goal, axis_only)
+
+
 # ---------------------------------------------------------------------------------------
 # the pinv solve
 # ---------------------------------------------------------------------------------------
@@ -862,3 +895,27 @@ def active_rows(G, h, Gx, tol, active):
                 active[nact] = r
                 nact += 1
     return nact
+
+
+@njit
+def pinv_tick(
+    prog, kb, JT, q, lam, P, R_ref, q_ref, v_ff, omega_ff, J, v, lev,
+    bound, sign, q_rows, kj, vmax, lam_min, lam_max, ki,
+    G, h, scale_rows, damping, thr, rtol, tol, xi, res, scales, active,
+    dt, q_next, R_goal, axis_only,
+):  # fmt: skip
+    """The controller's pinv tick without extra tasks in one call: `build_tick` (the
+    built-in rows and limit h into J, v, lev and h; the other limits' rows are already in
+    G, h), `pinv_solve` on J[:rows], `finish`. Returns (active rows, flags, orientation
+    error)."""
+    m = build_tick(
+        prog, kb, JT, q, lam, P, R_ref, q_ref, v_ff, omega_ff, J, v, lev,
+        bound, sign, q_rows, kj, vmax, lam_min, lam_max, ki, h,
+    )  # fmt: skip
+    L = prog[prog.shape[0] - 1, 0] + 1
+    nact, flags = pinv_solve(
+        J[:m], v[:m], lev[: L + 1], G, h, scale_rows, damping, thr, rtol, tol, xi, res, scales,
+        active,
+    )  # fmt: skip
+    err = finish(JT, q, xi, dt, q_next, kb, R_goal, axis_only)
+    return nact, flags, err

@@ -146,16 +146,11 @@ class SafetyMonitor:
         self.latched = reason
         return Stop(self._held[0], self._held[1], reason, self.rcm_error)
 
-    def _jump(self, q: Vec) -> str | None:
-        """The reason of a jump stop if q moved too far since the last measurement
-        (`kernel.jump`)."""
-        if self._q_last is None:
-            return None  # the first tick after reset
-        n = self._ticks_since
-        i, count = kernel.jump(self._JT, self._q_last, q, self._step_max, n, self._dq)
-        if i < 0:
-            return None
+    def _jump_reason(self, i: int, count: int) -> str:
+        """The reason of a jump stop: joint i moved furthest beyond its bound (`kernel.jump`
+        wrote |q (-) q_last| into `_dq`), `count` joints in all."""
         robot = self.kinematics.robot
+        n = self._ticks_since
         dq = self._dq
         allowed = self._step_max[i] * n
         more = count - 1
@@ -182,10 +177,18 @@ class SafetyMonitor:
             if self._held is None or self.latched is None:  # (a state fault gives way)
                 return self._hold_last(NON_FINITE_INPUT)
             return Stop(self._held[0], self._held[1], self.latched, self.rcm_error)
-        jump = self._jump(state.q)
+        jump = None
+        if self._q_last is None:  # the first tick after reset: no jump rule
+            rcm_error = kernel.rcm_error_norm(state.kb, state.lam, self.p_trocar)
+        else:
+            i, count, rcm_error = kernel.admit(
+                self._JT, self._q_last, state.q, self._step_max, self._ticks_since, self._dq,
+                state.kb, state.lam, self.p_trocar,
+            )  # fmt: skip
+            if i >= 0:
+                jump = self._jump_reason(i, count)
         self._q_last, self._lam_last = state.q, state.lam  # the state's own copy of q
         self._ticks_since = 1
-        rcm_error = kernel.rcm_error_norm(state.kb, state.lam, self.p_trocar)
         self.rcm_error = rcm_error
         if self.latched is not None:
             if self._held is None and jump is not None:  # never hold a glitched measurement

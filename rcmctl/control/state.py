@@ -43,24 +43,25 @@ class ControlState:
         self.kin = kin
         model = kernel_model(kin)
         self.model = model
+        # the scope frames' poses and Jacobians (layout: `kernel.kin_size`)
+        self.kb: Vec = np.empty(model.kb_size)
         if (
             q.__class__ is np.ndarray
-            and q.dtype == np.float64  # type: ignore[union-attr]
+            and q.dtype is _F64  # type: ignore[union-attr]
             and q.shape == model.q_shape  # type: ignore[union-attr]
-            and math.isfinite(q.sum())  # type: ignore[union-attr]
             and not model.continuous
         ):
             self.q: Vec = q.copy()  # type: ignore[union-attr]
+            if not kernel.fk(self.q, model.JT, model.FR, self.kb):  # False: non-finite q
+                self.q = kin.robot.check_q(q)  # raises NonFiniteInput naming the entry
         else:
             self.q = kin.robot.check_q(q)  # validates (shape, finite, unit pairs) and copies
+            kernel.fk(self.q, model.JT, model.FR, self.kb)
         if lam.__class__ is float and math.isfinite(lam):  # type: ignore[arg-type]
             self.lam: float = lam  # type: ignore[assignment]
         else:
             self.lam = _validate.scalar("lam", lam)
-        self.nv = kin.nv
-        # the scope frames' poses and Jacobians (layout: `kernel.kin_size`)
-        self.kb: Vec = np.empty(model.kb_size)
-        kernel.fk(self.q, model.JT, model.FR, self.kb)
+        self.nv = model.nv
         self._kinematics: KinematicState | None = None
         self._J_rcm: Vec | None = None
         self._p_rcm: Vec | None = None
@@ -222,6 +223,7 @@ def _pin_data(state: ControlState, model: pin.Model, data: pin.Data, owners: dic
     return data
 
 
+_F64 = np.dtype(np.float64)
 _EYE3 = np.eye(3)
 _ZERO3 = np.zeros(3)
 _MODELS: weakref.WeakKeyDictionary[RcmKinematics, KernelModel] = weakref.WeakKeyDictionary()

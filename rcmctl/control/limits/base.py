@@ -174,6 +174,8 @@ class LimitSet:
         self._labels: tuple[str, ...] = ()
         self._kinds: tuple[LimitKind, ...] = ()
         self._shapes: list[tuple[int]] = []
+        self._last_parts: list[LimitRows | None] = []
+        self._out: LimitRows | None = None  # the returned rows (its buffers are refilled)
         self._names = [getattr(lim, "name", type(lim).__name__) for lim in self.limits]
 
     def __len__(self) -> int:
@@ -203,7 +205,11 @@ class LimitSet:
             if self._G.shape[1] != state.n or len(self._slices) != len(parts):
                 self._layout(parts, state.n)
         changed = False
+        last = self._last_parts
         for i, (p, sl) in enumerate(zip(parts, self._slices[skip:], strict=True), skip):
+            if p is last[i] and not (p.G.flags.writeable or p.h.flags.writeable):
+                continue  # the same read-only rows as last time: the buffers hold them
+            last[i] = p
             if p.h.shape != self._shapes[i]:  # a limit's row count is fixed
                 raise InvalidShape(f"{self._names[i]} rows h", self._shapes[i], p.h.shape)
             if p.G is not self._part_G[i]:
@@ -225,7 +231,10 @@ class LimitSet:
                 changed = True
         if changed:
             self._labels = tuple(label for labels in self._part_labels for label in labels)
-        return LimitRows(self._G, self._h, self._labels, self._kinds)
+        out = self._out
+        if out is None or out.labels is not self._labels or out.G is not self._G:
+            out = self._out = LimitRows(self._G, self._h, self._labels, self._kinds)
+        return out
 
     def _layout(self, parts: list[LimitRows], n: int) -> None:
         """Lay out the buffers for the parts' row counts (the first call)."""
@@ -241,6 +250,7 @@ class LimitSet:
         self._shapes = [(p.size,) for p in parts]
         self._part_labels = [()] * len(parts)
         self._part_G = [None] * len(parts)
+        self._last_parts = [None] * len(parts)
         self._kinds = tuple(
             k for k, p in zip(self._kinds_of, parts, strict=True) for _ in range(p.size)
         )

@@ -62,6 +62,17 @@ class Solution:
     solve_time: float
     scales: tuple[float, ...] = ()
 
+    @classmethod
+    def _new(cls, xi_dot, residuals, active_limits, status, solve_time, scales=()) -> Solution:
+        """`Solution(...)` without the frozen `__init__`'s per-field cost (the tick's path;
+        the same object, see `rcmctl.control.command`)."""
+        out = object.__new__(cls)
+        out.__dict__.update(
+            xi_dot=xi_dot, residuals=residuals, active_limits=active_limits, status=status,
+            solve_time=solve_time, scales=scales,
+        )  # fmt: skip
+        return out
+
 
 def build(
     levels: Sequence[Level], limits: Sequence[Limit], state: ControlState

@@ -100,7 +100,7 @@ class PinvSolver(Solver):
         """The `Solution` of a `kernel.pinv_solve` call."""
         status = ("failed",) if flags & kernel.F_FAILED else ("solved",)
         labels = rows.labels
-        return Solution(
+        return Solution._new(
             xi,
             tuple(res.tolist()),
             tuple([labels[i] for i in active[:nact].tolist()]) if nact else (),
