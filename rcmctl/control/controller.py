@@ -54,7 +54,14 @@ from rcmctl.control.limits import (
 )
 from rcmctl.control.references import ReferenceGenerator, References
 from rcmctl.control.safety import SafetyMonitor, Stop, stop_command
-from rcmctl.control.solvers import HierarchyProblem, PinvSolver, Solution, Solver, make_solver
+from rcmctl.control.solvers import (
+    HierarchyProblem,
+    HqpSolver,
+    PinvSolver,
+    Solution,
+    Solver,
+    make_solver,
+)
 from rcmctl.control.state import ControlState, kernel_model
 from rcmctl.control.tasks import (
     InsertionTask,
@@ -761,14 +768,18 @@ class LaparoscopeController:
                 rows, xi, res, scales, self._active, nact, flags, time.perf_counter() - t0
             )
             return sol, xi, None
-        bounds = lev[: L + 1].tolist()
-        problem = HierarchyProblem(
-            tuple(J[bounds[k] : bounds[k + 1]] for k in range(L)),
-            tuple(v[bounds[k] : bounds[k + 1]] for k in range(L)),
-            rows,
-            state.n,
-        )
-        sol = self.solver.solve_problem(problem)
+        solver = self.solver
+        if isinstance(solver, HqpSolver):
+            sol = solver.solve_stacked(J[:m], v[:m], lev[: L + 1], rows)
+        else:  # another Solver: through its protocol
+            bounds = lev[: L + 1].tolist()
+            problem = HierarchyProblem(
+                tuple(J[bounds[k] : bounds[k + 1]] for k in range(L)),
+                tuple(v[bounds[k] : bounds[k + 1]] for k in range(L)),
+                rows,
+                state.n,
+            )
+            sol = solver.solve_problem(problem)
         return sol, sol.xi_dot, None
 
     def _with_extra_tasks(self, mode: str, state: ControlState, J, v, lev, L: int):

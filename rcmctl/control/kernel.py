@@ -919,3 +919,234 @@ def pinv_tick(
     )  # fmt: skip
     err = finish(JT, q, xi, dt, q_next, kb, R_goal, axis_only)
     return nact, flags, err
+
+
+# ---------------------------------------------------------------------------------------
+# the HQP cascade's closed forms (`HqpSolver`: the ProxQP levels stay in Python)
+# ---------------------------------------------------------------------------------------
+@njit
+def _chol_solve(L, b, x):
+    """x = (L L^T)^-1 b."""
+    m = L.shape[0]
+    for i in range(m):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * x[k]
+        x[i] = s / L[i, i]
+    for i in range(m - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, m):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+
+
+@njit
+def _objective_scale(J):
+    """c = 1 / max(1, the largest squared row norm of J)."""
+    mx = 1.0
+    for i in range(J.shape[0]):
+        s = 0.0
+        for k in range(J.shape[1]):
+            s += J[i, k] * J[i, k]
+        if s > mx:
+            mx = s
+    return 1.0 / mx
+
+
+@njit
+def hqp_level1(J, v, reg, x):
+    """Level 1's unconstrained minimiser of c ||J x - v||^2 + reg ||x||^2 (c =
+    `_objective_scale`): x = J^T (J J^T + (reg / c) I)^-1 v into x. Returns False when
+    J J^T + (reg / c) I has no Cholesky factor or x is not finite."""
+    m, n = J.shape
+    c = _objective_scale(J)
+    M = np.empty((m, m))
+    for i in range(m):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(n):
+                s += J[i, k] * J[j, k]
+            M[i, j] = s
+            M[j, i] = s
+        M[i, i] += reg / c
+    L = np.zeros((m, m))
+    if not _cholesky(M, L, 0.0):
+        return False
+    w = np.empty(m)
+    _chol_solve(L, v, w)
+    tot = 0.0
+    for k in range(n):
+        s = 0.0
+        for i in range(m):
+            s += J[i, k] * w[i]
+        x[k] = s
+        tot += s
+    return math.isfinite(tot)
+
+
+@njit
+def null_basis(B, Z, use_Z, rtol, out):
+    """Orthonormal basis of the null space of B within span(Z) (all of R^n without use_Z)
+    into out[:, :r]; returns r (`solvers.linalg.null_basis`: the eigen-decomposition of
+    (B Z)^T (B Z), directions with eigenvalues up to rtol^2 max(1, the largest) null)."""
+    m = B.shape[0]
+    n = B.shape[1] if not use_Z else Z.shape[0]
+    r_in = B.shape[1] if not use_Z else Z.shape[1]
+    if r_in == 0:
+        return 0
+    BZ = np.empty((m, r_in))
+    for i in range(m):
+        for j in range(r_in):
+            if use_Z:
+                s = 0.0
+                for k in range(B.shape[1]):
+                    s += B[i, k] * Z[k, j]
+                BZ[i, j] = s
+            else:
+                BZ[i, j] = B[i, j]
+    Q = np.empty((r_in, r_in))
+    for i in range(r_in):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(m):
+                s += BZ[k, i] * BZ[k, j]
+            Q[i, j] = s
+            Q[j, i] = s
+    w, W = np.linalg.eigh(Q)
+    lim = rtol * rtol * max(1.0, w[r_in - 1])
+    r = 0
+    while r < r_in and w[r] <= lim:
+        r += 1
+    for i in range(n):
+        for j in range(r):
+            if use_Z:
+                s = 0.0
+                for k in range(r_in):
+                    s += Z[i, k] * W[k, j]
+                out[i, j] = s
+            else:
+                out[i, j] = W[i, j]
+    return r
+
+
+@njit
+def hqp_reduced(J, v, x, Z, reg, H, g, x_free):
+    """A reduced level's QP data on x = x* + Z y (`HqpSolver._reduced_level`): H = c (J Z)^T
+    (J Z) + reg I and g = -c (J Z)^T (v - J x*) + reg Z^T x* into H (r, r), g (r,), and
+    its unconstrained minimiser x* - Z H^-1 g into x_free. Returns False when H has no
+    Cholesky factor."""
+    m, n = J.shape
+    r = Z.shape[1]
+    c = _objective_scale(J)
+    JZ = np.empty((m, r))
+    for i in range(m):
+        for j in range(r):
+            s = 0.0
+            for k in range(n):
+                s += J[i, k] * Z[k, j]
+            JZ[i, j] = s
+    res = np.empty(m)
+    for i in range(m):
+        s = v[i]
+        for k in range(n):
+            s -= J[i, k] * x[k]
+        res[i] = s
+    for a in range(r):
+        for b in range(a + 1):
+            s = 0.0
+            for i in range(m):
+                s += JZ[i, a] * JZ[i, b]
+            H[a, b] = c * s
+            H[b, a] = c * s
+        H[a, a] += reg
+        s = 0.0
+        t = 0.0
+        for i in range(m):
+            s += JZ[i, a] * res[i]
+        for k in range(n):
+            t += Z[k, a] * x[k]
+        g[a] = -c * s + reg * t
+    L = np.zeros((r, r))
+    if not _cholesky(H, L, 0.0):
+        return False
+    y = np.empty(r)
+    _chol_solve(L, g, y)
+    for k in range(n):
+        s = x[k]
+        for j in range(r):
+            s -= Z[k, j] * y[j]
+        x_free[k] = s
+    return True
+
+
+@njit
+def _meets(G, h, x):
+    """G x <= h (every row)."""
+    for r in range(h.shape[0]):
+        s = 0.0
+        for c in range(G.shape[1]):
+            s += G[r, c] * x[c]
+        if not (s <= h[r]):
+            return False
+    return True
+
+
+@njit
+def hqp_free(J, v, lev, G, h, reg, rtol, tol, xi, res, active):
+    """The HQP cascade when no limit binds (the common tick): level 1's unconstrained
+    minimiser (`hqp_level1`) and each lower level's (`hqp_reduced`, on the null space of
+    the levels above, `null_basis`), each checked against G x <= h. If every one meets
+    the limits they are the cascade's optima: xi, the residuals and the active rows are
+    written and (True, active rows) returned; else (False, 0) and the caller runs the
+    constrained cascade."""
+    n = J.shape[1]
+    L = lev.shape[0] - 1
+    x = np.empty(n)
+    J0 = J[lev[0] : lev[1]]
+    if not hqp_level1(J0, v[lev[0] : lev[1]], reg, x) or not _meets(G, h, x):
+        return False, 0
+    Z = np.eye(n)
+    Zn = np.empty((n, n))
+    use_Z = False
+    a0, a1 = lev[0], lev[1]
+    r = n
+    for k in range(1, L):
+        r = null_basis(J[a0:a1], Z[:, :r], use_Z, rtol, Zn)
+        use_Z = True
+        for i in range(n):
+            for j in range(r):
+                Z[i, j] = Zn[i, j]
+        a0, a1 = lev[k], lev[k + 1]
+        if r == 0:
+            continue
+        H = np.empty((r, r))
+        g = np.empty(r)
+        x_free = np.empty(n)
+        if not hqp_reduced(J[a0:a1], v[a0:a1], x, Z[:, :r], reg, H, g, x_free):
+            return False, 0
+        if not _meets(G, h, x_free):
+            return False, 0
+        tot = 0.0
+        for c in range(n):
+            tot += x_free[c]
+        if not math.isfinite(tot):
+            return False, 0
+        for c in range(n):
+            x[c] = x_free[c]
+    for c in range(n):
+        xi[c] = x[c]
+    for k in range(L):
+        s2 = 0.0
+        for i in range(lev[k], lev[k + 1]):
+            s = -v[i]
+            for c in range(n):
+                s += J[i, c] * xi[c]
+            s2 += s * s
+        res[k] = math.sqrt(s2)
+    Gx = np.empty(h.shape[0])
+    for rr in range(h.shape[0]):
+        s = 0.0
+        for c in range(n):
+            s += G[rr, c] * xi[c]
+        Gx[rr] = s
+    return True, active_rows(G, h, Gx, tol, active)

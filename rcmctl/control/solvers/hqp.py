@@ -7,15 +7,15 @@ import time
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import lapack
 
+from rcmctl.control import kernel
 from rcmctl.control.limits import LimitKind, LimitRows, active_rows
 from rcmctl.control.limits.base import BOX_KINDS
 from rcmctl.control.solvers._proxqp import proxqp
 from rcmctl.control.solvers.base import HierarchyProblem, Solution, Solver, level_residuals
-from rcmctl.control.solvers.linalg import null_basis, qp_1d, qp_2d, scatter_table, solve_small
+from rcmctl.control.solvers.linalg import null_basis, qp_1d, qp_2d, scatter_table
 from rcmctl.errors import InvalidValue
-from rcmctl.kinematics.tolerances import ROW_RTOL
+from rcmctl.kinematics.tolerances import GRAM_RANK_RTOL, ROW_RTOL
 
 Vec = NDArray[np.float64]
 _ROW_RTOL2 = ROW_RTOL**2  # == 1e-24 exactly
@@ -198,14 +198,13 @@ class HqpSolver(Solver):
         # objective scaled by c = 1 / max(1, largest squared row norm): same minimiser,
         # but ProxQP's absolute dual tolerance then means the same at every level
         c = 1.0 / max(1.0, float(np.square(J).sum(axis=1).max()))
-        # x = (c J^T J + reg I)^-1 c J^T v = J^T (J J^T + (reg / c) I)^-1 v (m x m, SPD)
-        M = J @ J.T
-        M.flat[:: M.shape[0] + 1] += self.regularization / c
-        _, w, info = lapack.dposv(M, v)
-        if info == 0:
-            x = J.T @ w
-            if math.isfinite(x.sum()) and (not rows.size or np.all(rows.G @ x <= rows.h)):
-                return x, "solved"
+        # x = (c J^T J + reg I)^-1 c J^T v = J^T (J J^T + (reg / c) I)^-1 v (`kernel.hqp_level1`)
+        x = np.empty(n)
+        if kernel.hqp_level1(
+            np.ascontiguousarray(J, dtype=float), np.ascontiguousarray(v, dtype=float),
+            self.regularization, x,
+        ) and (not rows.size or np.all(rows.G @ x <= rows.h)):  # fmt: skip
+            return x, "solved"
         C, u, l_box, u_box = self._split(rows, n)
         n_in = u.shape[0]
         if self._reg.shape[0] != n:
@@ -244,13 +243,14 @@ class HqpSolver(Solver):
         r = Z.shape[1]
         if r == 0:  # the higher levels fix every variable: x* is this level's optimum
             return x, "solved"
-        c = 1.0 / max(1.0, float(np.square(J).sum(axis=1).max()))
-        JZ = J @ Z
-        H = c * (JZ.T @ JZ)
-        H.flat[:: r + 1] += self.regularization
-        g = -c * (JZ.T @ (v - J @ x)) + self.regularization * (Z.T @ x)
-        # the unconstrained minimiser is the optimum whenever it meets every limit
-        x_free = x - Z @ solve_small(H, g)
+        # H, g and the unconstrained minimiser x* - Z H^-1 g (`kernel.hqp_reduced`), the
+        # optimum whenever it meets every limit
+        H, g, x_free = np.empty((r, r)), np.empty(r), np.empty(x.shape[0])
+        if not kernel.hqp_reduced(
+            np.ascontiguousarray(J, dtype=float), np.ascontiguousarray(v, dtype=float), x,
+            np.ascontiguousarray(Z, dtype=float), self.regularization, H, g, x_free,
+        ):  # fmt: skip
+            return np.full(x.shape[0], np.nan), "failed"  # (H = c Z^T J^T J Z + reg I > 0)
         if not rows.size or np.all(rows.G @ x_free <= rows.h):
             return x_free, "solved"
         G = rows.G
@@ -290,9 +290,47 @@ class HqpSolver(Solver):
         return x_new, st
 
     def solve_problem(self, problem: HierarchyProblem) -> Solution:
+        Js, vs = problem.jacobians, problem.velocities
+        sizes = [J.shape[0] for J in Js]
+        lev = np.zeros(len(Js) + 1, dtype=np.int64)
+        np.cumsum(sizes, out=lev[1:])
+        J = np.ascontiguousarray(np.vstack(Js), dtype=float)
+        v = np.ascontiguousarray(np.concatenate(vs), dtype=float)
+        return self.solve_stacked(J, v, lev, problem.limits, problem)
+
+    def solve_stacked(
+        self, J: Vec, v: Vec, lev: NDArray[np.int64], rows: LimitRows, problem=None
+    ) -> Solution:
+        """`solve_problem` on the levels stacked: level k is J[lev[k]:lev[k+1]] (J, v
+        contiguous); `problem` the same as a `HierarchyProblem` if the caller has it."""
         t0 = time.perf_counter()
-        n = problem.n
-        rows = problem.limits
+        n = J.shape[1]
+        L = lev.shape[0] - 1
+        # the common tick: every level's unconstrained minimiser meets the limits
+        # (`kernel.hqp_free`: the closed forms of the cascade below, checked in one call)
+        G = rows.G if rows.size else np.zeros((0, n))
+        h = rows.h if rows.size else np.zeros(0)
+        xi, res, active = np.empty(n), np.empty(L), np.empty(h.shape[0], dtype=np.int64)
+        ok, nact = kernel.hqp_free(
+            J, v, lev, G, h, self.regularization, GRAM_RANK_RTOL, 1e-6, xi, res, active
+        )
+        if ok:
+            labels = rows.labels
+            return Solution._new(
+                xi,
+                tuple(res.tolist()),
+                tuple([labels[i] for i in active[:nact].tolist()]) if nact else (),
+                ("solved",) * L,
+                time.perf_counter() - t0,
+            )
+        if problem is None:
+            b = lev.tolist()
+            problem = HierarchyProblem(
+                tuple(J[b[k] : b[k + 1]] for k in range(L)),
+                tuple(v[b[k] : b[k + 1]] for k in range(L)),
+                rows,
+                n,
+            )
         Js, vs = problem.jacobians, problem.velocities
         x, st = self._first_level(Js[0], vs[0], rows, n)
         status = [st]

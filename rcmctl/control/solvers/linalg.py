@@ -47,15 +47,20 @@ def null_basis(J: Vec, Z: Vec | None, n: int, rank_tol: float = GRAM_RANK_RTOL) 
 
     From the eigen-decomposition of (J Z)^T (J Z); directions whose singular value is
     below rank_tol * max(1, s_max) count as null (the damped pseudo-inverse's rank rule).
+    The arithmetic is the control kernel's (`kernel.null_basis`).
     """
-    B = J if Z is None else J @ Z
-    r_in = B.shape[1]
-    if r_in == 0:
-        return np.zeros((n, 0)) if Z is None else Z
-    w, W = eigh(B.T @ B)  # ascending: the null directions come first
-    k = int(np.searchsorted(w, rank_tol**2 * max(1.0, float(w[-1])), side="right"))
-    W = W[:, :k]
-    return W if Z is None else Z @ W
+    J = np.ascontiguousarray(J, dtype=float)
+    if Z is None:
+        r_in = J.shape[1]
+        Zc = np.zeros((n, 0))
+    else:
+        Zc = np.ascontiguousarray(Z, dtype=float)
+        r_in = Zc.shape[1]
+        if r_in == 0:
+            return Zc
+    out = np.empty((n, r_in))
+    r = kernel.null_basis(J, Zc, Z is not None, float(rank_tol), out)
+    return out[:, :r]
 
 
 def solve_small(H: Vec, b: Vec) -> Vec:
