@@ -44,11 +44,13 @@ def _frame(video: VideoV2, t: int) -> np.ndarray:
 
 
 def _fastest(video: VideoV2) -> int:
+    """The frame where the active working point moves fastest (not a cut, a switch of the
+    active instrument or the start or end of two tips working together)."""
     speed = np.hypot(*np.diff(video.work, axis=0).T)
-    cut = np.zeros(len(speed), bool)
+    jump = (np.diff(video.active) != 0) | (np.diff(video.together.astype(int)) != 0)
     for c in video.cuts:
-        cut[c - 1] = True
-    speed[cut] = 0
+        jump[c - 1] = True
+    speed[jump] = 0
     return int(np.argmax(speed)) + 1
 
 
@@ -111,7 +113,7 @@ EXAMPLES: dict[str, tuple[str, list[_Pick]]] = {
     ),
     "motion_blur": (
         "directional blur of a fast instrument (the fastest frame of the video)",
-        [(15, replace(_PLAIN, blur_speed=1.0, smoke_per_100=0.0), "fastest")],
+        [(17, replace(_PLAIN, blur_speed=1.0, smoke_per_100=0.0), "fastest")],
     ),
     "smoke": ("soft low-frequency haze", [(16, replace(_PLAIN, smoke_per_100=60.0), "mid")]),
     "colour": (
@@ -135,8 +137,8 @@ EXAMPLES: dict[str, tuple[str, list[_Pick]]] = {
     "cut": (
         "a cut: the frames before and after an abrupt change of view",
         [
-            (22, replace(_PLAIN, cuts_per_100=3.0), "before_cut"),
-            (22, replace(_PLAIN, cuts_per_100=3.0), "cut"),
+            (22, replace(_PLAIN, cuts_per_100=20.0), "before_cut"),
+            (22, replace(_PLAIN, cuts_per_100=20.0), "cut"),
         ],
     ),
     "tissue": (
