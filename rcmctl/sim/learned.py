@@ -17,7 +17,8 @@ Depth providers (perception's `DepthEstimator` protocol, larger = farther):
 - `SimulatedMonoDepth`: what a monocular network such as Depth Anything delivers, made
   from the render: relative inverse depth with an unknown scale (log-uniform in
   [0.5, 2]) and shift (up to 20 % of the range) per frame, a Gaussian blur (sigma 2 px at
-  320 px width) and 2 % noise; the pipeline's percentile normalisation, operative depth,
+  320 px width) and 2 % noise, made at 320 px width and interpolated to the frame's (as a
+  network's output is); the pipeline's percentile normalisation, operative depth,
   envelope and motion setpoint then run as on a real video, with perception's temporal
   depth reference (`depth_reference="temporal"`: the maps aligned onto a reference
   frame's, D = rho - rho_set from the looming of the attended surface,
@@ -56,6 +57,7 @@ from rcmctl.sim.scene import Scene
 
 Vec = NDArray[np.float64]
 DEPTH_MODES = ("mono", "true", "none", "model")
+NET_WIDTH = 320  # [px] the simulated monocular network's output width (then interpolated)
 
 
 @dataclass(frozen=True)
@@ -94,11 +96,17 @@ class SimulatedMonoDepth:
         self.rng = np.random.default_rng(self.seed)
 
     def relative_inverse_depth(self, metric: np.ndarray) -> np.ndarray:
-        """s / z + b, blurred, with noise: the un-normalised network output."""
+        """s / z + b, blurred, with noise: the un-normalised network output. Like a
+        network's, it is made at most `NET_WIDTH` px wide and interpolated (bilinear) to
+        the frame's size."""
         import cv2
 
         cfg = self.config
         z = np.maximum(np.asarray(metric, dtype=np.float32), np.float32(1e-4))
+        h, w = z.shape
+        if w > NET_WIDTH:  # the network's resolution
+            size = (NET_WIDTH, max(1, round(h * NET_WIDTH / w)))
+            z = cv2.resize(z, size, interpolation=cv2.INTER_AREA)
         inv = np.float32(1.0) / z  # float32 throughout: a network's output, and cheap
         lo, hi = np.log(cfg.scale_range[0]), np.log(cfg.scale_range[1])
         s = math.exp(self.rng.uniform(lo, hi))
@@ -110,6 +118,8 @@ class SimulatedMonoDepth:
             rel = cv2.GaussianBlur(rel, (0, 0), sigmaX=sigma, sigmaY=sigma)
         noise = self.rng.standard_normal(rel.shape, dtype=np.float32)
         rel += np.float32(cfg.noise * s * span) * noise
+        if rel.shape != (h, w):
+            rel = cv2.resize(rel, (w, h), interpolation=cv2.INTER_LINEAR)
         return rel
 
     def predict(self, frame: np.ndarray) -> np.ndarray:
