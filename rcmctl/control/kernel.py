@@ -1150,3 +1150,99 @@ def hqp_free(J, v, lev, G, h, reg, rtol, tol, xi, res, active):
             s += G[rr, c] * xi[c]
         Gx[rr] = s
     return True, active_rows(G, h, Gx, tol, active)
+
+
+# ---------------------------------------------------------------------------------------
+# collision geometry (the Coal narrow phase itself stays in Python)
+# ---------------------------------------------------------------------------------------
+@njit
+def joint_pose(kb, nv, j, R, p):
+    """oMi of joint j (from `fk`'s buffer) into R (3, 3), p (3,)."""
+    o = J_START + 9 * nv + 12 * j
+    for a in range(3):
+        p[a] = kb[o + 9 + a]
+        for b in range(3):
+            R[a, b] = kb[o + 3 * a + b]
+
+
+@njit
+def geom_poses(kb, nv, geom_joint, placement, rows, out):
+    """World poses oMi[joint] * placement of the geometries `rows` into out (len, 12:
+    R row-major, p); placement (n_geoms, 12) likewise."""
+    for t in range(rows.shape[0]):
+        g = rows[t]
+        o = J_START + 9 * nv + 12 * geom_joint[g]
+        for a in range(3):
+            s = kb[o + 9 + a]
+            for k in range(3):
+                s += kb[o + 3 * a + k] * placement[g, 9 + k]
+            out[t, 9 + a] = s
+            for b in range(3):
+                s = 0.0
+                for k in range(3):
+                    s += kb[o + 3 * a + k] * placement[g, 3 * k + b]
+                out[t, 3 * a + b] = s
+
+
+@njit
+def sphere_lower_bounds(
+    kb, nv, geom_joint, center_joint, radii, rows, box_idx, box_R, box_p, box_half,
+    rnd_idx, rnd_R, rnd_p, rnd_r, out,
+):  # fmt: skip
+    """Lower bounds (len(rows), n_obstacles) of the geometries' distances to the obstacles
+    from their bounding spheres (`CollisionChecker._lower_bounds`): the exact sphere-box
+    distance for boxes (centre c in the box frame: max(|R^T (c - p)| - half, 0)), the
+    bounding sphere of a round obstacle otherwise, minus the sphere radius."""
+    for t in range(rows.shape[0]):
+        g = rows[t]
+        o = J_START + 9 * nv + 12 * geom_joint[g]
+        c0 = kb[o + 9] + kb[o] * center_joint[g, 0] + kb[o + 1] * center_joint[g, 1]
+        c0 += kb[o + 2] * center_joint[g, 2]
+        c1 = kb[o + 10] + kb[o + 3] * center_joint[g, 0] + kb[o + 4] * center_joint[g, 1]
+        c1 += kb[o + 5] * center_joint[g, 2]
+        c2 = kb[o + 11] + kb[o + 6] * center_joint[g, 0] + kb[o + 7] * center_joint[g, 1]
+        c2 += kb[o + 8] * center_joint[g, 2]
+        for b in range(box_idx.shape[0]):
+            s = 0.0
+            for j in range(3):
+                loc = c0 * box_R[b, 0, j] + c1 * box_R[b, 1, j] + c2 * box_R[b, 2, j]
+                x = abs(loc - box_p[b, j]) - box_half[b, j]
+                if x > 0.0:
+                    s += x * x
+            out[t, box_idx[b]] = math.sqrt(s) - radii[g]
+        for b in range(rnd_idx.shape[0]):
+            s = 0.0
+            for j in range(3):
+                loc = (
+                    (c0 - rnd_p[b, 0]) * rnd_R[b, 0, j]
+                    + (c1 - rnd_p[b, 1]) * rnd_R[b, 1, j]
+                    + (c2 - rnd_p[b, 2]) * rnd_R[b, 2, j]
+                )
+                s += loc * loc
+            out[t, rnd_idx[b]] = math.sqrt(s) - rnd_r[b] - radii[g]
+
+
+@njit
+def point_row(kb, JT, joint, p, nrm, out):
+    """n^T J_p into out (nv,): J_p the world-aligned Jacobian of the point p fixed to joint
+    `joint`'s body (revolute column z x (p - o_j), prismatic z; `fk`'s joint frames)."""
+    nv = JT.shape[0]
+    OM = J_START + 9 * nv
+    OZ = OM + 12 * (nv + 1)
+    for i in range(nv):
+        out[i] = 0.0
+    j = joint
+    while j > 0:
+        r = j - 1
+        iv = int(JT[r, 3])
+        z0, z1, z2 = kb[OZ + 3 * j], kb[OZ + 3 * j + 1], kb[OZ + 3 * j + 2]
+        if JT[r, 0] == PRISMATIC:
+            out[iv] = z0 * nrm[0] + z1 * nrm[1] + z2 * nrm[2]
+        else:
+            o = OM + 12 * j + 9
+            d0, d1, d2 = p[0] - kb[o], p[1] - kb[o + 1], p[2] - kb[o + 2]
+            x0 = z1 * d2 - z2 * d1
+            x1 = z2 * d0 - z0 * d2
+            x2 = z0 * d1 - z1 * d0
+            out[iv] = x0 * nrm[0] + x1 * nrm[1] + x2 * nrm[2]
+        j = int(JT[r, 1])

@@ -10,7 +10,8 @@ velocity constraint exists for it.
 For each (robot geometry, obstacle) pair, `distances(state)` returns the signed distance
 d [m], the witness points and the unit normal n pointing from the obstacle to the robot,
 with the distance rate d_dot = n^T J_p v, J_p the world-aligned point Jacobian of the
-robot witness point: J_p = J_lin(joint) - [p - p_joint]x J_ang(joint). A bounding-sphere
+robot witness point: J_p = J_lin(joint) - [p - p_joint]x J_ang(joint) (from the control
+kernel's forward kinematics, `kernel.point_row`). A bounding-sphere
 broad phase skips pairs farther than `d_influence` before calling Coal, and is itself
 reused while the robot provably cannot have closed the smallest skipped margin.
 """
@@ -35,7 +36,6 @@ from rcmctl.kinematics.obstacles import Obstacle, coal_geometry
 from rcmctl.kinematics.robot import Robot
 
 Vec = NDArray[np.float64]
-_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
 @dataclass(frozen=True)
@@ -68,13 +68,6 @@ class _Geom:
         center = 0.5 * (lo + hi)  # bounding sphere, geometry frame
         self.radius = float(np.max(np.linalg.norm(pts - center, axis=1)))
         self.center_joint = placement.act(center)  # its centre in the parent joint frame
-
-
-def _cross(a: Vec, b: Vec) -> Vec:
-    """a x b for 3-vectors (numpy's cross costs several times more at this size)."""
-    a0, a1, a2 = a.tolist()
-    b0, b1, b2 = b.tolist()
-    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def _levers(robot: Robot, geoms: Sequence[_Geom]) -> Vec:
@@ -171,14 +164,7 @@ class CollisionChecker:
             self._obs_tf.append(coal.Transform3s(R, p))
             self._obs_R.append(R)
             self._obs_p.append(p)
-        # broad phase: one bounding sphere per geometry, grouped by parent joint
-        self._joints = sorted({g.joint for g in self.geoms})
-        self._joint_geoms = [
-            np.array([i for i, g in enumerate(self.geoms) if g.joint == j]) for j in self._joints
-        ]
-        self._geom_centers = [
-            np.array([self.geoms[i].center_joint for i in ids]) for ids in self._joint_geoms
-        ]
+        # broad phase: one bounding sphere per geometry
         self._geom_radii = np.array([g.radius for g in self.geoms])
         self._half = [0.5 * np.asarray(o.size, dtype=float) for o in self.obstacles]
         boxes = [k for k, o in enumerate(self.obstacles) if o.shape == "box"]
@@ -198,6 +184,23 @@ class CollisionChecker:
                 self._round_r[k] = r + 0.5 * length
             else:
                 self._round_r[k] = float(np.hypot(r, 0.5 * length))
+        # the same, packed for the kernel (`kernel.sphere_lower_bounds`, `geom_poses`)
+        ng = len(self.geoms)
+        self._geom_joint = np.array([g.joint for g in self.geoms], dtype=np.int64)
+        self._center_joint = np.array([g.center_joint for g in self.geoms]).reshape(ng, 3)
+        self._placement = np.zeros((ng, 12))
+        for i, g in enumerate(self.geoms):
+            self._placement[i, :9] = np.asarray(g.placement.rotation).reshape(9)
+            self._placement[i, 9:] = g.placement.translation
+        self._box_idx = self._box_idx.astype(np.int64)
+        self._box_R = np.ascontiguousarray(self._box_R, dtype=float)
+        self._box_p = np.ascontiguousarray(self._box_p, dtype=float)
+        self._box_half = np.ascontiguousarray(self._box_half, dtype=float)
+        self._rnd_idx = np.array(self._round_idx, dtype=np.int64)
+        self._rnd_R = np.array([self._obs_R[k] for k in self._round_idx]).reshape(-1, 3, 3)
+        self._rnd_p = np.array([self._obs_p[k] for k in self._round_idx]).reshape(-1, 3)
+        self._rnd_r = np.array([self._round_r[k] for k in self._round_idx], dtype=float)
+        self._all_rows = np.arange(ng, dtype=np.int64)
         # levers[g, i]: how far geometry g's bounding-sphere centre can move per unit of
         # |dq_i| (conservative, configuration independent; see `_levers`)
         self._levers = _levers(robot, self.geoms)
@@ -216,22 +219,17 @@ class CollisionChecker:
         """Every (robot geometry, obstacle) pair name, in a fixed order."""
         return [f"{g.name}|{o.name}" for g in self.geoms for o in self.obstacles]
 
-    def _lower_bounds(self, centers: Vec, radii: Vec) -> Vec:
-        """(n, n_obstacles) lower bounds of the sphere-obstacle distances.
-
-        Exact distance to a box for box obstacles (all boxes in one vectorised pass),
-        bounding spheres otherwise.
-        """
-        out = np.empty((centers.shape[0], len(self.obstacles)))
-        if self._box_idx.size:
-            # local[g, k] = R_k^T (c_g - p_k)
-            local = np.einsum("gi,kij->gkj", centers, self._box_R) - self._box_p
-            outside = np.maximum(np.abs(local) - self._box_half, 0.0)
-            out[:, self._box_idx] = np.sqrt(np.einsum("gkj,gkj->gk", outside, outside))
-        for k in self._round_idx:
-            local = (centers - self._obs_p[k]) @ self._obs_R[k]
-            out[:, k] = np.linalg.norm(local, axis=1) - self._round_r[k]
-        return out - radii[:, None]
+    def _lower_bounds(self, state: ControlState, rows: NDArray[np.int64]) -> Vec:
+        """(len(rows), n_obstacles) lower bounds of the distances of the geometries `rows`'
+        bounding spheres to the obstacles at the state (`kernel.sphere_lower_bounds`):
+        exact distance to a box for box obstacles, bounding spheres otherwise."""
+        out = np.empty((rows.shape[0], len(self.obstacles)))
+        kernel.sphere_lower_bounds(
+            state.kb, state.nv, self._geom_joint, self._center_joint, self._geom_radii, rows,
+            self._box_idx, self._box_R, self._box_p, self._box_half, self._rnd_idx,
+            self._rnd_R, self._rnd_p, self._rnd_r, out,
+        )  # fmt: skip
+        return out
 
     def _broad_phase(self, state: ControlState) -> tuple[Vec, Vec]:
         """((n_geoms, n_obstacles) mask of the pairs that may be within d_influence,
@@ -251,12 +249,7 @@ class CollisionChecker:
             )  # fmt: skip
             if reuse:
                 return self._near, motion
-        data = state.pinocchio_data()
-        centers = np.empty((len(self.geoms), 3))
-        for j, ids, c in zip(self._joints, self._joint_geoms, self._geom_centers, strict=True):
-            M = data.oMi[j]
-            centers[ids] = c @ M.rotation.T + M.translation
-        lb = self._lower_bounds(centers, self._geom_radii)
+        lb = self._lower_bounds(state, self._all_rows)
         self._near = lb <= self.d_influence + self.broad_margin
         margin = lb - self.d_influence
         self._skip_margin = np.where(self._near, np.inf, margin).min(axis=1)
@@ -284,11 +277,9 @@ class CollisionChecker:
         `max_candidates` caps the narrow phase to the pairs with the smallest bounding-
         sphere lower bounds (for a caller that keeps only the closest few pairs).
 
-        Reads joint placements and Jacobians from the state's pinocchio data
-        (`ControlState.pinocchio_data`: one forward-kinematics pass, only on a tick that
-        needs the narrow phase or a new broad phase).
+        Reads the joint placements of the state's forward kinematics (`ControlState.kb`):
+        no extra forward-kinematics pass.
         """
-        model = self.robot.model
         n = state.n
         out: list[Distance] = []
         if not self.geoms or not self.obstacles:
@@ -303,16 +294,13 @@ class CollisionChecker:
             rows = np.flatnonzero(motion >= self._near_margin)
             if not rows.size:
                 return out
-        data = state.pinocchio_data()
+        rows = rows.astype(np.int64)
         if not all_pairs and (max_candidates is None or int(near[rows].sum()) > max_candidates):
             # the broad phase keeps a margin for its cache; the narrow phase only needs the
             # pairs whose current bounding sphere is within d_influence (below the cap, GJK
             # on a hull, 2-7 us a pair, is cheaper than this prefilter: the pairs it would
             # drop are farther than d_influence and dropped after the narrow phase anyway)
-            centers = np.array(
-                [data.oMi[self.geoms[gi].joint].act(self.geoms[gi].center_joint) for gi in rows]
-            )
-            lb = self._lower_bounds(centers, self._geom_radii[rows])
+            lb = self._lower_bounds(state, rows)
             now = lb <= self.d_influence
             if max_candidates is not None and int(now.sum()) > max_candidates:
                 cut = np.partition(lb[now], max_candidates - 1)[max_candidates - 1]
@@ -320,14 +308,16 @@ class CollisionChecker:
             near = np.zeros_like(near)
             near[rows] = now
             rows = rows[now.any(axis=1)]
-        joint_jac: dict[int, Vec] = {}
         sub_g, sub_k = np.nonzero(near[rows])
+        poses = np.empty((rows.shape[0], 12))
+        kernel.geom_poses(state.kb, state.nv, self._geom_joint, self._placement, rows, poses)
+        JT = state.model.JT
         gi_prev = -1
-        for gi, k in zip(rows[sub_g].tolist(), sub_k.tolist(), strict=True):
+        for t, k in zip(sub_g.tolist(), sub_k.tolist(), strict=True):
+            gi = int(rows[t])
             if gi != gi_prev:
                 g = self.geoms[gi]
-                oMi = data.oMi[g.joint]
-                oMg = oMi * g.placement  # coal takes pinocchio's SE3 directly
+                oMg = coal.Transform3s(poses[t, :9].reshape(3, 3), poses[t, 9:])
                 gi_prev = gi
             self._result.clear()
             d = coal.distance(
@@ -344,12 +334,9 @@ class CollisionChecker:
             if not math.isfinite(nn) or nn < 1e-12:
                 continue
             normal /= nn
-            Jj = joint_jac.get(g.joint)
-            if Jj is None:
-                Jj = joint_jac[g.joint] = pin.getJointJacobian(model, data, g.joint, _LWA)
-            # n^T J_p with J_p = J_lin - [r]x J_ang, r = p1 - p_joint: -n^T [r]x w = (r x n)^T w
+            # n^T J_p, J_p the world-aligned Jacobian of the witness point (`kernel.point_row`)
             J = np.zeros((1, n))
-            J[0, : state.nv] = normal @ Jj[:3] + _cross(p1 - oMi.translation, normal) @ Jj[3:]
+            kernel.point_row(state.kb, JT, g.joint, p1, normal, J[0])
             out.append(Distance(self._pair_names[gi][k], float(d), p1, p2, normal, J))
         out.sort(key=lambda x: x.distance)
         return out

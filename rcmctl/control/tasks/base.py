@@ -84,7 +84,7 @@ class KernelTask(Task):
         """(P, R_ref, q_ref, v_ff, ff) for `kernel.task_rows`."""
         raise NotImplementedError
 
-    def rows(self, state: ControlState) -> tuple[Vec, Vec, Vec]:
+    def kernel_rows(self, state: ControlState) -> tuple[Vec, Vec, Vec]:
         """(J, e, v) of the task at the state, unweighted."""
         P, R_ref, q_ref, v_ff, ff = self._params(state)
         m = kernel.TASK_ROWS[self.code]
@@ -104,13 +104,13 @@ class KernelTask(Task):
         return J, e[:m], v
 
     def error(self, state: ControlState) -> Vec:
-        return self.rows(state)[1]
+        return self.kernel_rows(state)[1]
 
     def jacobian(self, state: ControlState) -> Vec:
-        return self.rows(state)[0]
+        return self.kernel_rows(state)[0]
 
     def velocity(self, state: ControlState) -> Vec:
-        return self.rows(state)[2]
+        return self.kernel_rows(state)[2]
 
 
 _ZERO3 = np.zeros(3)

@@ -40,7 +40,7 @@ class InsertionTask(KernelTask):
 
     def jacobian(self, state: ControlState) -> Vec:
         if self._J.shape[1] != state.n:  # constant: built once (read-only, like all rows)
-            self._J = self.rows(state)[0]
+            self._J = self.kernel_rows(state)[0]
             self._J.flags.writeable = False
         return self._J
 

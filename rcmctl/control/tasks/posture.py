@@ -46,7 +46,7 @@ class PostureTask(KernelTask):
 
     def jacobian(self, state: ControlState) -> Vec:
         if self._J.shape != (state.nv, state.n):  # constant: built once (read-only)
-            self._J = self.rows(state)[0]
+            self._J = self.kernel_rows(state)[0]
             self._J.flags.writeable = False
         return self._J
 
