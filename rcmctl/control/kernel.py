@@ -1246,3 +1246,44 @@ def point_row(kb, JT, joint, p, nrm, out):
             x2 = z0 * d1 - z1 * d0
             out[iv] = x0 * nrm[0] + x1 * nrm[1] + x2 * nrm[2]
         j = int(JT[r, 1])
+
+
+@njit
+def box_face_bounds(
+    kb, nv, geom_joint, verts, vstart, pair_g, pair_box, box_R, box_p, box_half, out
+):
+    """Lower bounds of the distances between geometries and box obstacles from one face
+    plane each: for pair t (geometry pair_g[t], box pair_box[t]), the face whose plane the
+    geometry's first vertex is furthest outside of, and the smallest signed distance of
+    the geometry's vertices (verts[vstart[g]:vstart[g + 1]], in its parent joint's frame;
+    a convex geometry is the hull of its vertices) to that plane: every point of the
+    geometry is at least that far from the box."""
+    OM = J_START + 9 * nv
+    for t in range(pair_g.shape[0]):
+        g = pair_g[t]
+        b = pair_box[t]
+        o = OM + 12 * geom_joint[g]
+        best_a = 0
+        best_s = 1.0
+        best = -np.inf
+        lb = np.inf
+        for i in range(vstart[g], vstart[g + 1]):
+            w0 = kb[o + 9] + kb[o] * verts[i, 0] + kb[o + 1] * verts[i, 1] + kb[o + 2] * verts[i, 2]
+            w1 = kb[o + 10] + kb[o + 3] * verts[i, 0] + kb[o + 4] * verts[i, 1]
+            w1 += kb[o + 5] * verts[i, 2]
+            w2 = kb[o + 11] + kb[o + 6] * verts[i, 0] + kb[o + 7] * verts[i, 1]
+            w2 += kb[o + 8] * verts[i, 2]
+            if i == vstart[g]:  # choose the face from the first vertex
+                for a in range(3):
+                    loc = w0 * box_R[b, 0, a] + w1 * box_R[b, 1, a] + w2 * box_R[b, 2, a]
+                    loc -= box_p[b, a]
+                    for s in (1.0, -1.0):
+                        x = s * loc - box_half[b, a]
+                        if x > best:
+                            best, best_a, best_s = x, a, s
+            a = best_a
+            loc = w0 * box_R[b, 0, a] + w1 * box_R[b, 1, a] + w2 * box_R[b, 2, a] - box_p[b, a]
+            x = best_s * loc - box_half[b, a]
+            if x < lb:
+                lb = x
+        out[t] = lb

@@ -50,6 +50,25 @@ class Distance:
     jacobian: Vec  # (1, nv + 1) d distance / d xi_dot (zero lambda column)
 
 
+def _vertices(shape: coal.CollisionGeometry) -> Vec:
+    """Points whose convex hull contains the shape (its frame): a hull's or mesh's
+    vertices, a box's corners, else its local AABB's corners."""
+    if isinstance(shape, coal.ConvexBase):
+        return np.asarray(shape.points(), dtype=float).reshape(-1, 3)
+    if isinstance(shape, coal.BVHModelBase):
+        return np.asarray(shape.vertices(), dtype=float).reshape(-1, 3)
+    shape.computeLocalAABB()
+    lo, hi = np.asarray(shape.aabb_local.min_), np.asarray(shape.aabb_local.max_)
+    return np.array(
+        [
+            [(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]]
+            for i in (0, 1)
+            for j in (0, 1)
+            for k in (0, 1)
+        ]
+    )
+
+
 class _Geom:
     def __init__(self, name: str, joint: int, placement: pin.SE3, shape: coal.CollisionGeometry):
         self.name = name
@@ -201,6 +220,17 @@ class CollisionChecker:
         self._rnd_p = np.array([self._obs_p[k] for k in self._round_idx]).reshape(-1, 3)
         self._rnd_r = np.array([self._round_r[k] for k in self._round_idx], dtype=float)
         self._all_rows = np.arange(ng, dtype=np.int64)
+        # the geometries' vertices in their parent joint's frame (`kernel.box_face_bounds`)
+        verts, starts = [], [0]
+        for g in self.geoms:
+            pts = _vertices(g.shape)
+            R, p = np.asarray(g.placement.rotation), np.asarray(g.placement.translation)
+            verts.append(pts @ R.T + p)
+            starts.append(starts[-1] + pts.shape[0])
+        self._verts = np.ascontiguousarray(np.vstack(verts)) if verts else np.zeros((0, 3))
+        self._vstart = np.array(starts, dtype=np.int64)
+        self._box_of = np.full(len(self.obstacles), -1, dtype=np.int64)
+        self._box_of[self._box_idx] = np.arange(self._box_idx.size)
         # levers[g, i]: how far geometry g's bounding-sphere centre can move per unit of
         # |dq_i| (conservative, configuration independent; see `_levers`)
         self._levers = _levers(robot, self.geoms)
@@ -309,6 +339,23 @@ class CollisionChecker:
             near[rows] = now
             rows = rows[now.any(axis=1)]
         sub_g, sub_k = np.nonzero(near[rows])
+        if not all_pairs and sub_g.size:
+            # drop the pairs with a box obstacle that a face plane of the box separates from
+            # the geometry by more than d_influence (Coal would return them farther)
+            boxes = self._box_of[sub_k]
+            isbox = np.flatnonzero(boxes >= 0)
+            if isbox.size:
+                lb = np.empty(isbox.size)
+                kernel.box_face_bounds(
+                    state.kb, state.nv, self._geom_joint, self._verts, self._vstart,
+                    rows[sub_g[isbox]], boxes[isbox], self._box_R, self._box_p,
+                    self._box_half, lb,
+                )  # fmt: skip
+                far = isbox[lb > self.d_influence]
+                if far.size:
+                    keep = np.ones(sub_g.size, dtype=bool)
+                    keep[far] = False
+                    sub_g, sub_k = sub_g[keep], sub_k[keep]
         poses = np.empty((rows.shape[0], 12))
         kernel.geom_poses(state.kb, state.nv, self._geom_joint, self._placement, rows, poses)
         JT = state.model.JT
