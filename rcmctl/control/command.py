@@ -38,10 +38,11 @@ class Diagnostics:
 
     @classmethod
     def _new(cls, fields: dict) -> Diagnostics:
-        """A `Diagnostics` of every field in `fields` (the controller's fast path: the
-        caller passes all 13 fields, checked by tests/test_controller.py)."""
+        """A `Diagnostics` whose fields are the dict `fields` (taken, not copied: the
+        controller's fast path passes a fresh dict of all 13 fields, checked by
+        tests/test_kernel.py)."""
         out = object.__new__(cls)
-        out.__dict__.update(fields)
+        object.__setattr__(out, "__dict__", fields)
         return out
 
 

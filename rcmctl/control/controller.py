@@ -430,7 +430,14 @@ class LaparoscopeController:
         self._v = np.zeros(rows)
         self._lev = np.zeros(5, dtype=np.int64)
         self._P = np.zeros(kernel.N_PARAMS)
-        self._P[kernel.PR_PT0 : kernel.PR_PT0 + 3] = self.p_trocar
+        P = self._P
+        P[kernel.PR_PT0 : kernel.PR_PT0 + 3] = self.p_trocar
+        P[kernel.PR_KRCM] = self._rcm.gain
+        P[kernel.PR_WRCM] = self._rcm.weight
+        P[kernel.PR_KORI] = self._orient.gain
+        P[kernel.PR_KAXIS] = self._axis.gain
+        P[kernel.PR_KINS] = self._insert.gain
+        P[kernel.PR_KPOST] = self._posture.gain
         self._codes = {
             id(self._rcm): kernel.T_RCM,
             id(self._orient): kernel.T_ORIENT,
@@ -701,16 +708,10 @@ class LaparoscopeController:
             entry = self._programs[pk] = (prog, len(levels), orient)
         prog, L, orient = entry
         # the tasks' targets and feedforward as `_builtin_levels` sets them, read from refs
-        P = self._P
-        P[kernel.PR_KRCM] = self._rcm.gain
-        P[kernel.PR_WRCM] = self._rcm.weight
-        P[kernel.PR_KORI] = self._orient.gain
-        P[kernel.PR_KAXIS] = self._axis.gain
+        P = self._P  # the gains and weights are set once (`_init_kernel`)
         P[kernel.PR_MAXW] = orient.max_speed or 0.0
-        P[kernel.PR_KINS] = self._insert.gain
         P[kernel.PR_LREF] = refs.lambda_ref
         P[kernel.PR_LFF] = refs.lambda_dot_ff
-        P[kernel.PR_KPOST] = self._posture.gain
         omega_ff = None if orient is self._axis else refs.omega_ff
         P[kernel.PR_ORI_FF] = 0.0 if omega_ff is None else 1.0
         v_ff = refs.v_ff

@@ -1287,3 +1287,20 @@ def box_face_bounds(
             if x < lb:
                 lb = x
         out[t] = lb
+
+
+@njit
+def pair_row(kb, JT, joint, p1, p2, d, coal_normal, normal, row):
+    """A distance row of a robot-obstacle pair: the unit normal from the obstacle's witness
+    point p2 to the robot's p1 (in contact, d <= 1e-9: Coal's normal reversed) into normal,
+    n^T J_p of the robot's witness point into row (`point_row`). Returns False when the
+    normal is not finite or has no length (no row)."""
+    for a in range(3):
+        normal[a] = p1[a] - p2[a] if d > 1e-9 else -coal_normal[a]
+    nn = math.sqrt(normal[0] * normal[0] + normal[1] * normal[1] + normal[2] * normal[2])
+    if not math.isfinite(nn) or nn < 1e-12:
+        return False
+    for a in range(3):
+        normal[a] /= nn
+    point_row(kb, JT, joint, p1, normal, row)
+    return True

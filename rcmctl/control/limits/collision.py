@@ -18,7 +18,6 @@ reused while the robot provably cannot have closed the smallest skipped margin.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -36,6 +35,7 @@ from rcmctl.kinematics.obstacles import Obstacle, coal_geometry
 from rcmctl.kinematics.robot import Robot
 
 Vec = NDArray[np.float64]
+_ZERO3 = np.zeros(3)
 
 
 @dataclass(frozen=True)
@@ -48,6 +48,20 @@ class Distance:
     p_obstacle: Vec  # (3,) witness point on the obstacle [m], world
     normal: Vec  # (3,) unit, from the obstacle toward the robot
     jacobian: Vec  # (1, nv + 1) d distance / d xi_dot (zero lambda column)
+
+    @classmethod
+    def _new(cls, pair, distance, p_robot, p_obstacle, normal, jacobian) -> Distance:
+        """`Distance(...)` without the frozen `__init__`'s per-field cost (narrow phase)."""
+        out = object.__new__(cls)
+        object.__setattr__(
+            out,
+            "__dict__",
+            {
+                "pair": pair, "distance": distance, "p_robot": p_robot,
+                "p_obstacle": p_obstacle, "normal": normal, "jacobian": jacobian,
+            },
+        )  # fmt: skip
+        return out
 
 
 def _vertices(shape: coal.CollisionGeometry) -> Vec:
@@ -374,17 +388,13 @@ class CollisionChecker:
                 continue
             p1 = np.array(self._result.getNearestPoint1())
             p2 = np.array(self._result.getNearestPoint2())
-            # unit normal from the obstacle's witness point to the robot's; in contact,
-            # coal's normal (from o1 = robot to o2) reversed
-            normal = p1 - p2 if d > 1e-9 else -np.array(self._result.normal)
-            nn = math.sqrt(normal @ normal)
-            if not math.isfinite(nn) or nn < 1e-12:
-                continue
-            normal /= nn
-            # n^T J_p, J_p the world-aligned Jacobian of the witness point (`kernel.point_row`)
+            # the unit normal (obstacle -> robot) and n^T J_p (`kernel.pair_row`)
+            cn = _ZERO3 if d > 1e-9 else np.array(self._result.normal, dtype=float)
+            normal = np.empty(3)
             J = np.zeros((1, n))
-            kernel.point_row(state.kb, JT, g.joint, p1, normal, J[0])
-            out.append(Distance(self._pair_names[gi][k], float(d), p1, p2, normal, J))
+            if not kernel.pair_row(state.kb, JT, g.joint, p1, p2, float(d), cn, normal, J[0]):
+                continue
+            out.append(Distance._new(self._pair_names[gi][k], float(d), p1, p2, normal, J))
         out.sort(key=lambda x: x.distance)
         return out
 
