@@ -31,6 +31,7 @@ from perception.tracker import AttentionOutput, AttentionTracker, validate_frame
 
 EPS = 1e-6
 DEPTH_REFERENCES = ("frame", "temporal")
+MAX_SCALE_STEP = 1.25  # a registration whose scale jumps more than this in a frame is lost
 PERCENTILE_SAMPLES = 40_000  # normalize_depth's percentiles from at most about this many pixels
 
 
@@ -312,7 +313,9 @@ class TemporalDepthReference:
       surface (instruments in front of it, by the aligned relative depth) are masked out
       of the registration. When the registration fails, its correlation falls below
       `min_correlation`, or the attention leaves the registered patch, the reference is
-      re-taken there and the ratio chained, so rho keeps its meaning.
+      re-taken there and the ratio chained, so rho keeps its meaning; so is a registration
+      whose scale jumps by more than MAX_SCALE_STEP from one frame to the next (no camera
+      comes 20 % nearer in one frame).
 
     Args:
         patch_fraction: side of the reference patch as a fraction of the picture's shorter side.
@@ -373,9 +376,7 @@ class TemporalDepthReference:
             mask[:] = True
         return mask
 
-    def _take_reference(
-        self, gray: np.ndarray, center: tuple[float, float], depth: np.ndarray, d_op: float
-    ) -> None:
+    def _take_reference(self, gray: np.ndarray, center: tuple[float, float]) -> None:
         h, w = gray.shape
         side = max(16, int(self.patch_fraction * min(h, w)))
         x0 = int(np.clip(round(center[0] - side / 2), 0, max(0, w - side)))
@@ -398,11 +399,10 @@ class TemporalDepthReference:
             depth = cv2.resize(depth.astype(np.float32), size, interpolation=cv2.INTER_NEAREST)
             center = (center[0] * f, center[1] * f)
         if self._patch is None:
-            self._take_reference(g, center, depth, d_op)
+            self._take_reference(g, center)
             self.rho = self._base
             return self.rho
-        assert self._warp is not None
-        warp = self._warp.copy()
+        warp = np.array(self._warp, np.float32)
         criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, self.iterations, 1e-5)
         # the frame's pixels nearer than the attended surface take no part
         mask = (depth >= d_op - self.near_band).astype(np.uint8)
@@ -418,7 +418,13 @@ class TemporalDepthReference:
         side = self._patch.shape[0]
         mid = warp.astype(np.float64) @ np.array([side / 2, side / 2, 1.0])
         scale = np.sqrt(abs(det)) if det > 0 else float("nan")
-        lost = not (np.isfinite(cc) and cc >= self.min_correlation and np.isfinite(scale))
+        previous = self._base / self.rho  # the scale at the last frame
+        lost = not (
+            np.isfinite(cc)
+            and cc >= self.min_correlation
+            and np.isfinite(scale)
+            and abs(np.log(scale / previous)) <= np.log(MAX_SCALE_STEP)
+        )
         if not lost:
             self._warp = warp
             self.rho = self._base / scale
@@ -428,7 +434,7 @@ class TemporalDepthReference:
         if lost:
             self._base = self.rho
             self.rereferenced += 1
-            self._take_reference(g, center, depth, d_op)
+            self._take_reference(g, center)
         return self.rho
 
 

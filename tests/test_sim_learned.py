@@ -281,7 +281,7 @@ def test_mono_depth_holds_the_working_distance_in_depth_change(
         settings = CompareSettings(
             scenarios=("depth_change",),
             methods=(method,),
-            duration=10.0,
+            duration=6.0,  # one period: the tissue 30 % nearer at 3 s and back
             perception="surglat",
             learned={"depth": depth, "latency_ms": 30.0},
         )
