@@ -1304,3 +1304,84 @@ def pair_row(kb, JT, joint, p1, p2, d, coal_normal, normal, row):
         normal[a] /= nn
     point_row(kb, JT, joint, p1, normal, row)
     return True
+
+
+@njit
+def qp1(H, g, C, d):
+    """argmin 1/2 H y^2 + g y s.t. C y <= d (one variable, d >= 0; `linalg.qp_1d`)."""
+    y = -g[0] / H[0, 0]
+    hi = np.inf
+    lo = -np.inf
+    for i in range(C.shape[0]):
+        c = C[i, 0]
+        if c > 0.0:
+            r = d[i] / c
+            if r < hi:
+                hi = r
+        elif c < 0.0:
+            r = d[i] / c
+            if r > lo:
+                lo = r
+    y = min(y, hi)
+    return max(y, lo)
+
+
+@njit
+def qp2(H, g, C, d, tol, y):
+    """argmin 1/2 y^T H y + g^T y s.t. C y <= d (two variables, H > 0, d >= 0) into y
+    (`linalg.qp_2d`: the unconstrained minimiser if feasible, else the best 1-D optimum on
+    the lines of the rows it violates, each within the other rows; 0 if none)."""
+    h00, h01, h10, h11 = H[0, 0], H[0, 1], H[1, 0], H[1, 1]
+    det = h00 * h11 - h01 * h10
+    y0 = -(h11 * g[0] - h01 * g[1]) / det
+    y1 = -(h00 * g[1] - h10 * g[0]) / det
+    m = C.shape[0]
+    y[0], y[1] = y0, y1
+    if m == 0:
+        return
+    best = np.inf
+    b0 = 0.0
+    b1 = 0.0
+    found = False
+    for i in range(m):
+        if not (C[i, 0] * y0 + C[i, 1] * y1 - (1.0 + tol) * d[i] > tol):
+            continue
+        found = True
+        c0, c1 = C[i, 0], C[i, 1]
+        n2 = c0 * c0 + c1 * c1
+        nrm = math.sqrt(n2)
+        p0, p1 = c0 * (d[i] / n2), c1 * (d[i] / n2)
+        u0, u1 = -c1 / nrm, c0 / nrm
+        a = (u0 * h00 + u1 * h10) * u0 + (u0 * h01 + u1 * h11) * u1
+        t = -(((p0 * h00 + p1 * h10) + g[0]) * u0 + ((p0 * h01 + p1 * h11) + g[1]) * u1) / a
+        hi = np.inf
+        lo = -np.inf
+        parallel_ok = True
+        for j in range(m):
+            slack = d[j] - (C[j, 0] * p0 + C[j, 1] * p1)
+            cu = C[j, 0] * u0 + C[j, 1] * u1
+            scale = tol * math.sqrt(C[j, 0] * C[j, 0] + C[j, 1] * C[j, 1])
+            if cu > scale:
+                r = slack / cu
+                if r < hi:
+                    hi = r
+            elif cu < -scale:
+                r = slack / cu
+                if r > lo:
+                    lo = r
+            elif not (slack >= -tol * (1.0 + d[j])):
+                parallel_ok = False
+        s = min(max(t, lo), hi)
+        q0, q1 = p0 + s * u0, p1 + s * u1
+        f = 0.5 * ((q0 * h00 + q1 * h10) * q0 + (q0 * h01 + q1 * h11) * q1) + q0 * g[0]
+        f += q1 * g[1]
+        if lo > hi + tol or not parallel_ok:
+            f = np.inf
+        if f < best:
+            best, b0, b1 = f, q0, q1
+    if not found:
+        return
+    if math.isfinite(best):
+        y[0], y[1] = b0, b1
+    else:
+        y[0], y[1] = 0.0, 0.0

@@ -78,18 +78,18 @@ def solve_small(H: Vec, b: Vec) -> Vec:
 
 
 def qp_1d(H: Vec, g: Vec, C: Vec, d: Vec) -> Vec:
-    """argmin 1/2 H y^2 + g y s.t. C y <= d (one variable, d >= 0): exact, closed form."""
-    y = -g[0] / H[0, 0]
-    if C.shape[0]:
-        c = C[:, 0]  # no zero entries (the caller drops rows with G_i Z = 0)
-        ratio = d / c
-        y = min(y, float(np.min(ratio, where=c > 0, initial=np.inf)))
-        y = max(y, float(np.max(ratio, where=c < 0, initial=-np.inf)))
-    return np.array([y])
+    """argmin 1/2 H y^2 + g y s.t. C y <= d (one variable, d >= 0): exact, closed form
+    (`kernel.qp1`)."""
+    C = np.ascontiguousarray(C, dtype=float).reshape(-1, 1)
+    return np.array(
+        [kernel.qp1(np.ascontiguousarray(H, dtype=float), np.ascontiguousarray(g, dtype=float),
+                    C, np.ascontiguousarray(d, dtype=float))]
+    )  # fmt: skip
 
 
 def qp_2d(H: Vec, g: Vec, C: Vec, d: Vec, tol: float = 1e-12) -> Vec:
-    """argmin 1/2 y^T H y + g^T y s.t. C y <= d (two variables, H > 0, d >= 0): exact.
+    """argmin 1/2 y^T H y + g^T y s.t. C y <= d (two variables, H > 0, d >= 0): exact
+    (`kernel.qp2`).
 
     The unconstrained minimiser y0 if it is feasible. Otherwise some row active at the
     optimum is violated by y0 (were all of them met at y0, the segment from the optimum
@@ -97,33 +97,13 @@ def qp_2d(H: Vec, g: Vec, C: Vec, d: Vec, tol: float = 1e-12) -> Vec:
     1-D optima on the lines C_i y = d_i of the rows y0 violates, each within the other
     rows; y = 0 is feasible (d >= 0), the fallback if rounding leaves no candidate.
     """
-    y0 = -solve_small(H, g)
-    if not C.shape[0]:
-        return y0
-    excess = C @ y0 - (1.0 + tol) * d  # d >= 0
-    lines = np.flatnonzero(excess > tol)
-    if not lines.size:
-        return y0
-    Ci, di = C[lines], d[lines]
-    norm = np.sqrt(np.square(Ci).sum(axis=1))
-    P = Ci * (di / np.square(norm))[:, None]  # a point of each line C_i y = d_i
-    U = Ci[:, ::-1] * (np.array([-1.0, 1.0]) / norm[:, None])  # its unit direction
-    a = ((U @ H) * U).sum(axis=1)
-    t = -((P @ H + g) * U).sum(axis=1) / a  # each line's unconstrained optimum
-    slack = d[:, None] - C @ P.T  # [j, i]: row j along line i is  CU[j, i] t <= slack[j, i]
-    CU = C @ U.T
-    scale = tol * np.sqrt(np.square(C).sum(axis=1))[:, None]
-    up, down = CU > scale, CU < -scale
-    ratio = slack / np.where(up | down, CU, 1.0)
-    hi = np.min(ratio, axis=0, where=up, initial=np.inf)
-    lo = np.max(ratio, axis=0, where=down, initial=-np.inf)
-    # rows parallel to a line hold along all of it or nowhere on it
-    parallel_ok = np.all((slack >= -tol * (1.0 + d)[:, None]) | up | down, axis=0)
-    Y = P + np.minimum(np.maximum(t, lo), hi)[:, None] * U
-    f = 0.5 * ((Y @ H) * Y).sum(axis=1) + Y @ g
-    f[(lo > hi + tol) | ~parallel_ok] = np.inf
-    best = int(np.argmin(f))
-    return Y[best] if np.isfinite(f[best]) else np.zeros(2)
+    y = np.empty(2)
+    kernel.qp2(
+        np.ascontiguousarray(H, dtype=float), np.ascontiguousarray(g, dtype=float),
+        np.ascontiguousarray(C, dtype=float).reshape(-1, 2),
+        np.ascontiguousarray(d, dtype=float), float(tol), y,
+    )  # fmt: skip
+    return y
 
 
 def scatter_table(cols: NDArray[np.intp], use: NDArray[np.bool_], n: int, pad: int):
