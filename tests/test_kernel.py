@@ -135,18 +135,90 @@ def test_damped_pinv_matches_the_svd_formula(kind):
 
 
 def test_diagnostics_of_the_fast_path_equal_the_constructor():
-    """The tick's `Diagnostics._new` fills every field: the object equals one built by
-    the dataclass constructor from its fields."""
+    """The tick's `Diagnostics._new` fills every field, on the checked tick (the first)
+    and on the common tick (`_fast_step`): the object equals one built by the dataclass
+    constructor from its fields, with the types the constructor's callers give."""
     problem = Problem.load("panda")
     ctrl = LaparoscopeController.from_problem(problem, hierarchy="pinv")
     q = problem.q0_configuration(ctrl.robot)
     lam = ctrl.kinematics.lambda_at(q, ctrl.p_trocar).lam
-    d = ctrl.step(q, lam).diagnostics
-    fields = dataclasses.asdict(d)
-    assert set(fields) == {f.name for f in dataclasses.fields(Diagnostics)}
-    assert Diagnostics(**fields) == d
-    with pytest.raises(dataclasses.FrozenInstanceError):
-        d.mode = "x"  # type: ignore[misc]
+    ctrl.track(Target(pixel=(300.0, 260.0)), q, lam)
+    for _ in range(3):
+        cmd = ctrl.step(q, lam)
+        d = cmd.diagnostics
+        fields = dataclasses.asdict(d)
+        assert set(fields) == {f.name for f in dataclasses.fields(Diagnostics)}
+        assert Diagnostics(**fields) == d
+        assert type(d.rcm_error) is float and type(d.orientation_error) is float
+        assert type(cmd.lam_next) is float and type(cmd.lam_dot) is float
+        assert len(d.residuals) == len(d.level_status) == 3
+        assert all(type(r) is float for r in d.residuals)
+        assert cmd.q_next.shape == (ctrl.robot.nq,) and cmd.qdot.shape == (ctrl.robot.nv,)
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            d.mode = "x"  # type: ignore[misc]
+        q, lam = cmd.q_next, cmd.lam_next
+    assert ctrl._fast is not None and ctrl._fast.ticks == 2  # ticks 2 and 3 took it
+
+
+def _closed_loop(ctrl, problem, ticks, faults=True):
+    """Commands, active rows and stops of a closed loop driven into the joint, velocity
+    and insertion limits, with a jump, a non-finite input and an RCM excursion."""
+    q = problem.q0_configuration(ctrl.robot)
+    lam = ctrl.kinematics.lambda_at(q, ctrl.p_trocar).lam
+    out = []
+    for i in range(ticks):
+        if i % 25 == 0:
+            pix = (320 + 150 * np.sin(0.3 * i), 240 + 100 * np.cos(0.2 * i))
+            ctrl.track(Target(pixel=pix, depth_error=0.02 * np.sin(0.01 * i)), q, lam)
+        qi, li = q, lam
+        if faults and i in (100, 101):
+            qi = q.copy()
+            qi[2] += 0.3
+        if faults and i == 150:
+            qi = q.copy()
+            qi[1] = np.nan
+        if faults and i == 199:
+            lam_ok = lam
+        if faults and i == 200:
+            li = lam + 0.05
+        if faults and i == 205:
+            li = lam = lam_ok
+        if faults and i in (105, 155, 205):
+            ctrl.safety.clear_latch()
+        cmd = ctrl.step(qi, li)
+        d = cmd.diagnostics
+        out.append(
+            (np.concatenate([cmd.q_next, cmd.qdot, [cmd.lam_next, cmd.lam_dot]]),
+             d.active_limits, d.stopped, d.reason, d.residuals, d.level_status, d.rcm_error,
+             d.orientation_error, d.min_distance)
+        )  # fmt: skip
+        q, lam = cmd.q_next, cmd.lam_next
+    return out
+
+
+@pytest.mark.parametrize("name", ["panda", "xarm7"])
+def test_fast_tick_is_lockstep_with_the_checked_path(name, monkeypatch):
+    """The common tick's two kernel calls (`_fast_step`) give what the checked path
+    (`SafetyMonitor.check_input`, the limit objects, `_solve`) gives on the same closed
+    loop: the same commands bit for bit, active rows, stops and reasons, diagnostics."""
+    from rcmctl.control.controller import ControllerConfig
+    from rcmctl.sim.compare import with_position_limits
+
+    lim = {"panda": ["panda_joint7=-2.8973,1.25"], "xarm7": ["joint7=-6.28,0.6"]}[name]
+    problem = with_position_limits(Problem.load(name), lim)
+    cfg = ControllerConfig(velocity_scale=0.1, track_posture=True)
+    fast = LaparoscopeController.from_problem(problem, hierarchy="pinv", config=cfg)
+    a = _closed_loop(fast, problem, 600)
+    assert fast._fast is not None and fast._fast.ticks > 500
+    checked = LaparoscopeController.from_problem(problem, hierarchy="pinv", config=cfg)
+    monkeypatch.setattr(checked, "_make_fast", lambda: None)
+    b = _closed_loop(checked, problem, 600)
+    assert checked._fast is None
+    assert sum(bool(x[1]) for x in a) > 30  # limit rows were active on many ticks
+    assert sum(x[2] for x in a) >= 3  # the jump, the non-finite input, the RCM stop
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x[0], y[0])
+        assert x[1:] == y[1:]
 
 
 _LOOP = """

@@ -485,6 +485,7 @@ class LaparoscopeController:
     def reset(self) -> None:
         """Back to mode "hold" (references taken at the next step); clears the safety latch."""
         self.mode = "hold"
+        self._fast: _FastTick | None = None  # rebuilt at the next checked tick
         self._q_star: Vec | None = None
         self._refs: References | None = None
         self.reference_generator.reset()
@@ -617,8 +618,34 @@ class LaparoscopeController:
         (`rcmctl.control.safety`): a non-finite q or lam (`NonFiniteInput` if nothing finite
         was seen yet) and a jump beyond `jump_factor` x the velocity limits hold the last
         command; an RCM error above `rcm_stop` holds the measured state.
+
+        The common tick (pinv without extra tasks or limits, no stop latched, no anchor
+        pending, every collision pair provably beyond d_influence) runs as two kernel
+        calls on data packed once (`_fast_step`: `kernel.admit_tick`, then
+        `kernel.pinv_fast`); any other tick, and any tick whose input the admission does
+        not pass as is, takes the checked path (`SafetyMonitor.check_input`, the limits'
+        objects, `_solve`), which decides what the tick does. Both compute the same
+        numbers with the same kernel functions.
         """
         t0 = time.perf_counter()
+        fast = self._fast
+        if (
+            fast is not None
+            and lam.__class__ is float
+            and q.__class__ is np.ndarray
+            and q.dtype is _F64  # type: ignore[union-attr]
+            and q.shape == fast.q_shape  # type: ignore[union-attr]
+            and self.safety.latched is None
+            and self.safety._q_last is not None
+            and not self.reference_generator.pending
+        ):
+            cmd = self._fast_step(fast, q, lam, t0)  # type: ignore[arg-type]
+            if cmd is not None:
+                return cmd
+        return self._checked_step(q, lam, t0)
+
+    def _checked_step(self, q: ArrayLike, lam: float, t0: float) -> Command:
+        """`step` through the safety monitor's checks and the limits' objects."""
         if lam.__class__ is float:
             lam_f: float = lam
         else:
@@ -680,18 +707,111 @@ class LaparoscopeController:
                 "reference_time": t_ref,
             }
         )
+        if self._fast is None and self._pinv:
+            self._fast = self._make_fast()
         return Command._new(q_next, v, lam_next, lam_dot, diag)
 
-    def _solve(
-        self, refs: References, state: ControlState, q_next: Vec, R_goal: Vec, axis_only: bool
-    ) -> tuple[Solution, Vec, float | None]:
-        """The tick's solve: the built-in tasks' rows of the mode's levels in one kernel
-        call (`kernel.build_rows`), the extra tasks' rows appended level by level, the
-        built-in limits' h in one kernel call (`kernel.limit_h`) and the other limits'
-        rows (collision, extra limits) from their objects; then `kernel.pinv_solve` (pinv)
-        or the HQP cascade on those rows. pinv without extra tasks runs as one kernel call
-        (`kernel.pinv_tick`: rows, solve, q_next and the orientation error to R_goal);
-        returns (solution, xi_dot, that error, or None when the caller computes it)."""
+    def _make_fast(self) -> _FastTick | None:
+        """The common tick's packed data (`_FastTick`), or None where every tick takes the
+        checked path: a solver other than pinv, extra tasks or limits, continuous joints
+        (their (cos, sin) pairs are validated by `Robot.check_q`), limit rows not laid out
+        yet. Built at the first checked tick after construction or `reset` (the solver's
+        damping, threshold and limit mode are read then)."""
+        ls = self._limit_set
+        n_builtin = 3 + (self.collision is not None)
+        if (
+            not isinstance(self.solver, PinvSolver)
+            or self.extra_tasks
+            or len(ls.limits) != n_builtin
+            or self._km.continuous
+            or ls.laid_out_for != self.robot.nv + 1
+        ):
+            return None
+        return _FastTick(self)
+
+    def _fast_step(self, f: _FastTick, q: Vec, lam: float, t0: float) -> Command | None:
+        """The common tick (see `step`), or None (nothing changed) for the checked path."""
+        s = self.safety
+        coll = self.collision
+        if coll is None:
+            code, rcm_error = kernel.admit_tick(
+                q, lam, f.JT, f.FR, f.kb, s._q_last, s._step_max, s._ticks_since, f.dq,
+                s.p_trocar, s.rcm_stop, f.q, False, f.dq, f.none2, f.dq, f.dq, f.dq,
+            )  # fmt: skip
+        else:
+            ch = coll.checker
+            if (
+                ch._q_broad is None
+                or not f.coll_ok
+                or self._limit_set._last_parts[3] is not coll._idle
+            ):
+                return None
+            code, rcm_error = kernel.admit_tick(
+                q, lam, f.JT, f.FR, f.kb, s._q_last, s._step_max, s._ticks_since, f.dq,
+                s.p_trocar, s.rcm_stop, f.q, True, ch._q_broad, ch._levers, ch._skip_margin,
+                ch._near_margin, ch._motion,
+            )  # fmt: skip
+        if code:
+            return None
+        # admitted: the monitor's record of the input (`check_input`'s, for rules 1-4)
+        s._q_last, s._lam_last, s._ticks_since, s.rcm_error = f.q, lam, 1, rcm_error
+        gen = self.reference_generator
+        t_ref = time.perf_counter()
+        refs, fallback = gen.advance(self.mode)
+        t_ref = time.perf_counter() - t_ref
+        self._refs = refs
+        prog, L, orient = self._program(refs)
+        if self.mode == "track":  # the orientation diagnostic's goal
+            R_goal, axis_only = gen.R_des, refs.axis_only
+        else:
+            R_goal, axis_only = gen.R_hold, True
+        omega_ff = None if orient is self._axis else refs.omega_ff
+        v_ff = refs.v_ff
+        q_next = np.empty(f.nq)
+        ls = self._limit_set
+        nact, flags, orient_err = kernel.pinv_fast(
+            prog, f.kb, f.JT, f.q, lam, self._P, refs.R_ref, refs.q_ref,
+            f.zeros_nv if v_ff is None else v_ff, _ZERO3 if omega_ff is None else omega_ff,
+            R_goal, axis_only, orient.max_speed or 0.0, refs.lambda_ref, refs.lambda_dot_ff,
+            0.0 if omega_ff is None else 1.0, 0.0 if v_ff is None else 1.0,
+            f.SF, f.SI, self._J, ls._G, ls._h, f.W, f.IW, q_next,
+        )  # fmt: skip
+        nv = f.nv
+        W = f.W
+        o = f.o_xi
+        v = W[o : o + nv].copy()
+        lam_dot = float(W[o + nv])
+        lam_next = lam + lam_dot * self.dt
+        s._q_cmd, s._lam_cmd = q_next.copy(), lam_next  # `SafetyMonitor.commanded`
+        if coll is not None:
+            coll.last_distances = []  # (`CollisionLimit.rows` of an idle checker)
+        labels = ls._labels
+        o = f.o_res
+        diag = Diagnostics._new(
+            {
+                "mode": self.mode,
+                "rcm_error": rcm_error,
+                "orientation_error": orient_err,
+                "active_limits": (
+                    tuple([labels[i] for i in f.IW[5 : 5 + nact].tolist()]) if nact else ()
+                ),
+                "residuals": tuple(W[o : o + L].tolist()),
+                "level_status": (_FAILED if flags & kernel.F_FAILED else _SOLVED)[L],
+                "step_time": time.perf_counter() - t0,
+                "stopped": False,
+                "reason": "",
+                "lambda_target": gen.lambda_target,
+                "min_distance": None,
+                "smoothing_fallback": fallback,
+                "reference_time": t_ref,
+            }
+        )
+        f.ticks += 1
+        return Command._new(q_next, v, lam_next, lam_dot, diag)
+
+    def _program(self, refs: References) -> tuple[NDArray[np.int64], int, OrientationTask]:
+        """The level program of the references' mode (cached; from `_builtin_levels`):
+        (task table for `kernel.build_rows`, number of levels, the orientation task)."""
         pk = (refs.mode, refs.axis_only)
         entry = self._programs.get(pk)
         if entry is None:  # the mode's level program, from the policy (`_builtin_levels`)
@@ -706,7 +826,19 @@ class LaparoscopeController:
             )
             orient = self._axis if refs.mode == "initialize" or refs.axis_only else self._orient
             entry = self._programs[pk] = (prog, len(levels), orient)
-        prog, L, orient = entry
+        return entry
+
+    def _solve(
+        self, refs: References, state: ControlState, q_next: Vec, R_goal: Vec, axis_only: bool
+    ) -> tuple[Solution, Vec, float | None]:
+        """The tick's solve: the built-in tasks' rows of the mode's levels in one kernel
+        call (`kernel.build_rows`), the extra tasks' rows appended level by level, the
+        built-in limits' h in one kernel call (`kernel.limit_h`) and the other limits'
+        rows (collision, extra limits) from their objects; then `kernel.pinv_solve` (pinv)
+        or the HQP cascade on those rows. pinv without extra tasks runs as one kernel call
+        (`kernel.pinv_tick`: rows, solve, q_next and the orientation error to R_goal);
+        returns (solution, xi_dot, that error, or None when the caller computes it)."""
+        prog, L, orient = self._program(refs)
         # the tasks' targets and feedforward as `_builtin_levels` sets them, read from refs
         P = self._P  # the gains and weights are set once (`_init_kernel`)
         P[kernel.PR_MAXW] = orient.max_speed or 0.0
@@ -811,5 +943,50 @@ class LaparoscopeController:
         return np.vstack(Js), np.concatenate(vs), lev_out, len(Js)
 
 
+class _FastTick:
+    """The common tick's data (`LaparoscopeController._fast_step`), packed once: the robot
+    tables, the built-in limits' constants and the pinv parameters (`kernel.pack_pinv`),
+    the kinematics buffer and the work blocks the kernel writes its outputs into."""
+
+    def __init__(self, ctrl: LaparoscopeController):
+        km = ctrl._km
+        nv = km.nv
+        n = nv + 1
+        self.nv, self.nq = nv, ctrl.robot.nq
+        self.q_shape = km.q_shape
+        self.JT, self.FR = km.JT, km.FR
+        self.zeros_nv = km.zeros_nv
+        self.kb = np.empty(km.kb_size)
+        self.q = np.empty(ctrl.robot.nq)  # the admitted q (the monitor's last measurement)
+        self.dq = np.empty(nv)
+        self.none2 = np.zeros((0, nv))
+        ls = ctrl._limit_set
+        sv = ctrl.solver
+        assert isinstance(sv, PinvSolver)
+        mG = ls.h_buffer.shape[0]
+        if sv.limit_mode == "all":  # every row has h >= 0 on a fast tick (idle collision rows)
+            scale = np.arange(mG, dtype=np.int64)
+        else:
+            scale = np.asarray(sv.scale_rows(ls._out), dtype=np.int64)  # by kind: fixed
+        bound, sign, q_rows, kj, vmax, lam_min, lam_max, ki = ctrl._lim_consts
+        rows = ctrl._J.shape[0]
+        self.SF, self.SI = kernel.pack_pinv(
+            bound, sign, q_rows, kj, vmax, lam_min, lam_max, ki, sv.damping, sv.threshold,
+            GRAM_RANK_RTOL, _ACTIVE_TOL, ctrl.dt, scale, rows,
+        )  # fmt: skip
+        self.W = np.zeros(rows + n + 2 * kernel.MAX_LEVELS)
+        self.o_xi = rows
+        self.o_res = rows + n
+        self.IW = np.zeros(5 + mG, dtype=np.int64)
+        coll = ctrl.collision
+        self.coll_ok = coll is None or bool(
+            coll.checker._cache_ok and coll.checker.geoms and coll.checker.obstacles
+        )
+        self.ticks = 0  # fast ticks since it was built (tests)
+
+
+_SOLVED = tuple(("solved",) * k for k in range(kernel.MAX_LEVELS + 1))
+_FAILED = tuple(("failed",) * k for k in range(kernel.MAX_LEVELS + 1))
+_F64 = np.dtype(np.float64)
 _ZERO3 = np.zeros(3)
 _ACTIVE_TOL = 1e-6  # `limits.active_rows`' default tolerance

@@ -922,6 +922,91 @@ def pinv_tick(
 
 
 # ---------------------------------------------------------------------------------------
+# the common tick in two calls: the input's admission, then the pinv tick on packed data
+# ---------------------------------------------------------------------------------------
+# `admit_tick` codes: A_OK admits the input; any other code sends the caller to the
+# checked path (`SafetyMonitor.check_input` and the limits' objects), which decides
+A_OK, A_NONFINITE, A_JUMP, A_RCM, A_NEAR = 0, 1, 2, 3, 4
+# the static float block SF of `pinv_fast` (`pack_pinv`): header, then bound (mj), sign (mj),
+# vmax (n); the static int block SI: mj, ns, the row capacity, then q_rows (mj), scale_rows (ns)
+SF_KJ, SF_LMIN, SF_LMAX, SF_KI, SF_DAMP, SF_THR, SF_RTOL, SF_TOL, SF_DT = range(9)
+SF_HEAD, SI_HEAD = 9, 3
+MAX_LEVELS = 4  # `pinv_fast`'s work block W: v (rows), xi (n), res (4), scales (4)
+
+
+@njit
+def admit_tick(
+    q, lam, JT, FR, kb, q_last, step_max, n_ticks, dq, p_trocar, rcm_stop, q_copy,
+    use_coll, q_broad, levers, skip_margin, near_margin, motion,
+):  # fmt: skip
+    """The safety rules 1, 2 and 4 and the collision broad phase's idle test of a tick's
+    input in one call, changing nothing the checked path reads: a non-finite q or lam
+    (A_NONFINITE), a jump (`jump`: A_JUMP), an RCM error above rcm_stop (A_RCM), or, with
+    use_coll, a broad phase that no longer holds or a geometry near enough for the
+    narrow phase (`broad_motion`: A_NEAR). On A_OK, kb holds `fk` at q and q_copy a copy
+    of q. Returns (code, the RCM error or 0)."""
+    if not math.isfinite(lam) or not fk(q, JT, FR, kb):
+        return A_NONFINITE, 0.0
+    worst, _ = jump(JT, q_last, q, step_max, n_ticks, dq)
+    if worst >= 0:
+        return A_JUMP, 0.0
+    err = rcm_error_norm(kb, lam, p_trocar)
+    if err > rcm_stop:
+        return A_RCM, err
+    if use_coll:
+        reuse, near = broad_motion(JT, q_broad, q, levers, skip_margin, near_margin, dq, motion)
+        if not reuse or near:
+            return A_NEAR, err
+    for i in range(q.shape[0]):
+        q_copy[i] = q[i]
+    return A_OK, err
+
+
+def pack_pinv(bound, sign, q_rows, kj, vmax, lam_min, lam_max, ki, damping, thr, rtol, tol, dt,
+              scale_rows, rows):  # fmt: skip
+    """(SF, SI): the built-in limits' constants, the pinv solver's parameters, dt, the rows
+    the levels are scaled to and the task-row capacity, packed for `pinv_fast`."""
+    SF = np.concatenate(
+        [[kj, lam_min, lam_max, ki, damping, thr, rtol, tol, dt], bound, sign, vmax]
+    ).astype(np.float64)
+    head = [bound.shape[0], scale_rows.shape[0], rows]
+    SI = np.concatenate([head, q_rows, scale_rows]).astype(np.int64)
+    return SF, SI
+
+
+@njit
+def pinv_fast(
+    prog, kb, JT, q, lam, P, R_ref, q_ref, v_ff, omega_ff, R_goal, axis_only,
+    max_w, lam_ref, lam_ff, ori_ff, post_ff, SF, SI, J, G, h, W, IW, q_next,
+):  # fmt: skip
+    """`pinv_tick` on packed arguments (the controller's common tick): the reference
+    scalars into P, the static data from (SF, SI) (`pack_pinv`), the outputs into the
+    work blocks W (v, xi (n), res, scales) and IW (lev (5), active rows). Returns (active
+    rows, flags, orientation error)."""
+    n = JT.shape[0] + 1
+    mj, ns, R = SI[0], SI[1], SI[2]
+    P[PR_MAXW] = max_w
+    P[PR_LREF] = lam_ref
+    P[PR_LFF] = lam_ff
+    P[PR_ORI_FF] = ori_ff
+    P[PR_POST_FF] = post_ff
+    o = SF_HEAD
+    bound, sign, vmax = SF[o : o + mj], SF[o + mj : o + 2 * mj], SF[o + 2 * mj : o + 2 * mj + n]
+    q_rows = SI[SI_HEAD : SI_HEAD + mj]
+    scale_rows = SI[SI_HEAD + mj : SI_HEAD + mj + ns]
+    v = W[:R]
+    xi = W[R : R + n]
+    res = W[R + n : R + n + MAX_LEVELS]
+    scales = W[R + n + MAX_LEVELS : R + n + 2 * MAX_LEVELS]
+    return pinv_tick(
+        prog, kb, JT, q, lam, P, R_ref, q_ref, v_ff, omega_ff, J, v, IW[:5],
+        bound, sign, q_rows, SF[SF_KJ], vmax, SF[SF_LMIN], SF[SF_LMAX], SF[SF_KI],
+        G, h, scale_rows, SF[SF_DAMP], SF[SF_THR], SF[SF_RTOL], SF[SF_TOL], xi, res, scales,
+        IW[5:], SF[SF_DT], q_next, R_goal, axis_only,
+    )  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------
 # the HQP cascade's closed forms (`HqpSolver`: the ProxQP levels stay in Python)
 # ---------------------------------------------------------------------------------------
 @njit
