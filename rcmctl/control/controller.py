@@ -732,11 +732,13 @@ class LaparoscopeController:
     def _fast_step(self, f: _FastTick, q: Vec, lam: float, t0: float) -> Command | None:
         """The common tick (see `step`), or None (nothing changed) for the checked path."""
         s = self.safety
+        F = f.F
+        if s._q_last is not f.q:  # the checked path measured last: its q is the jump's base
+            f.q[:] = s._q_last
         coll = self.collision
         if coll is None:
             code, rcm_error = kernel.admit_tick(
-                q, lam, f.JT, f.FR, f.kb, s._q_last, s._step_max, s._ticks_since, f.dq,
-                s.p_trocar, s.rcm_stop, f.q, False, f.dq, f.none2, f.dq, f.dq, f.dq,
+                q, lam, s._ticks_since, F, f.I, f.JT, f.FR, False, f.dq, f.no_levers, f.dq, f.dq
             )  # fmt: skip
         else:
             ch = coll.checker
@@ -747,9 +749,8 @@ class LaparoscopeController:
             ):
                 return None
             code, rcm_error = kernel.admit_tick(
-                q, lam, f.JT, f.FR, f.kb, s._q_last, s._step_max, s._ticks_since, f.dq,
-                s.p_trocar, s.rcm_stop, f.q, True, ch._q_broad, ch._levers, ch._skip_margin,
-                ch._near_margin, ch._motion,
+                q, lam, s._ticks_since, F, f.I, f.JT, f.FR, True, ch._q_broad, ch._levers,
+                ch._skip_margin, ch._near_margin,
             )  # fmt: skip
         if code:
             return None
@@ -770,32 +771,32 @@ class LaparoscopeController:
         q_next = np.empty(f.nq)
         ls = self._limit_set
         nact, flags, orient_err = kernel.pinv_fast(
-            prog, f.kb, f.JT, f.q, lam, self._P, refs.R_ref, refs.q_ref,
-            f.zeros_nv if v_ff is None else v_ff, _ZERO3 if omega_ff is None else omega_ff,
-            R_goal, axis_only, orient.max_speed or 0.0, refs.lambda_ref, refs.lambda_dot_ff,
+            prog, lam, refs.R_ref, refs.q_ref, f.zeros_nv if v_ff is None else v_ff,
+            _ZERO3 if omega_ff is None else omega_ff, R_goal, axis_only,
+            orient.max_speed or 0.0, refs.lambda_ref, refs.lambda_dot_ff,
             0.0 if omega_ff is None else 1.0, 0.0 if v_ff is None else 1.0,
-            f.SF, f.SI, self._J, ls._G, ls._h, f.W, f.IW, q_next,
+            F, f.I, f.JT, self._J, ls._G, ls._h, q_next,
         )  # fmt: skip
-        nv = f.nv
-        W = f.W
         o = f.o_xi
-        v = W[o : o + nv].copy()
-        lam_dot = float(W[o + nv])
+        v = F[o : o + f.nv].copy()
+        lam_dot = float(F[o + f.nv])
         lam_next = lam + lam_dot * self.dt
         s._q_cmd, s._lam_cmd = q_next.copy(), lam_next  # `SafetyMonitor.commanded`
         if coll is not None:
             coll.last_distances = []  # (`CollisionLimit.rows` of an idle checker)
-        labels = ls._labels
         o = f.o_res
+        if nact:
+            labels = ls._labels
+            active = tuple([labels[i] for i in f.active[:nact].tolist()])
+        else:
+            active = ()
         diag = Diagnostics._new(
             {
                 "mode": self.mode,
                 "rcm_error": rcm_error,
                 "orientation_error": orient_err,
-                "active_limits": (
-                    tuple([labels[i] for i in f.IW[5 : 5 + nact].tolist()]) if nact else ()
-                ),
-                "residuals": tuple(W[o : o + L].tolist()),
+                "active_limits": active,
+                "residuals": tuple(F[o : o + L].tolist()),
                 "level_status": (_FAILED if flags & kernel.F_FAILED else _SOLVED)[L],
                 "step_time": time.perf_counter() - t0,
                 "stopped": False,
@@ -944,22 +945,18 @@ class LaparoscopeController:
 
 
 class _FastTick:
-    """The common tick's data (`LaparoscopeController._fast_step`), packed once: the robot
-    tables, the built-in limits' constants and the pinv parameters (`kernel.pack_pinv`),
-    the kinematics buffer and the work blocks the kernel writes its outputs into."""
+    """The common tick's data (`LaparoscopeController._fast_step`), packed once into a float
+    and an int block (`kernel.pack_fast`): the robot tables, the built-in limits' and the
+    pinv solver's constants, the jump bound, the task parameters (the controller's `_P`
+    becomes F's view), the kinematics buffer, the admitted q and the outputs."""
 
     def __init__(self, ctrl: LaparoscopeController):
         km = ctrl._km
         nv = km.nv
-        n = nv + 1
         self.nv, self.nq = nv, ctrl.robot.nq
         self.q_shape = km.q_shape
         self.JT, self.FR = km.JT, km.FR
         self.zeros_nv = km.zeros_nv
-        self.kb = np.empty(km.kb_size)
-        self.q = np.empty(ctrl.robot.nq)  # the admitted q (the monitor's last measurement)
-        self.dq = np.empty(nv)
-        self.none2 = np.zeros((0, nv))
         ls = ctrl._limit_set
         sv = ctrl.solver
         assert isinstance(sv, PinvSolver)
@@ -970,15 +967,24 @@ class _FastTick:
             scale = np.asarray(sv.scale_rows(ls._out), dtype=np.int64)  # by kind: fixed
         bound, sign, q_rows, kj, vmax, lam_min, lam_max, ki = ctrl._lim_consts
         rows = ctrl._J.shape[0]
-        self.SF, self.SI = kernel.pack_pinv(
-            bound, sign, q_rows, kj, vmax, lam_min, lam_max, ki, sv.damping, sv.threshold,
-            GRAM_RANK_RTOL, _ACTIVE_TOL, ctrl.dt, scale, rows,
-        )  # fmt: skip
-        self.W = np.zeros(rows + n + 2 * kernel.MAX_LEVELS)
-        self.o_xi = rows
-        self.o_res = rows + n
-        self.IW = np.zeros(5 + mG, dtype=np.int64)
         coll = ctrl.collision
+        n_geoms = len(coll.checker.geoms) if coll is not None else 0
+        s = ctrl.safety
+        F, I = kernel.pack_fast(
+            nv, self.nq, n_geoms, rows, bound, sign, q_rows, kj, vmax, lam_min, lam_max, ki,
+            sv.damping, sv.threshold, GRAM_RANK_RTOL, _ACTIVE_TOL, ctrl.dt, s.rcm_stop,
+            s._step_max, s.p_trocar, ctrl._P, scale, mG,
+        )  # fmt: skip
+        self.F, self.I = F, I
+        oP = int(I[kernel.I_P])
+        ctrl._P = F[oP : oP + kernel.N_PARAMS]  # one parameter vector for both paths
+        oq = int(I[kernel.I_Q])
+        self.q = F[oq : oq + self.nq]  # the admitted q (the monitor's last measurement)
+        self.o_xi = int(I[kernel.I_XI])
+        self.o_res = int(I[kernel.I_RES])
+        self.active = I[int(I[kernel.I_ACT]) :]
+        self.dq = np.zeros(nv)  # placeholders of the collision arguments without obstacles
+        self.no_levers = np.zeros((0, nv))
         self.coll_ok = coll is None or bool(
             coll.checker._cache_ok and coll.checker.geoms and coll.checker.obstacles
         )

@@ -927,82 +927,123 @@ def pinv_tick(
 # `admit_tick` codes: A_OK admits the input; any other code sends the caller to the
 # checked path (`SafetyMonitor.check_input` and the limits' objects), which decides
 A_OK, A_NONFINITE, A_JUMP, A_RCM, A_NEAR = 0, 1, 2, 3, 4
-# the static float block SF of `pinv_fast` (`pack_pinv`): header, then bound (mj), sign (mj),
-# vmax (n); the static int block SI: mj, ns, the row capacity, then q_rows (mj), scale_rows (ns)
-SF_KJ, SF_LMIN, SF_LMAX, SF_KI, SF_DAMP, SF_THR, SF_RTOL, SF_TOL, SF_DT = range(9)
-SF_HEAD, SI_HEAD = 9, 3
-MAX_LEVELS = 4  # `pinv_fast`'s work block W: v (rows), xi (n), res (4), scales (4)
+MAX_LEVELS = 4  # levels of a built-in program (res and scales have room for 4)
+# the common tick's packed blocks (`pack_fast`): a float block F and an int block I whose
+# header holds the sizes and the offsets of F's and I's parts
+F_KJ, F_LMIN, F_LMAX, F_KI, F_DAMP, F_THR, F_RTOL, F_TOL, F_DT, F_RCM_STOP = range(10)
+F_HEAD = 10
+(
+    I_MJ, I_NS, I_ROWS, I_NQ, I_BOUND, I_SIGN, I_VMAX, I_STEP, I_PT, I_P, I_KB, I_Q, I_DQ,
+    I_MOTION, I_V, I_XI, I_RES, I_SC, I_QROWS, I_SCALE, I_LEV, I_ACT,
+) = range(22)  # fmt: skip
+I_HEAD = 22
+
+
+def pack_fast(
+    nv, nq, n_geoms, rows, bound, sign, q_rows, kj, vmax, lam_min, lam_max, ki, damping, thr,
+    rtol, tol, dt, rcm_stop, step_max, p_trocar, P, scale_rows, n_limit_rows,
+):  # fmt: skip
+    """(F, I): the blocks of `admit_tick` and `pinv_fast`. F: the constants (the built-in
+    limits', the pinv solver's, dt, rcm_stop, the jump bound per joint, p_trocar), the
+    task parameters P (a copy of `P`; the caller uses F's view from then on), the
+    kinematics buffer, the admitted q, scratch, and the outputs v (rows), xi (nv + 1), res
+    and scales (MAX_LEVELS each); I: the offsets, q_rows, the rows the levels are scaled
+    to, lev (5) and the active rows (n_limit_rows)."""
+    n = nv + 1
+    mj = bound.shape[0]
+    parts_f = [
+        ("bound", mj), ("sign", mj), ("vmax", n), ("step", nv), ("pt", 3), ("P", N_PARAMS),
+        ("kb", kin_size(nv)), ("q", nq), ("dq", nv), ("motion", max(n_geoms, 1)),
+        ("v", rows), ("xi", n), ("res", MAX_LEVELS), ("sc", MAX_LEVELS),
+    ]  # fmt: skip
+    off, o = {}, F_HEAD
+    for name, size in parts_f:
+        off[name] = o
+        o += size
+    F = np.zeros(o)
+    F[:F_HEAD] = [kj, lam_min, lam_max, ki, damping, thr, rtol, tol, dt, rcm_stop]
+    for name, val in [("bound", bound), ("sign", sign), ("vmax", vmax), ("step", step_max),
+                      ("pt", p_trocar), ("P", P)]:  # fmt: skip
+        F[off[name] : off[name] + len(val)] = val
+    ns = scale_rows.shape[0]
+    o_qrows = I_HEAD
+    o_scale = o_qrows + mj
+    o_lev = o_scale + ns
+    o_act = o_lev + 5
+    head = [
+        mj, ns, rows, nq, off["bound"], off["sign"], off["vmax"], off["step"], off["pt"],
+        off["P"], off["kb"], off["q"], off["dq"], off["motion"], off["v"], off["xi"],
+        off["res"], off["sc"], o_qrows, o_scale, o_lev, o_act,
+    ]  # fmt: skip
+    I = np.zeros(o_act + n_limit_rows, dtype=np.int64)
+    I[:I_HEAD] = head
+    I[o_qrows:o_scale] = q_rows
+    I[o_scale:o_lev] = scale_rows
+    return F, I
 
 
 @njit
-def admit_tick(
-    q, lam, JT, FR, kb, q_last, step_max, n_ticks, dq, p_trocar, rcm_stop, q_copy,
-    use_coll, q_broad, levers, skip_margin, near_margin, motion,
-):  # fmt: skip
+def admit_tick(q, lam, n_ticks, F, I, JT, FR, use_coll, q_broad, levers, skip_margin, near_margin):
     """The safety rules 1, 2 and 4 and the collision broad phase's idle test of a tick's
     input in one call, changing nothing the checked path reads: a non-finite q or lam
-    (A_NONFINITE), a jump (`jump`: A_JUMP), an RCM error above rcm_stop (A_RCM), or, with
-    use_coll, a broad phase that no longer holds or a geometry near enough for the
-    narrow phase (`broad_motion`: A_NEAR). On A_OK, kb holds `fk` at q and q_copy a copy
-    of q. Returns (code, the RCM error or 0)."""
+    (A_NONFINITE), a jump from the last measurement F[I_Q] (`jump`: A_JUMP), an RCM error
+    above rcm_stop (A_RCM), or, with use_coll, a broad phase that no longer holds or a
+    geometry near enough for the narrow phase (`broad_motion`: A_NEAR). On A_OK, F's
+    kinematics buffer holds `fk` at q and F[I_Q] a copy of q. Returns (code, the RCM
+    error or 0)."""
+    nv = JT.shape[0]
+    kb = F[I[I_KB] : I[I_KB] + J_START + 9 * nv + 15 * (nv + 1)]  # `kin_size`
     if not math.isfinite(lam) or not fk(q, JT, FR, kb):
         return A_NONFINITE, 0.0
-    worst, _ = jump(JT, q_last, q, step_max, n_ticks, dq)
+    oq = I[I_Q]
+    q_last = F[oq : oq + q.shape[0]]
+    dq = F[I[I_DQ] : I[I_DQ] + nv]
+    worst, _ = jump(JT, q_last, q, F[I[I_STEP] : I[I_STEP] + nv], n_ticks, dq)
     if worst >= 0:
         return A_JUMP, 0.0
-    err = rcm_error_norm(kb, lam, p_trocar)
-    if err > rcm_stop:
+    err = rcm_error_norm(kb, lam, F[I[I_PT] : I[I_PT] + 3])
+    if err > F[F_RCM_STOP]:
         return A_RCM, err
     if use_coll:
+        motion = F[I[I_MOTION] : I[I_MOTION] + levers.shape[0]]
         reuse, near = broad_motion(JT, q_broad, q, levers, skip_margin, near_margin, dq, motion)
         if not reuse or near:
             return A_NEAR, err
     for i in range(q.shape[0]):
-        q_copy[i] = q[i]
+        q_last[i] = q[i]
     return A_OK, err
-
-
-def pack_pinv(bound, sign, q_rows, kj, vmax, lam_min, lam_max, ki, damping, thr, rtol, tol, dt,
-              scale_rows, rows):  # fmt: skip
-    """(SF, SI): the built-in limits' constants, the pinv solver's parameters, dt, the rows
-    the levels are scaled to and the task-row capacity, packed for `pinv_fast`."""
-    SF = np.concatenate(
-        [[kj, lam_min, lam_max, ki, damping, thr, rtol, tol, dt], bound, sign, vmax]
-    ).astype(np.float64)
-    head = [bound.shape[0], scale_rows.shape[0], rows]
-    SI = np.concatenate([head, q_rows, scale_rows]).astype(np.int64)
-    return SF, SI
 
 
 @njit
 def pinv_fast(
-    prog, kb, JT, q, lam, P, R_ref, q_ref, v_ff, omega_ff, R_goal, axis_only,
-    max_w, lam_ref, lam_ff, ori_ff, post_ff, SF, SI, J, G, h, W, IW, q_next,
+    prog, lam, R_ref, q_ref, v_ff, omega_ff, R_goal, axis_only,
+    max_w, lam_ref, lam_ff, ori_ff, post_ff, F, I, JT, J, G, h, q_next,
 ):  # fmt: skip
-    """`pinv_tick` on packed arguments (the controller's common tick): the reference
-    scalars into P, the static data from (SF, SI) (`pack_pinv`), the outputs into the
-    work blocks W (v, xi (n), res, scales) and IW (lev (5), active rows). Returns (active
+    """`pinv_tick` on the packed blocks (`pack_fast`; the controller's common tick, after
+    `admit_tick`): the reference scalars into F's P, the constants from F and I, the
+    outputs into F (v, xi, res, scales) and I (lev, the active rows). Returns (active
     rows, flags, orientation error)."""
-    n = JT.shape[0] + 1
-    mj, ns, R = SI[0], SI[1], SI[2]
+    nv = JT.shape[0]
+    n = nv + 1
+    mj, ns, R = I[I_MJ], I[I_NS], I[I_ROWS]
+    oP = I[I_P]
+    P = F[oP : oP + N_PARAMS]
     P[PR_MAXW] = max_w
     P[PR_LREF] = lam_ref
     P[PR_LFF] = lam_ff
     P[PR_ORI_FF] = ori_ff
     P[PR_POST_FF] = post_ff
-    o = SF_HEAD
-    bound, sign, vmax = SF[o : o + mj], SF[o + mj : o + 2 * mj], SF[o + 2 * mj : o + 2 * mj + n]
-    q_rows = SI[SI_HEAD : SI_HEAD + mj]
-    scale_rows = SI[SI_HEAD + mj : SI_HEAD + mj + ns]
-    v = W[:R]
-    xi = W[R : R + n]
-    res = W[R + n : R + n + MAX_LEVELS]
-    scales = W[R + n + MAX_LEVELS : R + n + 2 * MAX_LEVELS]
+    ob, osg, ovm = I[I_BOUND], I[I_SIGN], I[I_VMAX]
+    oxi, ores, osc = I[I_XI], I[I_RES], I[I_SC]
+    oq, olev = I[I_Q], I[I_LEV]
     return pinv_tick(
-        prog, kb, JT, q, lam, P, R_ref, q_ref, v_ff, omega_ff, J, v, IW[:5],
-        bound, sign, q_rows, SF[SF_KJ], vmax, SF[SF_LMIN], SF[SF_LMAX], SF[SF_KI],
-        G, h, scale_rows, SF[SF_DAMP], SF[SF_THR], SF[SF_RTOL], SF[SF_TOL], xi, res, scales,
-        IW[5:], SF[SF_DT], q_next, R_goal, axis_only,
+        prog, F[I[I_KB] : I[I_KB] + J_START + 9 * nv + 15 * n], JT, F[oq : oq + I[I_NQ]], lam, P,
+        R_ref, q_ref, v_ff, omega_ff, J, F[I[I_V] : I[I_V] + R], I[olev : olev + 5],
+        F[ob : ob + mj], F[osg : osg + mj], I[I[I_QROWS] : I[I_QROWS] + mj], F[F_KJ],
+        F[ovm : ovm + n], F[F_LMIN], F[F_LMAX], F[F_KI], G, h,
+        I[I[I_SCALE] : I[I_SCALE] + ns], F[F_DAMP], F[F_THR], F[F_RTOL], F[F_TOL],
+        F[oxi : oxi + n], F[ores : ores + MAX_LEVELS], F[osc : osc + MAX_LEVELS],
+        I[I[I_ACT] :], F[F_DT], q_next, R_goal, axis_only,
     )  # fmt: skip
 
 
