@@ -277,7 +277,8 @@ def test_hqp_level_below_a_saturated_level_is_solved_exactly():
 def test_hqp_first_level_is_closed_form_when_no_limit_binds():
     """When the unconstrained least-squares minimiser meets every limit it is the QP's
     optimum: no ProxQP solve, and the same point as the regularised normal equations;
-    when a limit binds, ProxQP runs and the limit holds."""
+    when a limit binds, the exact active-set solver runs (still no ProxQP; without it,
+    ProxQP) and the limit holds, both ways at the same point."""
     rng = np.random.default_rng(21)
     n = 8
     J1, v1 = rng.normal(size=(6, n)), rng.normal(size=6)
@@ -292,8 +293,15 @@ def test_hqp_first_level_is_closed_form_when_no_limit_binds():
     assert sol.residuals[0] < 1e-6
     tight = HierarchyProblem((J1,), (v1,), _box(n, 0.05), n)
     sol = solver.solve_problem(tight)
-    assert len(solver._qps) == 1
+    assert solver._qps == [] and sol.status == ("solved",)
     assert np.all(np.abs(sol.xi_dot) <= 0.05 + 1e-12) and sol.active_limits
+    old = HqpSolver(regularization=reg, active_set=False)
+    ref = old.solve_problem(tight)
+    assert len(old._qps) == 1
+    assert np.all(np.abs(ref.xi_dot) <= 0.05 + 1e-12) and set(ref.active_limits) == set(
+        sol.active_limits
+    )
+    np.testing.assert_allclose(sol.xi_dot, ref.xi_dot, atol=1e-6)
 
 
 def test_hqp_non_finite_lower_level_keeps_the_level_above():

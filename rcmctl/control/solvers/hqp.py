@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 from rcmctl.control import kernel
 from rcmctl.control.limits import LimitKind, LimitRows, active_rows
 from rcmctl.control.limits.base import BOX_KINDS
+from rcmctl.control.solvers import active_set
 from rcmctl.control.solvers._proxqp import proxqp
 from rcmctl.control.solvers.base import HierarchyProblem, Solution, Solver, level_residuals
 from rcmctl.control.solvers.linalg import null_basis, qp_1d, qp_2d, scatter_table
@@ -83,6 +84,9 @@ class HqpSolver(Solver):
     """
 
     name = "hqp"
+    ACTIVE_SET_MAX_ITER = 64
+    """Iteration cap of the exact level-1 active-set solver (`active_set.lsi`; a step adds
+    a row or drops one, at most n rows are working: panda's ticks take 1-4)."""
 
     def __init__(
         self,
@@ -90,6 +94,7 @@ class HqpSolver(Solver):
         eps_abs: float = 1e-8,
         max_iter: int = 30,
         primal_infeasibility_solving: bool = True,
+        active_set: bool = True,
     ):
         if not (np.isfinite(regularization) and regularization > 0):
             raise InvalidValue(f"regularization must be > 0, got {regularization}")
@@ -97,6 +102,8 @@ class HqpSolver(Solver):
         self.regularization = float(regularization)
         self.eps_abs = float(eps_abs)
         self.max_iter = int(max_iter)
+        self.active_set = bool(active_set)
+        self._x1: Vec | None = None  # the last level-1 optimum (the active set's 2nd start)
         self._qps: list = []
         self._dims: list[tuple[int, int, int, bool] | None] = []
         self._split_kinds: tuple[LimitKind, ...] | None = None
@@ -105,6 +112,7 @@ class HqpSolver(Solver):
         self._reg: Vec = np.zeros((0, 0))
 
     def reset(self) -> None:
+        self._x1 = None
         self._qps, self._dims = [], []
         self._split_kinds = None
         self._n_rows = -1
@@ -204,7 +212,12 @@ class HqpSolver(Solver):
             np.ascontiguousarray(J, dtype=float), np.ascontiguousarray(v, dtype=float),
             self.regularization, x,
         ) and (not rows.size or np.all(rows.G @ x <= rows.h)):  # fmt: skip
+            self._x1 = x
             return x, "solved"
+        if self.active_set and rows.size:
+            x, ok = self._level1_active_set(J, v, rows, n)
+            if ok:
+                return x, "solved"
         C, u, l_box, u_box = self._split(rows, n)
         n_in = u.shape[0]
         if self._reg.shape[0] != n:
@@ -235,6 +248,23 @@ class HqpSolver(Solver):
             # still: stand still
             return np.zeros(n), f"{st}:previous_level_kept"
         return x, st
+
+    def _level1_active_set(self, J: Vec, v: Vec, rows: LimitRows, n: int) -> tuple[Vec, bool]:
+        """Level 1 by the exact active-set solver (`active_set.level1`: from x = 0 when
+        every h >= 0, else from the last level-1 optimum if it meets the limits); False
+        when it has no feasible start, reaches its cap or is inaccurate (then ProxQP)."""
+        x = np.empty(n)
+        start = self._x1 if self._x1 is not None and self._x1.shape == (n,) else x
+        st, _, _ = active_set.level1(
+            np.ascontiguousarray(J, dtype=float), np.ascontiguousarray(v, dtype=float),
+            self.regularization, np.ascontiguousarray(rows.G, dtype=float),
+            np.ascontiguousarray(rows.h, dtype=float), start, start is not x,
+            self.ACTIVE_SET_MAX_ITER, x, np.empty(n, dtype=np.int64),
+        )  # fmt: skip
+        if st != active_set.SOLVED:
+            return x, False
+        self._x1 = x
+        return x, True
 
     def _reduced_level(
         self, k: int, J: Vec, v: Vec, rows: LimitRows, x: Vec, Z: Vec
@@ -314,6 +344,18 @@ class HqpSolver(Solver):
         ok, nact = kernel.hqp_free(
             J, v, lev, G, h, self.regularization, GRAM_RANK_RTOL, 1e-6, xi, res, active
         )
+        if not ok and self.active_set:
+            # a limit binds: the cascade with level 1's exact active-set QP, one call
+            # (falls through to the general cascade below if it cannot finish)
+            start = self._x1 if self._x1 is not None and self._x1.shape == (n,) else xi
+            x1 = np.empty(n)
+            code, nact = active_set.cascade(
+                J, v, lev, G, h, self.regularization, GRAM_RANK_RTOL, _ROW_RTOL2, 1e-12,
+                1e-6, start, start is not xi, self.ACTIVE_SET_MAX_ITER, xi, x1, res, active,
+            )  # fmt: skip
+            ok = code == 0
+            if ok:
+                self._x1 = x1
         if ok:
             labels = rows.labels
             return Solution._new(

@@ -1,0 +1,471 @@
+"""An exact primal active-set solver for the HQP's least-squares levels (compiled).
+
+The HQP's first level (`HqpSolver`) is the strictly convex least-squares problem with
+inequalities (LSI)
+
+    min_x  ||A x - b||^2   s.t.  G x <= h,      A = [sqrt(c) J; sqrt(reg) I],  b = [sqrt(c) v; 0]
+
+i.e. c ||J x - v||^2 + reg ||x||^2 (reg = 1e-9: the Hessian c J^T J + reg I has a
+condition number near 1e9, so nothing here forms it). `lsi` is the primal active-set
+method (Nocedal & Wright, Numerical Optimization, 2nd ed., algorithm 16.3) started from a
+feasible point. Each equality-constrained subproblem min ||A x - b|| s.t. G_W x = h_W
+(W the working set) is solved in the null space of the working rows: a Householder QR
+of G_W^T = Q [R; 0] gives x = Q_1 R^-T h_W + Q_2 y, and y is the least-squares solution
+of (A Q_2) y = b - A Q_1 R^-T h_W by a second Householder QR (the condition number of
+A Q_2 is that of A, about 1 / sqrt(reg), not its square). The multipliers of the working
+rows come from R mu = -Q_1^T A^T (A x - b).
+
+A row that blocks a step is added to W; a row is blocking only if G_i p > `PARALLEL_RTOL`
+||G_i|| ||p|| (p the step), so a row (numerically) parallel to the working rows, e.g. a
+duplicate, never enters W and W stays linearly independent. At a subproblem's minimiser
+the working row with the most negative multiplier (below -`MU_RTOL` (1 + ||A^T b||) on
+the unit row) leaves W; when none has, the point is the optimum (the KKT conditions hold:
+the problem is strictly convex, so it is the unique optimum).
+
+`level1` builds A, b from (J, v, reg) with the HQP's objective scale c and starts from
+x = 0 when every h_i >= 0 (the robot within its limits), else from `x_start` if it
+meets every row; otherwise it reports `NO_START` and the caller uses its general solver
+(ProxQP, which also handles conflicting limits). Every result is checked against
+G x <= h + `FEAS_RTOL` (1 + |h|) and reported `INACCURATE` otherwise.
+
+The functions are compiled by `rcmctl.control._jit` (numba, cached per user), or run as
+the same plain Python without numba / with RCMCTL_NO_JIT=1 (tests/test_hqp_active_set.py
+runs both).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from rcmctl.control import kernel
+from rcmctl.control._jit import njit
+
+# status codes of `lsi` / `level1`
+SOLVED, MAX_ITER, NO_START, SINGULAR, INACCURATE = 0, 1, 2, 3, 4
+STATUS = {
+    SOLVED: "solved",
+    MAX_ITER: "max_iter",
+    NO_START: "no_start",
+    SINGULAR: "singular",
+    INACCURATE: "inaccurate",
+}
+PARALLEL_RTOL = 1e-10  # a step p is blocked by row i only if G_i p > this * |G_i| |p|
+MU_RTOL = 1e-12  # a working row leaves when its unit-row multiplier < -this (1 + |A^T b|)
+FEAS_RTOL = 1e-9  # a result must meet G x <= h + this (1 + |h|)
+PIVOT_RTOL = 1e-13  # a working set whose QR pivot is below this * |G_i| is singular
+
+
+@njit
+def _householder(M, col, row0, v):
+    """Householder vector v (len M.shape[0] - row0) that zeroes M[row0 + 1:, col];
+    returns (v^T v, the new diagonal entry); v^T v = 0 when the column is already zero."""
+    m = M.shape[0]
+    s = 0.0
+    for i in range(row0, m):
+        s += M[i, col] * M[i, col]
+    nrm = math.sqrt(s)
+    if nrm == 0.0:
+        for i in range(m - row0):
+            v[i] = 0.0
+        return 0.0, 0.0
+    alpha = -nrm if M[row0, col] >= 0.0 else nrm
+    for i in range(m - row0):
+        v[i] = M[row0 + i, col]
+    v[0] -= alpha
+    vv = 0.0
+    for i in range(m - row0):
+        vv += v[i] * v[i]
+    return vv, alpha
+
+
+@njit
+def _apply_left(M, row0, c0, v, vv):
+    """M[row0:, c0:] = (I - 2 v v^T / vv) M[row0:, c0:]."""
+    m, k = M.shape
+    for c in range(c0, k):
+        s = 0.0
+        for i in range(m - row0):
+            s += v[i] * M[row0 + i, c]
+        f = 2.0 * s / vv
+        for i in range(m - row0):
+            M[row0 + i, c] -= f * v[i]
+
+
+@njit
+def _qr_full(CT, k, Q, R, v):
+    """Householder QR of CT[:, :k] (n, k), k <= n: Q (n, n) orthogonal, R[:k, :k] upper,
+    CT[:, :k] = Q[:, :k] R[:k, :k]."""
+    n = CT.shape[0]
+    for i in range(n):
+        for j in range(n):
+            Q[i, j] = 1.0 if i == j else 0.0
+        for j in range(k):
+            R[i, j] = CT[i, j]
+    for j in range(k):
+        vv, alpha = _householder(R[:, :k], j, j, v)
+        if vv == 0.0:
+            continue
+        _apply_left(R[:, :k], j, j, v, vv)
+        R[j, j] = alpha
+        for i in range(j + 1, n):
+            R[i, j] = 0.0
+        # Q = Q (I - 2 v v^T / vv) on Q's columns j..n-1
+        for r in range(n):
+            s = 0.0
+            for i in range(n - j):
+                s += Q[r, j + i] * v[i]
+            f = 2.0 * s / vv
+            for i in range(n - j):
+                Q[r, j + i] -= f * v[i]
+
+
+@njit
+def _lstsq(M, f, r, y, v):
+    """y[:r] = argmin ||M[:, :r] y - f|| (M (p, >= r) full column rank, p >= r), by
+    Householder QR; M and f are overwritten. Returns False on a zero pivot."""
+    p = M.shape[0]
+    for j in range(r):
+        vv, alpha = _householder(M[:, :r], j, j, v)
+        if vv == 0.0:
+            if M[j, j] == 0.0:
+                return False
+            continue
+        _apply_left(M[:, :r], j, j, v, vv)
+        M[j, j] = alpha
+        s = 0.0
+        for i in range(p - j):
+            s += v[i] * f[j + i]
+        g = 2.0 * s / vv
+        for i in range(p - j):
+            f[j + i] -= g * v[i]
+    for j in range(r - 1, -1, -1):
+        s = f[j]
+        for c in range(j + 1, r):
+            s -= M[j, c] * y[c]
+        if M[j, j] == 0.0:
+            return False
+        y[j] = s / M[j, j]
+    return True
+
+
+@njit
+def _eqp(A, b, G, h, W, k, x, Q, R, CT, M, f, y, v):
+    """x = argmin ||A x - b|| s.t. G_W x = h_W (W[:k] the working rows); Q, R keep the QR
+    of G_W^T for the multipliers. Returns False if the working rows are (numerically)
+    dependent or the least-squares factor is singular."""
+    p, n = A.shape
+    for j in range(k):
+        for i in range(n):
+            CT[i, j] = G[W[j], i]
+    _qr_full(CT, k, Q, R, v)
+    # x_p = Q_1 R^-T h_W
+    for j in range(k):
+        nrm = 0.0
+        for i in range(n):
+            nrm += CT[i, j] * CT[i, j]
+        if not abs(R[j, j]) > PIVOT_RTOL * math.sqrt(nrm):
+            return False
+        s = h[W[j]]
+        for c in range(j):
+            s -= R[c, j] * y[c]
+        y[j] = s / R[j, j]
+    for i in range(n):
+        s = 0.0
+        for j in range(k):
+            s += Q[i, j] * y[j]
+        x[i] = s
+    r = n - k
+    if r == 0:
+        return True
+    # y2 = argmin ||A Q_2 y2 - (b - A x_p)||, x = x_p + Q_2 y2
+    for i in range(p):
+        s = b[i]
+        for c in range(n):
+            s -= A[i, c] * x[c]
+        f[i] = s
+        for j in range(r):
+            s = 0.0
+            for c in range(n):
+                s += A[i, c] * Q[c, k + j]
+            M[i, j] = s
+    if not _lstsq(M, f, r, y, v):
+        return False
+    for i in range(n):
+        s = x[i]
+        for j in range(r):
+            s += Q[i, k + j] * y[j]
+        x[i] = s
+    return True
+
+
+@njit
+def _multipliers(A, b, x, k, Q, R, grad, mu):
+    """mu[:k] with A^T (A x - b) + G_W^T mu = 0 (Q, R: the QR of G_W^T)."""
+    p, n = A.shape
+    for c in range(n):
+        grad[c] = 0.0
+    for i in range(p):
+        s = -b[i]
+        for c in range(n):
+            s += A[i, c] * x[c]
+        for c in range(n):
+            grad[c] += A[i, c] * s
+    # R mu = -Q_1^T grad
+    for j in range(k - 1, -1, -1):
+        s = 0.0
+        for i in range(n):
+            s -= Q[i, j] * grad[i]
+        for c in range(j + 1, k):
+            s -= R[j, c] * mu[c]
+        mu[j] = s / R[j, j]
+
+
+@njit
+def lsi(A, b, G, h, x, max_iter, W):
+    """min ||A x - b||^2 s.t. G x <= h from the feasible point x (in: the start, out: the
+    optimum); A (p, n) with full column rank. W (>= n ints) receives the final working
+    set. Returns (status, iterations, |W|): SOLVED, MAX_ITER or SINGULAR."""
+    p, n = A.shape
+    m = h.shape[0]
+    Q = np.empty((n, n))
+    R = np.empty((n, n))
+    CT = np.empty((n, n))
+    M = np.empty((p, n))
+    f = np.empty(p)
+    y = np.empty(n)
+    v = np.empty(max(n, p))
+    xw = np.empty(n)
+    step = np.empty(n)
+    grad = np.empty(n)
+    mu = np.empty(n)
+    gnorm = np.empty(m)
+    inW = np.zeros(m, dtype=np.bool_)
+    for i in range(m):
+        s = 0.0
+        for c in range(n):
+            s += G[i, c] * G[i, c]
+        gnorm[i] = math.sqrt(s)
+    atb = 0.0
+    for c in range(n):
+        s = 0.0
+        for i in range(p):
+            s += A[i, c] * b[i]
+        atb += s * s
+    mu_tol = MU_RTOL * (1.0 + math.sqrt(atb))
+    k = 0
+    for it in range(max_iter):
+        if not _eqp(A, b, G, h, W, k, xw, Q, R, CT, M, f, y, v):
+            return SINGULAR, it, k
+        pn = 0.0
+        for c in range(n):
+            step[c] = xw[c] - x[c]
+            pn += step[c] * step[c]
+        pn = math.sqrt(pn)
+        alpha = 1.0
+        block = -1
+        for i in range(m):
+            if inW[i] or gnorm[i] == 0.0:
+                continue
+            gp = 0.0
+            gx = 0.0
+            for c in range(n):
+                gp += G[i, c] * step[c]
+                gx += G[i, c] * x[c]
+            if gp > PARALLEL_RTOL * gnorm[i] * pn:
+                t = max(h[i] - gx, 0.0) / gp
+                if t < alpha:
+                    alpha = t
+                    block = i
+        for c in range(n):
+            x[c] += alpha * step[c]
+        if block >= 0:
+            W[k] = block
+            inW[block] = True
+            k += 1
+            continue
+        # x is the minimiser on the working set: optimal unless a multiplier is negative
+        if k == 0:
+            return SOLVED, it + 1, k
+        _multipliers(A, b, x, k, Q, R, grad, mu)
+        worst = -mu_tol
+        j_out = -1
+        for j in range(k):
+            u = mu[j] * gnorm[W[j]]  # the multiplier of the unit row
+            if u < worst:
+                worst = u
+                j_out = j
+        if j_out < 0:
+            return SOLVED, it + 1, k
+        inW[W[j_out]] = False
+        for j in range(j_out, k - 1):
+            W[j] = W[j + 1]
+        k -= 1
+    return MAX_ITER, max_iter, k
+
+
+@njit
+def level1(J, v, reg, G, h, x_start, use_start, max_iter, x, W):
+    """The HQP's level 1, min c ||J x - v||^2 + reg ||x||^2 s.t. G x <= h (c = 1 / max(1,
+    the largest squared row norm of J), `kernel.hqp_level1`'s scale), into x by `lsi`:
+    started from 0 when h >= 0, else from x_start (use_start) if it meets every row.
+    Returns (status, iterations, |W|); NO_START without a feasible start, INACCURATE if
+    the result breaks a row by more than FEAS_RTOL (1 + |h|)."""
+    mJ, n = J.shape
+    m = h.shape[0]
+    mx = 1.0
+    for i in range(mJ):
+        s = 0.0
+        for c in range(n):
+            s += J[i, c] * J[i, c]
+        if s > mx:
+            mx = s
+    sc = math.sqrt(1.0 / mx)
+    sr = math.sqrt(reg)
+    A = np.zeros((mJ + n, n))
+    b = np.zeros(mJ + n)
+    for i in range(mJ):
+        for c in range(n):
+            A[i, c] = sc * J[i, c]
+        b[i] = sc * v[i]
+    for c in range(n):
+        A[mJ + c, c] = sr
+    zero_ok = True
+    for i in range(m):
+        if not h[i] >= 0.0:
+            zero_ok = False
+            break
+    if zero_ok:
+        for c in range(n):
+            x[c] = 0.0
+    else:
+        if not use_start:
+            return NO_START, 0, 0
+        for i in range(m):
+            s = 0.0
+            for c in range(n):
+                s += G[i, c] * x_start[c]
+            if not s <= h[i]:
+                return NO_START, 0, 0
+        for c in range(n):
+            x[c] = x_start[c]
+    st, it, k = lsi(A, b, G, h, x, max_iter, W)
+    if st != SOLVED:
+        return st, it, k
+    tot = 0.0
+    for c in range(n):
+        tot += x[c]
+    if not math.isfinite(tot):
+        return INACCURATE, it, k
+    for i in range(m):
+        s = 0.0
+        for c in range(n):
+            s += G[i, c] * x[c]
+        if s - h[i] > FEAS_RTOL * (1.0 + abs(h[i])):
+            return INACCURATE, it, k
+    return SOLVED, it, k
+
+
+@njit
+def cascade(J, v, lev, G, h, reg, rtol, row_rtol2, qp2_tol, tol, x_start, use_start, max_iter,
+            xi, x1, res, active):  # fmt: skip
+    """`HqpSolver`'s constrained cascade in one call, for robots whose reduced levels have at
+    most 2 free variables: level 1 by its closed form (`kernel.hqp_level1`) when that meets
+    G x <= h, else by `level1`; each lower level k on x = x* + Z_k y (Z_k from
+    `kernel.null_basis`) by its unconstrained minimiser (`kernel.hqp_reduced`) when that
+    meets the limits, else by `kernel.qp1` / `kernel.qp2` on the rows that vary on the
+    level's feasible set, right-hand sides max(h - G x*, 0) (`HqpSolver._reduced_level`).
+    Writes xi, level 1's point x1, the residuals, the active rows (tol (1 + |h|),
+    `kernel.active_rows`) and returns (code, |active|): code 0 when every level was solved
+    so, else the `level1` status + 1 (or 9: a level with 3 or more free variables, or a
+    non-finite or singular level) and the caller runs the general cascade."""
+    n = J.shape[1]
+    L = lev.shape[0] - 1
+    m = h.shape[0]
+    x = np.empty(n)
+    W = np.empty(n, dtype=np.int64)
+    J0 = J[lev[0] : lev[1]]
+    v0 = v[lev[0] : lev[1]]
+    if not (kernel.hqp_level1(J0, v0, reg, x) and kernel._meets(G, h, x)):
+        st, _, _ = level1(J0, v0, reg, G, h, x_start, use_start, max_iter, x, W)
+        if st != SOLVED:
+            return st + 1, 0
+    for c in range(n):
+        x1[c] = x[c]
+    Z = np.eye(n)
+    Zn = np.empty((n, n))
+    use_Z = False
+    a0, a1 = lev[0], lev[1]
+    r = n
+    Gx = np.empty(m)
+    for k in range(1, L):
+        r = kernel.null_basis(J[a0:a1], Z[:, :r], use_Z, rtol, Zn)
+        use_Z = True
+        for i in range(n):
+            for j in range(r):
+                Z[i, j] = Zn[i, j]
+        a0, a1 = lev[k], lev[k + 1]
+        if r == 0:
+            continue
+        if r > 2:
+            return 9, 0
+        H = np.empty((r, r))
+        g = np.empty(r)
+        x_free = np.empty(n)
+        if not kernel.hqp_reduced(J[a0:a1], v[a0:a1], x, Z[:, :r], reg, H, g, x_free):
+            return 9, 0
+        if kernel._meets(G, h, x_free):
+            for c in range(n):
+                x[c] = x_free[c]
+        else:
+            CZ = np.empty((m, r))
+            d = np.empty(m)
+            nl = 0
+            for i in range(m):
+                s2 = 0.0
+                gg = 0.0
+                gx = 0.0
+                for c in range(n):
+                    gg += G[i, c] * G[i, c]
+                    gx += G[i, c] * x[c]
+                for j in range(r):
+                    s = 0.0
+                    for c in range(n):
+                        s += G[i, c] * Z[c, j]
+                    CZ[nl, j] = s
+                    s2 += s * s
+                if s2 > row_rtol2 * (1.0 + gg):  # rows constant on the feasible set drop
+                    d[nl] = max(h[i] - gx, 0.0)
+                    nl += 1
+            y = np.empty(r)
+            if r == 1:
+                y[0] = kernel.qp1(H, g, CZ[:nl], d[:nl])
+            else:
+                kernel.qp2(H, g, CZ[:nl], d[:nl], qp2_tol, y)
+            for c in range(n):
+                s = x[c]
+                for j in range(r):
+                    s += Z[c, j] * y[j]
+                x[c] = s
+        tot = 0.0
+        for c in range(n):
+            tot += x[c]
+        if not math.isfinite(tot):
+            return 9, 0
+    for c in range(n):
+        xi[c] = x[c]
+    for k in range(L):
+        s2 = 0.0
+        for i in range(lev[k], lev[k + 1]):
+            s = -v[i]
+            for c in range(n):
+                s += J[i, c] * xi[c]
+            s2 += s * s
+        res[k] = math.sqrt(s2)
+    for i in range(m):
+        s = 0.0
+        for c in range(n):
+            s += G[i, c] * xi[c]
+        Gx[i] = s
+    return 0, kernel.active_rows(G, h, Gx, tol, active)
