@@ -196,9 +196,11 @@ def _closed_loop(ctrl, problem, ticks, faults=True):
     return out
 
 
+@pytest.mark.parametrize("hierarchy", ["pinv", "hqp"])
 @pytest.mark.parametrize("name", ["panda", "xarm7"])
-def test_fast_tick_is_lockstep_with_the_checked_path(name, monkeypatch):
-    """The common tick's two kernel calls (`_fast_step`) give what the checked path
+def test_fast_tick_is_lockstep_with_the_checked_path(name, hierarchy, monkeypatch):
+    """The common tick (`_fast_step`: two kernel calls for pinv; for hqp the admission and
+    the rows in one kernel call each, then the cascade) gives what the checked path
     (`SafetyMonitor.check_input`, the limit objects, `_solve`) gives on the same closed
     loop: the same commands bit for bit, active rows, stops and reasons, diagnostics."""
     from rcmctl.control.controller import ControllerConfig
@@ -207,10 +209,10 @@ def test_fast_tick_is_lockstep_with_the_checked_path(name, monkeypatch):
     lim = {"panda": ["panda_joint7=-2.8973,1.25"], "xarm7": ["joint7=-6.28,0.6"]}[name]
     problem = with_position_limits(Problem.load(name), lim)
     cfg = ControllerConfig(velocity_scale=0.1, track_posture=True)
-    fast = LaparoscopeController.from_problem(problem, hierarchy="pinv", config=cfg)
+    fast = LaparoscopeController.from_problem(problem, hierarchy=hierarchy, config=cfg)
     a = _closed_loop(fast, problem, 600)
     assert fast._fast is not None and fast._fast.ticks > 500
-    checked = LaparoscopeController.from_problem(problem, hierarchy="pinv", config=cfg)
+    checked = LaparoscopeController.from_problem(problem, hierarchy=hierarchy, config=cfg)
     monkeypatch.setattr(checked, "_make_fast", lambda: None)
     b = _closed_loop(checked, problem, 600)
     assert checked._fast is None

@@ -707,7 +707,7 @@ class LaparoscopeController:
                 "reference_time": t_ref,
             }
         )
-        if self._fast is None and self._pinv:
+        if self._fast is None:
             self._fast = self._make_fast()
         return Command._new(q_next, v, lam_next, lam_dot, diag)
 
@@ -720,7 +720,7 @@ class LaparoscopeController:
         ls = self._limit_set
         n_builtin = 3 + (self.collision is not None)
         if (
-            not isinstance(self.solver, PinvSolver)
+            not isinstance(self.solver, (PinvSolver, HqpSolver))
             or self.extra_tasks
             or len(ls.limits) != n_builtin
             or self._km.continuous
@@ -770,34 +770,56 @@ class LaparoscopeController:
         v_ff = refs.v_ff
         q_next = np.empty(f.nq)
         ls = self._limit_set
-        nact, flags, orient_err = kernel.pinv_fast(
-            prog, lam, refs.R_ref, refs.q_ref, f.zeros_nv if v_ff is None else v_ff,
-            _ZERO3 if omega_ff is None else omega_ff, R_goal, axis_only,
-            orient.max_speed or 0.0, refs.lambda_ref, refs.lambda_dot_ff,
-            0.0 if omega_ff is None else 1.0, 0.0 if v_ff is None else 1.0,
-            F, f.I, f.JT, self._J, ls._G, ls._h, q_next,
-        )  # fmt: skip
-        o = f.o_xi
-        v = F[o : o + f.nv].copy()
-        lam_dot = float(F[o + f.nv])
+        v_ff = f.zeros_nv if v_ff is None else v_ff
+        ori_ff, post_ff = 0.0 if omega_ff is None else 1.0, 0.0 if refs.v_ff is None else 1.0
+        omega_ff = _ZERO3 if omega_ff is None else omega_ff
+        if f.pinv:
+            nact, flags, orient_err = kernel.pinv_fast(
+                prog, lam, refs.R_ref, refs.q_ref, v_ff, omega_ff, R_goal, axis_only,
+                orient.max_speed or 0.0, refs.lambda_ref, refs.lambda_dot_ff, ori_ff, post_ff,
+                F, f.I, f.JT, self._J, ls._G, ls._h, q_next,
+            )  # fmt: skip
+            o = f.o_xi
+            xi = F[o : o + f.nv + 1]
+            o = f.o_res
+            residuals = tuple(F[o : o + L].tolist())
+            status = (_FAILED if flags & kernel.F_FAILED else _SOLVED)[L]
+            if nact:
+                labels = ls._labels
+                active = tuple([labels[i] for i in f.active[:nact].tolist()])
+            else:
+                active = ()
+        else:  # hqp: the rows in one kernel call, the cascade on them (`_solve`'s)
+            m = kernel.build_fast(
+                prog, lam, refs.R_ref, refs.q_ref, v_ff, omega_ff, orient.max_speed or 0.0,
+                refs.lambda_ref, refs.lambda_dot_ff, ori_ff, post_ff, F, f.I, f.JT, self._J,
+                ls._h,
+            )  # fmt: skip
+            sol = self.solver.solve_stacked(  # type: ignore[union-attr]
+                self._J[:m], f.v[:m], f.lev[: L + 1], ls._out
+            )
+            xi = sol.xi_dot
+            if not math.isfinite(xi.sum()):  # the checked path's rule 5 (a latched stop)
+                stop = s.check_velocity(_Admitted(f.q.copy(), lam), xi)  # type: ignore[arg-type]
+                if stop is not None:
+                    return self._stop(stop, t0)
+            orient_err = kernel.finish(f.JT, f.q, xi, self.dt, q_next, f.kb, R_goal, axis_only)
+            residuals, status, active = sol.residuals, sol.status, sol.active_limits
+        nv = f.nv
+        v = xi[:nv].copy()
+        lam_dot = float(xi[nv])
         lam_next = lam + lam_dot * self.dt
         s._q_cmd, s._lam_cmd = q_next.copy(), lam_next  # `SafetyMonitor.commanded`
         if coll is not None:
             coll.last_distances = []  # (`CollisionLimit.rows` of an idle checker)
-        o = f.o_res
-        if nact:
-            labels = ls._labels
-            active = tuple([labels[i] for i in f.active[:nact].tolist()])
-        else:
-            active = ()
         diag = Diagnostics._new(
             {
                 "mode": self.mode,
                 "rcm_error": rcm_error,
-                "orientation_error": orient_err,
+                "orientation_error": float(orient_err),
                 "active_limits": active,
-                "residuals": tuple(F[o : o + L].tolist()),
-                "level_status": (_FAILED if flags & kernel.F_FAILED else _SOLVED)[L],
+                "residuals": residuals,
+                "level_status": status,
                 "step_time": time.perf_counter() - t0,
                 "stopped": False,
                 "reason": "",
@@ -959,12 +981,17 @@ class _FastTick:
         self.zeros_nv = km.zeros_nv
         ls = ctrl._limit_set
         sv = ctrl.solver
-        assert isinstance(sv, PinvSolver)
         mG = ls.h_buffer.shape[0]
-        if sv.limit_mode == "all":  # every row has h >= 0 on a fast tick (idle collision rows)
+        self.pinv = isinstance(sv, PinvSolver)
+        damping = threshold = 0.0
+        if not isinstance(sv, PinvSolver):  # hqp: the rows only
+            scale = np.zeros(0, dtype=np.int64)
+        elif sv.limit_mode == "all":  # every row has h >= 0 on a fast tick (idle collision)
             scale = np.arange(mG, dtype=np.int64)
         else:
             scale = np.asarray(sv.scale_rows(ls._out), dtype=np.int64)  # by kind: fixed
+        if isinstance(sv, PinvSolver):
+            damping, threshold = sv.damping, sv.threshold
         bound, sign, q_rows, kj, vmax, lam_min, lam_max, ki = ctrl._lim_consts
         rows = ctrl._J.shape[0]
         coll = ctrl.collision
@@ -972,7 +999,7 @@ class _FastTick:
         s = ctrl.safety
         F, I = kernel.pack_fast(
             nv, self.nq, n_geoms, rows, bound, sign, q_rows, kj, vmax, lam_min, lam_max, ki,
-            sv.damping, sv.threshold, GRAM_RANK_RTOL, _ACTIVE_TOL, ctrl.dt, s.rcm_stop,
+            damping, threshold, GRAM_RANK_RTOL, _ACTIVE_TOL, ctrl.dt, s.rcm_stop,
             s._step_max, s.p_trocar, ctrl._P, scale, mG,
         )  # fmt: skip
         self.F, self.I = F, I
@@ -980,6 +1007,10 @@ class _FastTick:
         ctrl._P = F[oP : oP + kernel.N_PARAMS]  # one parameter vector for both paths
         oq = int(I[kernel.I_Q])
         self.q = F[oq : oq + self.nq]  # the admitted q (the monitor's last measurement)
+        okb, ov, olev = int(I[kernel.I_KB]), int(I[kernel.I_V]), int(I[kernel.I_LEV])
+        self.kb = F[okb : okb + km.kb_size]
+        self.v = F[ov : ov + rows]
+        self.lev = I[olev : olev + 5]
         self.o_xi = int(I[kernel.I_XI])
         self.o_res = int(I[kernel.I_RES])
         self.active = I[int(I[kernel.I_ACT]) :]
@@ -989,6 +1020,15 @@ class _FastTick:
             coll.checker._cache_ok and coll.checker.geoms and coll.checker.obstacles
         )
         self.ticks = 0  # fast ticks since it was built (tests)
+
+
+class _Admitted:
+    """The (q, lam) of an admitted tick, for `SafetyMonitor.check_velocity`."""
+
+    __slots__ = ("lam", "q")
+
+    def __init__(self, q: Vec, lam: float):
+        self.q, self.lam = q, lam
 
 
 _SOLVED = tuple(("solved",) * k for k in range(kernel.MAX_LEVELS + 1))

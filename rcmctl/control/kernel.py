@@ -1015,6 +1015,19 @@ def admit_tick(q, lam, n_ticks, F, I, JT, FR, use_coll, q_broad, levers, skip_ma
 
 
 @njit
+def _fast_params(F, I, max_w, lam_ref, lam_ff, ori_ff, post_ff):
+    """F's task parameters P with the tick's reference scalars written in."""
+    oP = I[I_P]
+    P = F[oP : oP + N_PARAMS]
+    P[PR_MAXW] = max_w
+    P[PR_LREF] = lam_ref
+    P[PR_LFF] = lam_ff
+    P[PR_ORI_FF] = ori_ff
+    P[PR_POST_FF] = post_ff
+    return P
+
+
+@njit
 def pinv_fast(
     prog, lam, R_ref, q_ref, v_ff, omega_ff, R_goal, axis_only,
     max_w, lam_ref, lam_ff, ori_ff, post_ff, F, I, JT, J, G, h, q_next,
@@ -1026,13 +1039,7 @@ def pinv_fast(
     nv = JT.shape[0]
     n = nv + 1
     mj, ns, R = I[I_MJ], I[I_NS], I[I_ROWS]
-    oP = I[I_P]
-    P = F[oP : oP + N_PARAMS]
-    P[PR_MAXW] = max_w
-    P[PR_LREF] = lam_ref
-    P[PR_LFF] = lam_ff
-    P[PR_ORI_FF] = ori_ff
-    P[PR_POST_FF] = post_ff
+    P = _fast_params(F, I, max_w, lam_ref, lam_ff, ori_ff, post_ff)
     ob, osg, ovm = I[I_BOUND], I[I_SIGN], I[I_VMAX]
     oxi, ores, osc = I[I_XI], I[I_RES], I[I_SC]
     oq, olev = I[I_Q], I[I_LEV]
@@ -1044,6 +1051,28 @@ def pinv_fast(
         I[I[I_SCALE] : I[I_SCALE] + ns], F[F_DAMP], F[F_THR], F[F_RTOL], F[F_TOL],
         F[oxi : oxi + n], F[ores : ores + MAX_LEVELS], F[osc : osc + MAX_LEVELS],
         I[I[I_ACT] :], F[F_DT], q_next, R_goal, axis_only,
+    )  # fmt: skip
+
+
+@njit
+def build_fast(
+    prog, lam, R_ref, q_ref, v_ff, omega_ff, max_w, lam_ref, lam_ff, ori_ff, post_ff,
+    F, I, JT, J, h,
+):  # fmt: skip
+    """`build_tick` on the packed blocks (the controller's common tick for a solver that
+    takes the stacked rows, hqp): the built-in rows into J and F's v, the row offsets into
+    I's lev, the built-in limits' h into h. Returns the number of rows."""
+    nv = JT.shape[0]
+    n = nv + 1
+    mj = I[I_MJ]
+    P = _fast_params(F, I, max_w, lam_ref, lam_ff, ori_ff, post_ff)
+    ob, osg, ovm = I[I_BOUND], I[I_SIGN], I[I_VMAX]
+    oq, olev = I[I_Q], I[I_LEV]
+    return build_tick(
+        prog, F[I[I_KB] : I[I_KB] + J_START + 9 * nv + 15 * n], JT, F[oq : oq + I[I_NQ]], lam, P,
+        R_ref, q_ref, v_ff, omega_ff, J, F[I[I_V] : I[I_V] + I[I_ROWS]], I[olev : olev + 5],
+        F[ob : ob + mj], F[osg : osg + mj], I[I[I_QROWS] : I[I_QROWS] + mj], F[F_KJ],
+        F[ovm : ovm + n], F[F_LMIN], F[F_LMAX], F[F_KI], h,
     )  # fmt: skip
 
 
