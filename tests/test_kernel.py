@@ -19,6 +19,7 @@ import pytest
 from rcmctl.control import _jit, kernel
 from rcmctl.control.command import Diagnostics
 from rcmctl.control.controller import LaparoscopeController, Target
+from rcmctl.control.references import References, SmoothedState
 from rcmctl.control.state import ControlState, kernel_model
 from rcmctl.problem import Problem
 
@@ -156,8 +157,23 @@ def test_diagnostics_of_the_fast_path_equal_the_constructor():
         assert cmd.q_next.shape == (ctrl.robot.nq,) and cmd.qdot.shape == (ctrl.robot.nv,)
         with pytest.raises(dataclasses.FrozenInstanceError):
             d.mode = "x"  # type: ignore[misc]
+        # the tick's references, built by `References._new`: every field
+        assert set(vars(ctrl.references)) == {f.name for f in dataclasses.fields(References)}
         q, lam = cmd.q_next, cmd.lam_next
     assert ctrl._fast is not None and ctrl._fast.ticks == 2  # ticks 2 and 3 took it
+
+
+def test_reference_objects_of_the_tick_equal_the_constructor():
+    """`References._new` and `SmoothedState._new` (the tick's path) give the objects the
+    frozen dataclass constructors give: same fields, equality, immutability."""
+    R, x, r = np.eye(3), np.zeros(7), np.ones(3)
+    args = ("track", R, False, 0.5, x, r, 0.1, x)
+    a, b = References._new(*args), References(*args)
+    assert a == b and vars(a) == vars(b)
+    s_args = (x, x, x, False, "Working")
+    assert SmoothedState._new(*s_args) == SmoothedState(*s_args)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        a.mode = "hold"  # type: ignore[misc]
 
 
 def _closed_loop(ctrl, problem, ticks, faults=True):

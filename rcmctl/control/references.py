@@ -62,6 +62,21 @@ class SmoothedState:
     fallback: bool  # True when the rate-limited fallback produced this sample
     result: str  # Ruckig's result name ("Working", "Finished") or the error
 
+    @classmethod
+    def _new(cls, position, velocity, acceleration, fallback, result) -> SmoothedState:
+        """`SmoothedState(...)` without the frozen `__init__`'s per-field cost (the tick's
+        path; the same object, as `rcmctl.control.command`'s `_new`)."""
+        out = object.__new__(cls)
+        object.__setattr__(
+            out,
+            "__dict__",
+            {
+                "position": position, "velocity": velocity, "acceleration": acceleration,
+                "fallback": fallback, "result": result,
+            },
+        )  # fmt: skip
+        return out
+
 
 class RuckigSmoother:
     """Streaming Ruckig on `dofs` coordinates (joint positions / lambda / rotation vector).
@@ -198,7 +213,7 @@ class RuckigSmoother:
         self._position, self._velocity, self._acceleration = p, v, a
         self._finished = ok and name == "Finished" and not v_t.any()
         # p, v, a are fresh arrays, replaced (never modified) by the next step: no copies
-        return SmoothedState(p, v, a, not ok, name)
+        return SmoothedState._new(p, v, a, not ok, name)
 
 
 @dataclass(frozen=True)
@@ -213,6 +228,22 @@ class References:
     omega_ff: Vec = field(default_factory=lambda: np.zeros(3))  # [rad/s] feedforward
     lambda_dot_ff: float = 0.0
     v_ff: Vec | None = None  # (nv,) posture feedforward
+
+    @classmethod
+    def _new(cls, mode, R_ref, axis_only, lambda_ref, q_ref, omega_ff, lambda_dot_ff, v_ff):
+        """`References(...)` with every field given, without the frozen `__init__`'s
+        per-field cost (`ReferenceGenerator.advance`, every tick)."""
+        out = object.__new__(cls)
+        object.__setattr__(
+            out,
+            "__dict__",
+            {
+                "mode": mode, "R_ref": R_ref, "axis_only": axis_only, "lambda_ref": lambda_ref,
+                "q_ref": q_ref, "omega_ff": omega_ff, "lambda_dot_ff": lambda_dot_ff,
+                "v_ff": v_ff,
+            },
+        )  # fmt: skip
+        return out
 
 
 class ReferenceGenerator:
@@ -397,7 +428,7 @@ class ReferenceGenerator:
             omega_ff = np.zeros(3)
             axis_only = mode == "initialize"
             lam_ref, lam_ff = self.lambda_hold, 0.0
-        refs = References(
+        refs = References._new(
             mode, R_ref, axis_only, lam_ref, np.asarray(q_ref), omega_ff, lam_ff, x_dot[:nv]
         )
         return refs, fallback
