@@ -28,7 +28,11 @@ from perception.config import EncoderSpec, SurgLATConfig, TrainConfig
 from perception.errors import InvalidConfig, WeightsNotFound
 from perception.model import SurgLAT
 
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "surglat_synth_cnn.pt"
+# trained on synthetic generator version 2 (the look of robotic-surgery video): the default
+# of `rcmctl perceive` (docs/perception.md, "Shipped checkpoint")
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "surglat_synth2_cnn.pt"
+# trained on generator version 1, the default until version 2 (format 1; the earlier tables)
+SYNTH_V1_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "surglat_synth_cnn.pt"
 # trained on the MuJoCo testbed's rendered views (`rcmctl sim-dataset`): the default of
 # `rcmctl compare/track --perception surglat` (docs/perception.md, "Simulator checkpoint")
 SIM_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "surglat_sim_cnn.pt"

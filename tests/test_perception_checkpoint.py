@@ -1,4 +1,4 @@
-"""The shipped checkpoint: small, loadable, and better than a centre box on unseen video."""
+"""The shipped checkpoints: small, loadable, and better than a centre box on unseen video."""
 
 from __future__ import annotations
 
@@ -11,13 +11,14 @@ import torch
 from perception.baselines import CenterBoxBaseline
 from perception.checkpoint import (
     SHIPPED_CHECKPOINT,
+    SYNTH_V1_CHECKPOINT,
     Checkpoint,
     load_model,
     read_checkpoint,
     save_model,
 )
 from perception.config import EncoderSpec, SurgLATConfig
-from perception.data.synthetic import SyntheticConfig, render_video
+from perception.data.synthetic import SyntheticConfig, render
 from perception.errors import InvalidConfig
 from perception.metrics import box_iou
 from perception.tracker import SurgLATTracker
@@ -25,25 +26,33 @@ from perception.tracker import SurgLATTracker
 
 def test_shipped_checkpoint_is_small_and_documented():
     assert SHIPPED_CHECKPOINT.stat().st_size <= 10 * 1024 * 1024
+    checkpoints = SHIPPED_CHECKPOINT.parent.glob("*.pt")
+    assert sum(p.stat().st_size for p in checkpoints) <= 20 * 1024 * 1024
     checkpoint = read_checkpoint(SHIPPED_CHECKPOINT)
     extra = checkpoint.metadata
     assert extra["train_time_s"] > 0 and extra["frames"] > 0
     assert checkpoint.train.encoder.kind == "cnn"
 
 
-def test_shipped_checkpoint_tracks_unseen_video():
+@pytest.mark.parametrize(
+    ("path", "version", "margin", "median"),
+    [(SYNTH_V1_CHECKPOINT, 1, 0.2, 0.1), (SHIPPED_CHECKPOINT, 2, 0.15, 0.12)],
+)
+def test_shipped_checkpoint_tracks_unseen_video(path, version, margin, median):
+    """Each synthetic checkpoint on a video of its generator that no split uses (version 2
+    is harder: larger boxes for the centre box, smaller margins for the model)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # a small model: one thread is fastest on the shared machine
     try:
-        _track_unseen()
+        _track_unseen(path, version, margin, median)
     finally:
         torch.set_num_threads(threads)
 
 
-def _track_unseen():
+def _track_unseen(path, version, margin, median):
     cfg = SyntheticConfig(frames_min=80, frames_max=80)
-    video = render_video(987654321, cfg)  # a seed no generated split uses
-    tracker = SurgLATTracker(load_model(SHIPPED_CHECKPOINT), color_order="bgr")
+    video = render(987654321, cfg, version)  # a seed no generated split uses
+    tracker = SurgLATTracker(load_model(path), color_order="bgr")
     w, h = cfg.width, cfg.height
     gt = np.array(
         [
@@ -55,13 +64,13 @@ def _track_unseen():
     centre = CenterBoxBaseline(0.25, 0.25)
     base = np.array([centre.step(f)[0] for f in video.frames])
     iou_model = box_iou(pred, gt).mean()
-    assert iou_model > box_iou(base, gt).mean() + 0.2
+    assert iou_model > box_iou(base, gt).mean() + margin
     err = np.linalg.norm((pred[:, :2] + pred[:, 2:]) / 2 - (gt[:, :2] + gt[:, 2:]) / 2, axis=1)
-    assert np.median(err) < 0.1 * np.hypot(w, h)
+    assert np.median(err) < median * np.hypot(w, h)
 
 
-def test_shipped_checkpoint_reads_as_a_typed_checkpoint():
-    checkpoint = read_checkpoint(SHIPPED_CHECKPOINT)  # written in the format-1 layout
+def test_version_1_checkpoint_reads_as_a_typed_checkpoint():
+    checkpoint = read_checkpoint(SYNTH_V1_CHECKPOINT)  # written in the format-1 layout
     assert checkpoint.encoder == EncoderSpec(
         kind="cnn", input_size=128, embed_dim=64, depth=3, width=16
     )
@@ -78,7 +87,16 @@ def test_shipped_checkpoint_reads_as_a_typed_checkpoint():
     )
     assert checkpoint.resume is None and "train_config" not in checkpoint.metadata
     assert checkpoint.metadata["global_steps"] == 465
-    assert load_model(SHIPPED_CHECKPOINT).config == checkpoint.model
+    assert load_model(SYNTH_V1_CHECKPOINT).config == checkpoint.model
+
+
+def test_shipped_checkpoint_has_the_v1_architecture_and_the_documented_run():
+    checkpoint, v1 = read_checkpoint(SHIPPED_CHECKPOINT), read_checkpoint(SYNTH_V1_CHECKPOINT)
+    assert (checkpoint.model, checkpoint.encoder) == (v1.model, v1.encoder)
+    train = checkpoint.train
+    assert (train.stage1.epochs, train.stage2.epochs, train.seed) == (4, 3, 0)
+    assert (train.data_root, train.num_threads) == ("/tmp/surg/v2", 1)
+    assert checkpoint.resume is None and checkpoint.metadata["global_steps"] == 646
 
 
 def test_saved_checkpoint_round_trips(tmp_path):
