@@ -163,6 +163,24 @@ def test_diagnostics_of_the_fast_path_equal_the_constructor():
     assert ctrl._fast is not None and ctrl._fast.ticks == 2  # ticks 2 and 3 took it
 
 
+def test_fast_tick_follows_a_change_of_the_pinv_settings():
+    """A damping or limit mode changed on a running controller is used from the next tick
+    on (the packed data is rebuilt), as the checked path reads it every tick."""
+    problem = Problem.load("panda")
+    ctrl = LaparoscopeController.from_problem(problem, hierarchy="pinv")
+    q = problem.q0_configuration(ctrl.robot)
+    lam = ctrl.kinematics.lambda_at(q, ctrl.p_trocar).lam
+    for _ in range(3):
+        cmd = ctrl.step(q, lam)
+        q, lam = cmd.q_next, cmd.lam_next
+    ctrl.solver.damping = 0.05
+    ctrl.solver.limit_mode = "all"
+    ctrl.step(q, lam)  # checked (repacks)
+    ctrl.step(q, lam)  # fast again, with the new settings
+    assert ctrl._fast is not None and ctrl._fast.ticks == 1
+    assert ctrl._fast.damping == 0.05 and ctrl._fast.limit_mode == "all"
+
+
 def test_reference_objects_of_the_tick_equal_the_constructor():
     """`References._new` and `SmoothedState._new` (the tick's path) give the objects the
     frozen dataclass constructors give: same fields, equality, immutability."""

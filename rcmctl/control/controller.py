@@ -733,6 +733,14 @@ class LaparoscopeController:
         """The common tick (see `step`), or None (nothing changed) for the checked path."""
         s = self.safety
         F = f.F
+        sv = self.solver
+        if f.pinv and (  # the solver's settings as packed (a caller may change them)
+            sv.damping != f.damping  # type: ignore[union-attr]
+            or sv.threshold != f.threshold  # type: ignore[union-attr]
+            or sv.limit_mode != f.limit_mode  # type: ignore[union-attr]
+        ):
+            self._fast = None  # packed again at the next checked tick
+            return None
         if s._q_last is not f.q:  # the checked path measured last: its q is the jump's base
             f.q[:] = s._q_last
         coll = self.collision
@@ -990,8 +998,10 @@ class _FastTick:
             scale = np.arange(mG, dtype=np.int64)
         else:
             scale = np.asarray(sv.scale_rows(ls._out), dtype=np.int64)  # by kind: fixed
+        self.limit_mode = None
         if isinstance(sv, PinvSolver):
-            damping, threshold = sv.damping, sv.threshold
+            damping, threshold, self.limit_mode = sv.damping, sv.threshold, sv.limit_mode
+        self.damping, self.threshold = damping, threshold
         bound, sign, q_rows, kj, vmax, lam_min, lam_max, ki = ctrl._lim_consts
         rows = ctrl._J.shape[0]
         coll = ctrl.collision
