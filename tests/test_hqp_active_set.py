@@ -117,20 +117,39 @@ def test_duplicate_zero_and_degenerate_rows():
         np.testing.assert_allclose(x3, xr, atol=1e-7)
 
 
+def test_negative_h_starts_from_the_min_norm_point():
+    """Rows with h < 0 (the robot beyond a limit, e.g. inside a collision margin): x = 0
+    is infeasible, the start is the minimum-norm point on those rows (`min_norm_start`),
+    and the optimum matches the tight ProxQP reference."""
+    rng = np.random.default_rng(7)
+    solved = 0
+    for _ in range(20):
+        J, v, G, h = _random_lsi(rng, m=20)
+        h[:2] = -0.01
+        x, st, _, _ = _level1(J, v, 1e-4, G, h)
+        xr, rst = _proxqp_ref(J, v, 1e-4, G, h)
+        if rst != proxqp.PROXQP_SOLVED:
+            continue
+        assert st == AS.SOLVED
+        solved += 1
+        assert np.all(G @ x <= h + 1e-12)
+        np.testing.assert_allclose(x, xr, atol=1e-7)
+    assert solved > 10
+
+
 def test_no_feasible_start_and_the_cap():
-    """A negative h (the robot beyond a limit) and no feasible given start: NO_START; a
-    feasible given start is used; the iteration cap reports MAX_ITER."""
+    """Conflicting rows (x_0 >= 0.2 and x_0 <= 0.1) or a zero row with h < 0: no start
+    (NO_START; a given start that breaks a row is not used); the iteration cap reports
+    MAX_ITER."""
     rng = np.random.default_rng(7)
     J, v, G, h = _random_lsi(rng, m=20)
-    h[0] = -0.01
+    G[0], h[0] = 0.0, -0.01
     _, st, _, _ = _level1(J, v, 1e-9, G, h)
     assert st == AS.NO_START
-    _, st, _, _ = _level1(J, v, 1e-9, G, h, start=np.full(8, 1e3))  # breaks rows
+    G2 = np.vstack([G[1:], np.eye(8)[:1], -np.eye(8)[:1]])
+    h2 = np.concatenate([h[1:], [0.1, -0.2]])
+    _, st, _, _ = _level1(J, v, 1e-9, G2, h2, start=np.full(8, 1e3))
     assert st == AS.NO_START
-    start = -0.05 * G[0] / (G[0] @ G[0])  # meets row 0 (G_0 start = -0.05 <= -0.01)
-    if np.all(G @ start <= h):
-        x, st, _, _ = _level1(J, v, 1e-9, G, h, start=start)
-        assert st == AS.SOLVED and np.all(G @ x <= h + 1e-12)
     J, v, G, h = _random_lsi(rng, m=20, scale=10.0)
     _, st, it, _ = _level1(J, v, 1e-9, G, h, max_iter=1)
     assert st == AS.MAX_ITER and it == 1
@@ -148,7 +167,7 @@ def _velocity_rows(n, lo, hi, h_lo=None):
 def test_hqp_without_a_feasible_start_falls_back_to_proxqp():
     """Conflicting limits (x_0 >= 0.2 and x_0 <= 0.1: no feasible point, no start) go to
     ProxQP's closest-feasible solve, as without the active-set solver; a tick whose h is
-    negative on one row but feasible from the last level-1 optimum stays exact."""
+    negative on one row but feasible stays exact."""
     rng = np.random.default_rng(11)
     n = 8
     J1, v1 = rng.normal(size=(6, n)), rng.normal(size=6)
@@ -161,14 +180,12 @@ def test_hqp_without_a_feasible_start_falls_back_to_proxqp():
     assert len(new._qps) == 1  # ProxQP ran
     assert a.status == b.status and a.status[0] != "solved"
     np.testing.assert_allclose(a.xi_dot, b.xi_dot, atol=1e-12)
-    # feasible limits with a negative h: x_0 >= 0.05 (0 breaks it); the first tick has no
-    # start (ProxQP), the next starts from its optimum (the active-set solver)
+    # feasible limits with a negative h: x_0 >= 0.05 (0 breaks it): the active-set solver
+    # starts from the min-norm point on that row
     h_lo[0] = -0.05
     rows = _velocity_rows(n, -0.1, 0.1, h_lo)
     p = HierarchyProblem((J1,), (v1,), rows, n)
     s = HqpSolver()
-    s._x1 = np.zeros(n)
-    s._x1[0] = 0.07  # feasible start
     sol = s.solve_problem(p)
     assert s._qps == [] and sol.status == ("solved",)
     ref = HqpSolver(active_set=False, eps_abs=1e-12, max_iter=2000).solve_problem(p)

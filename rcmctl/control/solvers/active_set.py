@@ -55,6 +55,7 @@ PARALLEL_RTOL = 1e-10  # a step p is blocked by row i only if G_i p > this * |G_
 MU_RTOL = 1e-12  # a working row leaves when its unit-row multiplier < -this (1 + |A^T b|)
 FEAS_RTOL = 1e-9  # a result must meet G x <= h + this (1 + |h|)
 PIVOT_RTOL = 1e-13  # a working set whose QR pivot is below this * |G_i| is singular
+PHASE1_REG = 1e-6  # the weight of ||x||^2 in `min_norm_start`'s phase-1 problem
 
 
 @njit
@@ -306,10 +307,69 @@ def lsi(A, b, G, h, x, max_iter, W):
 
 
 @njit
+def _meets_all(G, h, x):
+    for i in range(h.shape[0]):
+        s = 0.0
+        for c in range(G.shape[1]):
+            s += G[i, c] * x[c]
+        if not s <= h[i]:
+            return False
+    return True
+
+
+@njit
+def min_norm_start(G, h, x, max_iter):
+    """A feasible start when some h_i < 0 (the robot beyond a limit, e.g. inside a
+    collision margin), by the phase-1 problem on (x, t) solved with `lsi` itself:
+
+        min  PHASE1_REG ||x||^2 + (t + 1)^2   s.t.  G x - t <= h,  -t <= 0
+
+    started from the feasible (0, max(0, -min h)). When G x <= h has a solution the
+    optimum has t = 0 (the objective still falls at t = 0), and x is the feasible point
+    of least norm. Returns False when t stays above FEAS_RTOL (the limits conflict) or
+    the phase-1 solve does not finish."""
+    m, n = G.shape
+    Ga = np.zeros((m + 1, n + 1))
+    ha = np.zeros(m + 1)
+    t0 = 0.0
+    for i in range(m):
+        for c in range(n):
+            Ga[i, c] = G[i, c]
+        Ga[i, n] = -1.0
+        ha[i] = h[i]
+        if -h[i] > t0:
+            t0 = -h[i]
+    Ga[m, n] = -1.0
+    A = np.zeros((n + 1, n + 1))
+    b = np.zeros(n + 1)
+    r = math.sqrt(PHASE1_REG)
+    for c in range(n):
+        A[c, c] = r
+    A[n, n] = 1.0
+    b[n] = -1.0
+    z = np.zeros(n + 1)
+    z[n] = t0
+    Wa = np.empty(n + 1, dtype=np.int64)
+    st, _, _ = lsi(A, b, Ga, ha, z, max_iter, Wa)
+    if st != SOLVED or not abs(z[n]) <= FEAS_RTOL:
+        return False
+    for c in range(n):
+        x[c] = z[c]
+    for i in range(m):
+        s = 0.0
+        for c in range(n):
+            s += G[i, c] * x[c]
+        if s - h[i] > FEAS_RTOL * (1.0 + abs(h[i])):
+            return False
+    return True
+
+
+@njit
 def level1(J, v, reg, G, h, x_start, use_start, max_iter, x, W):
     """The HQP's level 1, min c ||J x - v||^2 + reg ||x||^2 s.t. G x <= h (c = 1 / max(1,
     the largest squared row norm of J), `kernel.hqp_level1`'s scale), into x by `lsi`:
-    started from 0 when h >= 0, else from x_start (use_start) if it meets every row.
+    started from 0 when h >= 0, else from `min_norm_start`'s point, else from x_start
+    (use_start) if it meets every row.
     Returns (status, iterations, |W|); NO_START without a feasible start, INACCURATE if
     the result breaks a row by more than FEAS_RTOL (1 + |h|)."""
     mJ, n = J.shape
@@ -339,15 +399,9 @@ def level1(J, v, reg, G, h, x_start, use_start, max_iter, x, W):
     if zero_ok:
         for c in range(n):
             x[c] = 0.0
-    else:
-        if not use_start:
+    elif not min_norm_start(G, h, x, max_iter):
+        if not use_start or not _meets_all(G, h, x_start):
             return NO_START, 0, 0
-        for i in range(m):
-            s = 0.0
-            for c in range(n):
-                s += G[i, c] * x_start[c]
-            if not s <= h[i]:
-                return NO_START, 0, 0
         for c in range(n):
             x[c] = x_start[c]
     st, it, k = lsi(A, b, G, h, x, max_iter, W)
