@@ -171,8 +171,11 @@ class MotionSetpoint:
         return float(np.linalg.norm(np.diff(c, axis=0), axis=1).mean())
 
     def update(self, center_px: tuple[float, float], diagonal_px: float) -> float:
-        """Push c_t; returns d_set. The displacement mean is divided by d_img."""
-        self._centers.append(np.asarray(center_px, float))
+        """Push c_t; returns d_set. The displacement mean is divided by d_img. A centre
+        that is not finite is not pushed (it would make d_set NaN for the next K frames)."""
+        c = np.asarray(center_px, float)
+        if np.isfinite(c).all():
+            self._centers.append(c)
         m = self.motion() / diagonal_px
         gamma = float(np.clip((m - self.m_min) / (self.m_max - self.m_min + EPS), 0.0, 1.0))
         return (1.0 - gamma) * self.envelope.d_near + gamma * self.envelope.d_far
@@ -368,9 +371,13 @@ class TemporalDepthReference:
 
     @staticmethod
     def _tissue(shape: tuple[int, ...], box_px: Sequence[float]) -> np.ndarray:
-        """The picture outside the attention box (all of it if the box covers it)."""
+        """The picture outside the attention box (all of it if the box covers it, or if
+        the box is not finite: a tracker's NaN output must not stop the stream)."""
         mask = np.ones(shape[:2], bool)
-        x0, y0, x1, y1 = (round(float(v)) for v in box_px)
+        box = np.asarray(box_px, dtype=np.float64)
+        if box.shape != (4,) or not np.isfinite(box).all():
+            return mask
+        x0, y0, x1, y1 = (round(float(v)) for v in box)
         mask[max(0, y0) : max(0, y1), max(0, x0) : max(0, x1)] = False
         if mask.sum() < 16:
             mask[:] = True
@@ -521,4 +528,5 @@ class AttentionTargetPipeline:
                 ref.update(gray, local, depth_map, d_op)
             self.last_rho = ref.rho
             D = ref.rho - (1.0 + d_set - self.setpoint.envelope.d_near)
+        valid = valid and bool(np.isfinite(D))  # nothing non-finite reaches the controller
         return Target(x=x, y=y, D=float(D), valid=valid, stamp=float(stamp))

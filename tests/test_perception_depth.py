@@ -236,3 +236,57 @@ def test_pipeline_with_the_temporal_reference_reports_the_relative_distance_erro
     assert t.D == pytest.approx(pipe.last_rho - 1.0)  # < 0: nearer than the reference
     with pytest.raises(InvalidConfig, match="depth_reference"):
         AttentionTargetPipeline(tracker, _FarRight(), setpoint, depth_reference="window")
+
+
+class _NaNOnceTracker:
+    """A tracker whose second frame is all NaN (e.g. a numerically broken step)."""
+
+    input_size = 32
+
+    def __init__(self) -> None:
+        self.index = 0
+
+    def reset(self) -> None:
+        self.index = 0
+
+    def set_picture(self, picture: object) -> None:
+        pass
+
+    def step(self, frame: np.ndarray):
+        from perception.picture import PictureArea
+        from perception.tracker import AttentionOutput
+
+        h, w = frame.shape[:2]
+        bad = self.index == 1
+        nan = float("nan")
+        heat = np.full((8, 8), nan if bad else 0.5, np.float32)
+        out = AttentionOutput(
+            heatmap=heat,
+            center_px=(nan, nan) if bad else (w / 2, h / 2),
+            box_px=(nan,) * 4 if bad else (w / 4, h / 4, 3 * w / 4, 3 * h / 4),
+            score=nan if bad else 0.9,
+            frame_index=self.index,
+            picture=PictureArea.full(h, w),
+        )
+        self.index += 1
+        return out
+
+
+@pytest.mark.parametrize("reference", ["frame", "temporal"])
+def test_a_non_finite_tracker_output_is_invalid_and_does_not_poison_later_frames(reference):
+    """A NaN centre and box neither raise (the temporal reference's tissue mask) nor reach
+    the motion setpoint: the frame is invalid and the next valid frames have a finite D."""
+    import cv2
+
+    pipe = AttentionTargetPipeline(
+        _NaNOnceTracker(),
+        _Flat(),
+        MotionSetpoint(DepthEnvelope(0.2, 0.6)),
+        min_score=0.05,
+        depth_reference=reference,
+    )
+    frame = cv2.cvtColor(_textured(), cv2.COLOR_GRAY2BGR)
+    targets = [pipe.step(frame, stamp=k / 30) for k in range(4)]
+    assert [t.valid for t in targets] == [True, False, True, True]
+    for t in (targets[0], *targets[2:]):
+        assert np.isfinite([t.x, t.y, t.D]).all()
