@@ -229,14 +229,28 @@ def _generate(args: argparse.Namespace, flags: list[ConfigFlag]) -> None:
     from perception.data.synthetic import write_split
 
     cfg = SyntheticConfig.from_dict(apply_flags({}, args, flags))
+    for flag, n in (
+        ("--train-videos", args.train_videos),
+        ("--val-videos", args.val_videos),
+        ("--unseen-videos", args.unseen_videos),
+    ):
+        if n < 0:
+            raise InvalidConfig(flag, n, "a number of videos >= 0")
     if args.examples:
         from perception.data.examples import write_examples
 
-        for path in write_examples(args.examples, cfg):
-            print(path)
+        _check_out_dir("--examples", args.examples)
+        try:
+            for path in write_examples(args.examples, cfg):
+                print(path)
+        except OSError as exc:
+            raise InvalidConfig(
+                "--examples", args.examples, f"a writable directory ({exc})"
+            ) from exc
         return
     if not args.out:
         raise InvalidConfig("--out", "", "a data set root (or --examples DIR)")
+    _check_out_dir("--out", args.out)
     if args.unseen_videos > 0 and args.generator_version != 2:
         raise InvalidConfig(
             "--unseen-videos",
@@ -250,8 +264,19 @@ def _generate(args: argparse.Namespace, flags: list[ConfigFlag]) -> None:
     )
     for split, n, variant in splits:
         if n > 0:
-            names = write_split(args.out, split, n, args.seed, cfg, args.generator_version, variant)
+            try:
+                names = write_split(
+                    args.out, split, n, args.seed, cfg, args.generator_version, variant
+                )
+            except OSError as exc:
+                raise InvalidConfig("--out", args.out, f"a writable directory ({exc})") from exc
             print(f"{split}: {len(names)} videos -> {Path(args.out) / 'images' / split}")
+
+
+def _check_out_dir(flag: str, path: str) -> None:
+    """An output root that exists must be a directory (exit 2 naming it, no traceback)."""
+    if Path(path).exists() and not Path(path).is_dir():
+        raise InvalidConfig(flag, path, "a directory (this is an existing file)")
 
 
 def _evaluate(args: argparse.Namespace) -> None:

@@ -364,3 +364,23 @@ def test_examples_cover_every_factor(tmp_path):
     for p, (_, picks) in zip(paths, EXAMPLES.values(), strict=True):
         img = cv2.imread(str(p))
         assert img.shape[0] == 48 and img.shape[1] == 64 * len(picks) + 4 * (len(picks) - 1)
+
+
+def test_generate_bad_outputs_and_counts_exit_2_without_a_traceback(tmp_path, capsys):
+    from perception.cli import main
+
+    a_file = tmp_path / "a_file"
+    a_file.write_text("not a directory")
+    small = ["--width", "64", "--height", "48", "--frames-min", "5", "--frames-max", "5"]
+    assert main(["generate", "--examples", str(a_file)]) == 2
+    assert "'--examples'" in capsys.readouterr().err
+    assert main(["generate", "--examples", str(a_file / "sub")]) == 2
+    assert main(["generate", "--out", str(a_file), "--val-videos", "0", *small]) == 2
+    assert "existing file" in capsys.readouterr().err
+    out = ["--out", str(a_file / "sub"), "--train-videos", "1", "--val-videos", "0", *small]
+    assert main(["generate", *out]) == 2
+    assert "Not a directory" in capsys.readouterr().err
+    for flag in ("--train-videos", "--val-videos", "--unseen-videos"):
+        assert main(["generate", "--out", str(tmp_path / "d"), flag, "-1", *small]) == 2
+        assert f"'{flag}' = -1" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
