@@ -70,6 +70,32 @@ def test_perceive_with_a_depth_model_reports_D(video, tmp_path: Path, tiny_depth
     assert Target.from_perception(lines[0]).depth_error == lines[0]["D"]
 
 
+def test_perceive_depth_reference_temporal(
+    video, tmp_path: Path, tiny_depth_anything, capsys
+) -> None:
+    """--depth-reference temporal: D = rho - rho_set against the first frame (0 there: the
+    reference distance, no motion yet), not the per-frame d_op - d_set of the default."""
+    argv = ["perceive", "--video", str(video[0]), "--max-frames", "4"]
+    argv += ["--depth-weights", str(tiny_depth_anything), "--min-score", "0"]
+    runs = {}
+    for ref in ("frame", "temporal"):
+        out = tmp_path / f"{ref}.jsonl"
+        assert main([*argv, "--out", str(out), "--depth-reference", ref]) == 0
+        assert f"with depth (reference {ref})" in capsys.readouterr().out
+        runs[ref] = [json.loads(x) for x in out.read_text().splitlines()]
+    frame, temporal = runs["frame"], runs["temporal"]
+    assert all(isinstance(x["D"], float) and np.isfinite(x["D"]) for x in temporal)
+    assert temporal[0]["D"] == 0.0 and frame[0]["D"] != 0.0
+    assert [x["x"] for x in temporal] == [x["x"] for x in frame]  # the same tracker
+    default = tmp_path / "default.jsonl"
+    assert main([*argv, "--out", str(default)]) == 0  # the default stays the paper's D
+    assert [json.loads(x)["D"] for x in default.read_text().splitlines()] == [x["D"] for x in frame]
+    capsys.readouterr()
+    bad = ["perceive", "--video", str(video[0]), "--out", str(tmp_path / "b.jsonl")]
+    assert main([*bad, "--depth-reference", "temporal"]) == EXIT_BAD_INPUT
+    assert "--depth-reference temporal needs --depth-weights" in capsys.readouterr().err
+
+
 def test_bad_inputs_exit_2(tmp_path: Path, capsys) -> None:
     out = str(tmp_path / "t.jsonl")
     assert main(["perceive", "--video", str(tmp_path / "none.mp4"), "--out", out]) == EXIT_BAD_INPUT

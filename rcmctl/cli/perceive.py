@@ -84,6 +84,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="local Depth Anything directory (config.json + weights); without it D is null",
     )
+    p.add_argument(
+        "--depth-reference",
+        choices=("frame", "temporal"),
+        default=None,
+        help="with --depth-weights, how D is measured: frame (default: the paper's "
+        "D = d_op - d_set, each depth map normalised on its own) or temporal (D = rho - "
+        "rho_set, rho the operative distance relative to the first frame's, from the "
+        "looming of the attended surface; perception.depth.TemporalDepthReference)",
+    )
     p.add_argument("--out", type=Path, required=True, help="targets, one JSON object per line")
     p.add_argument("--annotate", type=Path, default=None, help="write an annotated MP4 here")
     p.add_argument(
@@ -134,6 +143,11 @@ def _check_args(args: argparse.Namespace) -> None:
             raise InvalidValue(f"{flag} must be a number in [0, 1], got {v}")
     if not args.d_near < args.d_far:
         raise InvalidValue(f"--d-near ({args.d_near}) must be below --d-far ({args.d_far})")
+    if args.depth_reference is not None and args.depth_weights is None:
+        raise InvalidValue(
+            f"--depth-reference {args.depth_reference} needs --depth-weights (without a depth "
+            "model D is null)"
+        )
     if args.model == "classical" and args.checkpoint is not None:
         raise InvalidValue(
             f"--checkpoint {str(args.checkpoint)!r} is a SurgLAT checkpoint; --model classical "
@@ -224,6 +238,7 @@ def run(args: argparse.Namespace) -> int:
                 DepthAnythingEstimator(args.depth_weights),
                 MotionSetpoint(DepthEnvelope(args.d_near, args.d_far)),
                 min_score=args.min_score,
+                depth_reference=args.depth_reference or "frame",
             )
     except PerceptionError as exc:
         raise InvalidValue(str(exc)) from exc
@@ -313,8 +328,13 @@ def run(args: argparse.Namespace) -> int:
     ms = 1e3 * np.asarray(times)
     summary = (
         f"perceive: {index} frames at {fps:g} fps from {args.video}; model {args.model}; "
-        f"{n_valid} valid targets; {'with' if pipeline is not None else 'without'} depth; "
-        f"picture {_describe_picture(args.picture, out.picture)}"
+        f"{n_valid} valid targets; "
+        + (
+            f"with depth (reference {pipeline.depth_reference}); "
+            if pipeline is not None
+            else "without depth; "
+        )
+        + f"picture {_describe_picture(args.picture, out.picture)}"
         + (f", {n_restarts} restarts (cuts, new picture area)" if n_restarts else "")
         + f"; per frame median {np.median(ms):.1f} ms, worst {np.max(ms):.1f} ms"
     )
