@@ -104,6 +104,7 @@ class HqpSolver(Solver):
         self.max_iter = int(max_iter)
         self.active_set = bool(active_set)
         self._x1: Vec | None = None  # the last level-1 optimum (the active set's 2nd start)
+        self._warm = False  # the active-set functions compiled / loaded for this process
         self._qps: list = []
         self._dims: list[tuple[int, int, int, bool] | None] = []
         self._split_kinds: tuple[LimitKind, ...] | None = None
@@ -249,6 +250,28 @@ class HqpSolver(Solver):
             return np.zeros(n), f"{st}:previous_level_kept"
         return x, st
 
+    def _warm_up(self, J: Vec, v: Vec, lev: NDArray[np.int64], G: Vec, h: Vec) -> None:
+        """Run the active-set functions once on this tick's arrays (results discarded), so
+        that numba compiles them, or loads them from its cache (0.7 s), at the first tick,
+        the one docs/embedding.md says to take before a real-time loop, and not at the
+        first tick on which a limit binds."""
+        n = J.shape[1]
+        L = lev.shape[0] - 1
+        x = np.zeros(n)
+        active_set.cascade(
+            J, v, lev, G, h, self.regularization, GRAM_RANK_RTOL, _ROW_RTOL2, 1e-12, 1e-6, x,
+            False, self.ACTIVE_SET_MAX_ITER, np.empty(n), np.empty(n), np.empty(L),
+            np.empty(h.shape[0], dtype=np.int64),
+        )  # fmt: skip
+        J0 = np.ascontiguousarray(J[lev[0] : lev[1]], dtype=float)
+        v0 = np.ascontiguousarray(v[lev[0] : lev[1]], dtype=float)
+        active_set.level1(
+            J0, v0, self.regularization, np.ascontiguousarray(G, dtype=float),
+            np.ascontiguousarray(h, dtype=float), x, False, self.ACTIVE_SET_MAX_ITER,
+            np.empty(n), np.empty(n, dtype=np.int64),
+        )  # fmt: skip
+        self._warm = True
+
     def _level1_active_set(self, J: Vec, v: Vec, rows: LimitRows, n: int) -> tuple[Vec, bool]:
         """Level 1 by the exact active-set solver (`active_set.level1`: from x = 0 when
         every h >= 0, else from the last level-1 optimum if it meets the limits); False
@@ -344,6 +367,8 @@ class HqpSolver(Solver):
         ok, nact = kernel.hqp_free(
             J, v, lev, G, h, self.regularization, GRAM_RANK_RTOL, 1e-6, xi, res, active
         )
+        if self.active_set and not self._warm:
+            self._warm_up(J, v, lev, G, h)
         if not ok and self.active_set:
             # a limit binds: the cascade with level 1's exact active-set QP, one call
             # (falls through to the general cascade below if it cannot finish)
