@@ -17,14 +17,15 @@ import cv2
 import numpy as np
 
 from perception.checkpoint import SHIPPED_CHECKPOINT, load_model
-from perception.data.synthetic import SyntheticConfig, render_video
+from perception.data.synthetic import SyntheticConfig, render
 from perception.tracker import SurgLATTracker
 from rcmctl import Target
 
 
 def write_synthetic_video(path: Path, frames: int, seed: int = 7) -> np.ndarray:
-    """A synthetic video; returns the ground-truth attention centres (T, 2) [px]."""
-    video = render_video(seed, SyntheticConfig(frames_min=frames, frames_max=frames))
+    """A synthetic video of the generator the shipped checkpoint was trained on (version 2);
+    returns the ground-truth attention centres (T, 2) [px]."""
+    video = render(seed, SyntheticConfig(frames_min=frames, frames_max=frames), version=2)
     h, w = video.frames.shape[1:3]
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 25.0, (w, h))
     for frame in video.frames:
