@@ -342,6 +342,10 @@ class TemporalDepthReference:
             raise InvalidConfig("min_correlation", min_correlation, "in (0, 1)")
         if not near_band > 0:
             raise InvalidConfig("near_band", near_band, "> 0")
+        if not (isinstance(iterations, int) and iterations >= 1):
+            raise InvalidConfig("iterations", iterations, "an integer >= 1")
+        if not (isinstance(work_size, int) and work_size >= 32):
+            raise InvalidConfig("work_size", work_size, "an integer >= 32 [px]")
         self.patch_fraction = float(patch_fraction)
         self.min_correlation = float(min_correlation)
         self.near_band = float(near_band)

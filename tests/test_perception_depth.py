@@ -202,6 +202,11 @@ def test_temporal_reference_rejects_bad_options():
         TemporalDepthReference(patch_fraction=2.0)
     with pytest.raises(InvalidConfig, match="min_correlation"):
         TemporalDepthReference(min_correlation=1.5)
+    # a 0 px working size or no ECC iteration would silently hold rho at 1 for ever
+    with pytest.raises(InvalidConfig, match="work_size"):
+        TemporalDepthReference(work_size=0)
+    with pytest.raises(InvalidConfig, match="iterations"):
+        TemporalDepthReference(iterations=0)
 
 
 class _Flat:
