@@ -66,9 +66,9 @@ def _add_generate(sub: argparse._SubParsersAction) -> list[ConfigFlag]:
         "--generator-version",
         type=int,
         choices=GENERATOR_VERSIONS,
-        default=GENERATOR_VERSIONS[-1],
+        default=None,
         help="1: the generator of the earlier tables (reproduced bit for bit); 2: robotic-"
-        "surgery appearance factors (default: %(default)s)",
+        f"surgery appearance factors (default: {GENERATOR_VERSIONS[-1]})",
     )
     p.add_argument(
         "--examples",
@@ -239,6 +239,12 @@ def _generate(args: argparse.Namespace, flags: list[ConfigFlag]) -> None:
     if args.examples:
         from perception.data.examples import write_examples
 
+        if args.out or args.generator_version not in (None, 2):
+            what = "--out" if args.out else f"--generator-version {args.generator_version}"
+            raise InvalidConfig(
+                "--examples", args.examples, f"without {what} (the examples are of version 2)"
+            )
+
         _check_out_dir("--examples", args.examples)
         try:
             for path in write_examples(args.examples, cfg):
@@ -251,6 +257,8 @@ def _generate(args: argparse.Namespace, flags: list[ConfigFlag]) -> None:
     if not args.out:
         raise InvalidConfig("--out", "", "a data set root (or --examples DIR)")
     _check_out_dir("--out", args.out)
+    if args.generator_version is None:
+        args.generator_version = GENERATOR_VERSIONS[-1]
     if args.unseen_videos > 0 and args.generator_version != 2:
         raise InvalidConfig(
             "--unseen-videos",

@@ -384,3 +384,8 @@ def test_generate_bad_outputs_and_counts_exit_2_without_a_traceback(tmp_path, ca
         assert main(["generate", "--out", str(tmp_path / "d"), flag, "-1", *small]) == 2
         assert f"'{flag}' = -1" in capsys.readouterr().err
     assert not (tmp_path / "d").exists()
+    # --examples writes version-2 pictures, not a data set: --out or version 1 make no sense
+    for extra in (["--out", str(tmp_path / "d")], ["--generator-version", "1"]):
+        assert main(["generate", "--examples", str(tmp_path / "ex"), *extra]) == 2
+        assert "'--examples'" in capsys.readouterr().err
+    assert not (tmp_path / "ex").exists() and not (tmp_path / "d").exists()
