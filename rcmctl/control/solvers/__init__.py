@@ -1,7 +1,8 @@
 """Prioritised velocity solvers, one interface: `solver.solve(levels, limits, state)`.
 
 - `PinvSolver` (pinv.py): the paper's damped pseudo-inverse null-space projection.
-- `HqpSolver` (hqp.py): strict lexicographic QP cascade (ProxQP), every limit hard.
+- `HqpSolver` (hqp.py): strict lexicographic QP cascade (exact active-set level 1,
+  `active_set.py`; ProxQP as its fallback), every limit hard.
 """
 
 from rcmctl.control.solvers.base import HierarchyProblem, Solution, Solver, build

@@ -1,4 +1,5 @@
-"""Strict lexicographic hierarchical QP (ProxQP level 1, exact null-space QPs below)."""
+"""Strict lexicographic hierarchical QP (exact active-set level 1, exact null-space QPs below;
+ProxQP as the fallback)."""
 
 from __future__ import annotations
 
@@ -35,7 +36,10 @@ class HqpSolver(Solver):
     """Strict lexicographic hierarchical QP, all limits hard at every level.
 
     Level 1 solves (in closed form, x = J_1^T (J_1 J_1^T + (reg / c_1) I)^-1 v_1, when
-    that unconstrained minimiser meets every limit, which makes it the optimum; else with
+    that unconstrained minimiser meets every limit, which makes it the optimum; else
+    exactly by the primal active-set solver of `active_set` (from x = 0, or from the
+    least-norm feasible point when a row has h < 0); only if that has no feasible start
+    (conflicting limits), reaches its cap (`ACTIVE_SET_MAX_ITER`) or is singular, with
     ProxQP dense, warm-started from its previous solve)
 
         min_x  c_1 ||J_1 x - v_1||^2 + reg ||x||^2,   c_k = 1 / max(1, max_i ||J_k,i||^2)
@@ -71,7 +75,10 @@ class HqpSolver(Solver):
     above is kept and the level binds nothing below); an unconverged ProxQP level whose
     point breaks a limit more than the higher level's point keeps that point
     ("<status>:previous_level_kept").
-    `max_iter` (ProxQP's outer and inner iterations, 30) bounds the time of level 1.
+    When a limit binds and the reduced levels have at most 2 free variables, the whole
+    cascade is one compiled call (`active_set.cascade`, the same arithmetic as the Python
+    levels below; `active_set=False` restores the ProxQP level 1 of earlier versions).
+    `max_iter` (ProxQP's outer and inner iterations, 30) bounds the time of its solves.
     Each level's objective is scaled by c_k so that the absolute tolerance means the same
     at every level (the weighted RCM rows would otherwise make the dual residual stall).
 
