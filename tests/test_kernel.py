@@ -257,6 +257,53 @@ def test_fast_tick_is_lockstep_with_the_checked_path(name, hierarchy, monkeypatc
         assert x[1:] == y[1:]
 
 
+@pytest.mark.parametrize("hierarchy", ["pinv", "hqp"])
+def test_fast_tick_with_an_obstacle_just_outside_influence_equals_the_checked_path(
+    hierarchy, monkeypatch
+):
+    """A box 3 mm beyond d_influence of the arm at the start: its pairs are within the
+    broad phase's margin, so the cached reuse test alone sends the ticks to the checked
+    path; the kernel's broad phase and box face-plane bound
+    (`CollisionChecker.no_narrow_phase`) keep them on the common tick, with the checked
+    path's commands bit for bit, active rows and diagnostics. (A round obstacle that
+    near needs Coal's narrow phase: the checked path.)"""
+    from rcmctl.control.controller import ControllerConfig
+    from rcmctl.control.limits.collision import CollisionChecker
+    from rcmctl.problem import Obstacle
+
+    base = Problem.load("panda")
+    kin = base.kinematics()
+    cfg = ControllerConfig(velocity_scale=0.1)
+    q0 = base.q0_configuration(kin.robot)
+    probe = Obstacle("shelf", "box", (0.3, 0.3, 0.04), (0.3, 0.35, 0.5), (0.0, 0.0, 0.3))
+    near = CollisionChecker(kin.robot, (probe,)).distances(
+        ControlState(kin, q0, 0.7), all_pairs=True
+    )[0]
+    shift = (near.distance - (cfg.d_influence + 0.003)) * near.normal  # toward the arm
+    ball = dataclasses.replace(probe, position=tuple(np.add(probe.position, shift)))
+    problem = dataclasses.replace(base, obstacles=(*base.obstacles, ball))
+    fast = LaparoscopeController.from_problem(problem, hierarchy=hierarchy, config=cfg)
+    checker = fast.collision.checker
+    decided = {True: 0, False: 0}
+    no_narrow_phase = checker.no_narrow_phase
+
+    def counting(*args):
+        out = no_narrow_phase(*args)
+        decided[out] += 1
+        return out
+
+    monkeypatch.setattr(checker, "no_narrow_phase", counting)
+    a = _closed_loop(fast, problem, 400, faults=False)
+    checked = LaparoscopeController.from_problem(problem, hierarchy=hierarchy, config=cfg)
+    monkeypatch.setattr(checked, "_make_fast", lambda: None)
+    b = _closed_loop(checked, problem, 400, faults=False)
+    assert decided[True] > 20  # ticks the kernel's broad phase kept on the common tick
+    assert fast._fast.ticks >= decided[True]  # (the arm comes within d_influence later)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x[0], y[0])
+        assert x[1:] == y[1:]
+
+
 _LOOP = """
 import json, math, sys
 import numpy as np

@@ -305,3 +305,71 @@ def test_narrow_phase_is_skipped_only_when_no_pair_can_be_within_influence(panda
         empty += not full
     assert 100 < empty < ticks - 100  # far ticks and ticks with pairs within influence
     assert bounds_calls < ticks  # and the far ticks were decided without any bound
+
+
+@pytest.mark.parametrize("max_candidates", [None, 2, 16])
+def test_kernel_broad_phase_decides_as_the_coal_path(panda, monkeypatch, max_candidates):
+    """`CollisionChecker.no_narrow_phase` (`kernel.collision_idle`: broad phase, reuse
+    test, sphere prefilter, box face planes in one kernel call) says True exactly when
+    `distances` calls Coal for no pair, on a random walk near a box, a tilted box, a
+    sphere, a capsule and a cylinder; then it stores the broad phase `distances` stores."""
+    import coal
+
+    problem, kin = panda
+    s = 0.15  # [m] away from q0's arm: about half the ticks have no pair for Coal
+    obstacles = (
+        *problem.obstacles,
+        Obstacle("slab", "box", (0.6, 0.6, 0.05), (0.45 + s, 0.0, 0.25), (0.1, 0.2, 0.0)),
+        Obstacle("tilted", "box", (0.3, 0.2, 0.1), (0.5 + s, -0.2 - s, 0.5), (0.3, -0.2, 0.5)),
+        Obstacle("ball", "sphere", (0.05,), (0.45 + s, 0.15 + s, 0.45)),
+        Obstacle("rod", "capsule", (0.03, 0.3), (0.3 + s, -0.35 - s, 0.6)),
+        Obstacle("bar", "cylinder", (0.03, 0.4), (0.3 + s, 0.25 + s, 0.6), (1.0, 0.0, 0.0)),
+    )
+    coal_path = CollisionChecker(kin.robot, obstacles, d_influence=0.02, broad_margin=0.05)
+    kernel_path = CollisionChecker(kin.robot, obstacles, d_influence=0.02, broad_margin=0.05)
+    calls = 0
+    distance = coal.distance
+
+    def counting(*args):
+        nonlocal calls
+        calls += 1
+        return distance(*args)
+
+    monkeypatch.setattr(coal, "distance", counting)
+    rng = np.random.default_rng(11)
+    q = problem.q0_configuration(kin.robot)
+    outcomes = {True: 0, False: 0}
+    beyond_reuse = 0  # idle ticks that the cached broad phase alone does not decide
+    q_last = np.empty(kin.robot.nq)
+    for i in range(600):
+        if i % 40 == 0:
+            v = 0.6 * rng.normal(size=kin.nv)  # [rad/s], 1 ms ticks: reuse and recompute
+        if i % 150 == 0:
+            q = kin.robot.integrate(q, 0.3 * rng.normal(size=kin.nv), 1.0)  # a jump
+        q = kin.robot.integrate(q, v, 1e-3)
+        q = np.clip(q, kin.robot.lower, kin.robot.upper)
+        state = ControlState(kin, q, 0.7)
+        if i == 0:
+            coal_path.distances(state, max_candidates=max_candidates)
+            kernel_path.distances(state, max_candidates=max_candidates)
+            continue
+        idle = kernel_path.no_narrow_phase(
+            state.model.JT, state.kb, state.q, max_candidates, q_last
+        )
+        cached = coal_path.idle(state)
+        calls = 0
+        ds = coal_path.distances(state, max_candidates=max_candidates)
+        beyond_reuse += idle and not cached
+        assert idle == (calls == 0), i
+        outcomes[idle] += 1
+        if idle:
+            assert ds == []
+            np.testing.assert_array_equal(q_last, state.q)
+        else:  # nothing stored: the Coal path's own call brings it up to date
+            kernel_path.distances(state, max_candidates=max_candidates)
+        np.testing.assert_array_equal(kernel_path._q_broad, coal_path._q_broad)
+        np.testing.assert_array_equal(kernel_path._near, coal_path._near)
+        np.testing.assert_array_equal(kernel_path._skip_margin, coal_path._skip_margin)
+        np.testing.assert_array_equal(kernel_path._near_margin, coal_path._near_margin)
+    assert outcomes[True] > 50 and outcomes[False] > 50, outcomes
+    assert beyond_reuse > 100

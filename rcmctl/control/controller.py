@@ -620,11 +620,13 @@ class LaparoscopeController:
         command; an RCM error above `rcm_stop` holds the measured state.
 
         The common tick (pinv without extra tasks or limits, no stop latched, no anchor
-        pending, every collision pair provably beyond d_influence) runs as two kernel
-        calls on data packed once (`_fast_step`: `kernel.admit_tick`, then
-        `kernel.pinv_fast`); any other tick, and any tick whose input the admission does
-        not pass as is, takes the checked path (`SafetyMonitor.check_input`, the limits'
-        objects, `_solve`), which decides what the tick does. Both compute the same
+        pending, no collision pair for Coal's narrow phase: every pair provably beyond
+        d_influence by the broad phase, its reuse test or the prefilters,
+        `CollisionChecker.no_narrow_phase`) runs as two kernel calls on data packed once
+        (`_fast_step`: `kernel.admit_tick`, then `kernel.pinv_fast`); any other tick, and
+        any tick whose input the admission does not pass as is, takes the checked path
+        (`SafetyMonitor.check_input`, the limits' objects, `_solve`), which decides what
+        the tick does. Both compute the same
         numbers with the same kernel functions.
         """
         t0 = time.perf_counter()
@@ -760,6 +762,10 @@ class LaparoscopeController:
                 q, lam, s._ticks_since, F, f.I, f.JT, f.FR, True, ch._q_broad, ch._levers,
                 ch._skip_margin, ch._near_margin,
             )  # fmt: skip
+            if code == kernel.A_NEAR and ch.no_narrow_phase(  # no pair for Coal either
+                f.JT, f.kb, q, 2 * coll.max_pairs, f.q
+            ):
+                code = kernel.A_OK  # (q copied into f.q, a recomputed broad phase stored)
         if code:
             return None
         # admitted: the monitor's record of the input (`check_input`'s, for rules 1-4)

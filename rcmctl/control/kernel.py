@@ -1378,6 +1378,119 @@ def sphere_lower_bounds(
 
 
 @njit
+def broad_update(lb, d_influence, broad_margin, near, skip_margin, near_margin):
+    """The collision broad phase from the lower bounds lb (n_geoms, n_obstacles;
+    `sphere_lower_bounds`) into near (the pairs within d_influence + broad_margin),
+    skip_margin and near_margin (per geometry, the smallest lb - d_influence of its skipped
+    and of its kept pairs, inf if none): `CollisionChecker._broad_phase`'s recompute."""
+    lim = d_influence + broad_margin
+    for g in range(lb.shape[0]):
+        skip = np.inf
+        keep = np.inf
+        for k in range(lb.shape[1]):
+            m = lb[g, k] - d_influence
+            near[g, k] = lb[g, k] <= lim
+            if near[g, k]:
+                if m < keep:
+                    keep = m
+            elif m < skip:
+                skip = m
+        skip_margin[g] = skip
+        near_margin[g] = keep
+
+
+@njit
+def collision_idle(
+    kb, JT, q, d_influence, broad_margin, max_candidates, geom_joint, center_joint, radii,
+    box_idx, box_R, box_p, box_half, rnd_idx, rnd_R, rnd_p, rnd_r, verts, vstart, box_of,
+    q_broad, levers, near, skip_margin, near_margin, dq, motion, q_last,
+):  # fmt: skip
+    """True when `CollisionChecker.distances(state, max_candidates=max_candidates)` (q the
+    state's configuration, kb its `fk` buffer) would make no Coal call: the broad phase
+    (`broad_motion`, else recomputed: `sphere_lower_bounds`, `broad_update`), the
+    geometries that moved as far as their kept pairs' margin, the sphere prefilter when
+    more than max_candidates pairs are kept (more than max_candidates pairs within
+    d_influence: False), and the box face-plane bound (`box_face_bounds`) leave no pair.
+    Then a recomputed broad phase is stored (q_broad, near, skip_margin, near_margin, as
+    the checker would) and q copied into q_last; otherwise nothing changes."""
+    nv = JT.shape[0]
+    ng, no = near.shape[0], near.shape[1]
+    reuse, _ = broad_motion(JT, q_broad, q, levers, skip_margin, near_margin, dq, motion)
+    if reuse:
+        nr, sm, nm = near, skip_margin, near_margin
+    else:
+        lb = np.empty((ng, no))
+        sphere_lower_bounds(
+            kb, nv, geom_joint, center_joint, radii, np.arange(ng), box_idx, box_R, box_p,
+            box_half, rnd_idx, rnd_R, rnd_p, rnd_r, lb,
+        )  # fmt: skip
+        nr = np.empty((ng, no), dtype=np.bool_)
+        sm = np.empty(ng)
+        nm = np.empty(ng)
+        broad_update(lb, d_influence, broad_margin, nr, sm, nm)
+        for g in range(ng):
+            motion[g] = 0.0
+    count = 0
+    nrows = 0
+    for g in range(ng):
+        if motion[g] >= nm[g]:
+            nrows += 1
+            for k in range(no):
+                if nr[g, k]:
+                    count += 1
+    if nrows:
+        rows = np.empty(nrows, dtype=np.int64)
+        t = 0
+        for g in range(ng):
+            if motion[g] >= nm[g]:
+                rows[t] = g
+                t += 1
+        sel = nr[rows]
+        if max_candidates < 0 or count > max_candidates:  # the sphere prefilter
+            lb2 = np.empty((nrows, no))
+            sphere_lower_bounds(
+                kb, nv, geom_joint, center_joint, radii, rows, box_idx, box_R, box_p,
+                box_half, rnd_idx, rnd_R, rnd_p, rnd_r, lb2,
+            )  # fmt: skip
+            now = 0
+            for t in range(nrows):
+                for k in range(no):
+                    sel[t, k] = lb2[t, k] <= d_influence
+                    if sel[t, k]:
+                        now += 1
+            if max_candidates >= 0 and now > max_candidates:
+                return False
+        one_g = np.empty(1, dtype=np.int64)
+        one_b = np.empty(1, dtype=np.int64)
+        face = np.empty(1)
+        for t in range(nrows):
+            for k in range(no):
+                if not sel[t, k]:
+                    continue
+                if box_of[k] < 0:
+                    return False  # a round obstacle's pair: Coal's
+                one_g[0] = rows[t]
+                one_b[0] = box_of[k]
+                box_face_bounds(
+                    kb, nv, geom_joint, verts, vstart, one_g, one_b, box_R, box_p, box_half,
+                    face,
+                )  # fmt: skip
+                if not (face[0] > d_influence):
+                    return False
+    if not reuse:
+        for i in range(q.shape[0]):
+            q_broad[i] = q[i]
+        for g in range(ng):
+            skip_margin[g] = sm[g]
+            near_margin[g] = nm[g]
+            for k in range(no):
+                near[g, k] = nr[g, k]
+    for i in range(q.shape[0]):
+        q_last[i] = q[i]
+    return True
+
+
+@njit
 def point_row(kb, JT, joint, p, nrm, out):
     """n^T J_p into out (nv,): J_p the world-aligned Jacobian of the point p fixed to joint
     `joint`'s body (revolute column z x (p - o_j), prismatic z; `fk`'s joint frames)."""
@@ -1407,41 +1520,40 @@ def point_row(kb, JT, joint, p, nrm, out):
 def box_face_bounds(
     kb, nv, geom_joint, verts, vstart, pair_g, pair_box, box_R, box_p, box_half, out
 ):
-    """Lower bounds of the distances between geometries and box obstacles from one face
-    plane each: for pair t (geometry pair_g[t], box pair_box[t]), the face whose plane the
-    geometry's first vertex is furthest outside of, and the smallest signed distance of
-    the geometry's vertices (verts[vstart[g]:vstart[g + 1]], in its parent joint's frame;
-    a convex geometry is the hull of its vertices) to that plane: every point of the
-    geometry is at least that far from the box."""
+    """Lower bounds of the distances between geometries and box obstacles from the box's
+    face planes: for pair t (geometry pair_g[t], box pair_box[t]), the largest over the six
+    faces of the smallest signed distance of the geometry's vertices
+    (verts[vstart[g]:vstart[g + 1]], in its parent joint's frame; a convex geometry is the
+    hull of its vertices) to the face's plane: every point of the geometry is at least
+    that far from the box (the box lies on the inner side of each plane)."""
     OM = J_START + 9 * nv
+    lo = np.empty(6)
     for t in range(pair_g.shape[0]):
         g = pair_g[t]
         b = pair_box[t]
         o = OM + 12 * geom_joint[g]
-        best_a = 0
-        best_s = 1.0
-        best = -np.inf
-        lb = np.inf
+        for f in range(6):
+            lo[f] = np.inf
         for i in range(vstart[g], vstart[g + 1]):
             w0 = kb[o + 9] + kb[o] * verts[i, 0] + kb[o + 1] * verts[i, 1] + kb[o + 2] * verts[i, 2]
             w1 = kb[o + 10] + kb[o + 3] * verts[i, 0] + kb[o + 4] * verts[i, 1]
             w1 += kb[o + 5] * verts[i, 2]
             w2 = kb[o + 11] + kb[o + 6] * verts[i, 0] + kb[o + 7] * verts[i, 1]
             w2 += kb[o + 8] * verts[i, 2]
-            if i == vstart[g]:  # choose the face from the first vertex
-                for a in range(3):
-                    loc = w0 * box_R[b, 0, a] + w1 * box_R[b, 1, a] + w2 * box_R[b, 2, a]
-                    loc -= box_p[b, a]
-                    for s in (1.0, -1.0):
-                        x = s * loc - box_half[b, a]
-                        if x > best:
-                            best, best_a, best_s = x, a, s
-            a = best_a
-            loc = w0 * box_R[b, 0, a] + w1 * box_R[b, 1, a] + w2 * box_R[b, 2, a] - box_p[b, a]
-            x = best_s * loc - box_half[b, a]
-            if x < lb:
-                lb = x
-        out[t] = lb
+            for a in range(3):
+                loc = w0 * box_R[b, 0, a] + w1 * box_R[b, 1, a] + w2 * box_R[b, 2, a]
+                loc -= box_p[b, a]
+                x = loc - box_half[b, a]
+                if x < lo[2 * a]:
+                    lo[2 * a] = x
+                x = -loc - box_half[b, a]
+                if x < lo[2 * a + 1]:
+                    lo[2 * a + 1] = x
+        best = lo[0]
+        for f in range(1, 6):
+            if lo[f] > best:
+                best = lo[f]
+        out[t] = best
 
 
 @njit

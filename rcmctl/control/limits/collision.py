@@ -255,6 +255,13 @@ class CollisionChecker:
         self._near_margin = np.full(len(self.geoms), -1.0)  # per geometry, kept pairs
         self._dq = np.empty(robot.nv)
         self._motion = np.empty(len(self.geoms))
+        self._q_scratch = np.empty(robot.nq)
+        # `kernel.collision_idle`'s constant arguments (`no_narrow_phase`)
+        self._idle_static = (
+            self._geom_joint, self._center_joint, self._geom_radii, self._box_idx,
+            self._box_R, self._box_p, self._box_half, self._rnd_idx, self._rnd_R, self._rnd_p,
+            self._rnd_r, self._verts, self._vstart, self._box_of,
+        )  # fmt: skip
         self._request = coal.DistanceRequest()
         self._result = coal.DistanceResult()
 
@@ -294,10 +301,13 @@ class CollisionChecker:
             if reuse:
                 return self._near, motion
         lb = self._lower_bounds(state, self._all_rows)
-        self._near = lb <= self.d_influence + self.broad_margin
-        margin = lb - self.d_influence
-        self._skip_margin = np.where(self._near, np.inf, margin).min(axis=1)
-        self._near_margin = np.where(self._near, margin, np.inf).min(axis=1)
+        self._near = np.empty(lb.shape, dtype=bool)
+        self._skip_margin = np.empty(len(self.geoms))
+        self._near_margin = np.empty(len(self.geoms))
+        kernel.broad_update(
+            lb, self.d_influence, self.broad_margin, self._near, self._skip_margin,
+            self._near_margin,
+        )  # fmt: skip
         self._q_broad = state.q.copy()
         return self._near, np.zeros(len(self.geoms))
 
@@ -312,6 +322,33 @@ class CollisionChecker:
             self._near_margin, self._dq, self._motion,
         )  # fmt: skip
         return reuse and not near
+
+    def no_narrow_phase(
+        self,
+        JT: Vec,
+        kb: Vec,
+        q: Vec,
+        max_candidates: int | None,
+        q_last: Vec | None = None,
+    ) -> bool:
+        """True when `distances(state, max_candidates=max_candidates)` at the state of
+        configuration q (kb its `ControlState.kb`, JT its model's joint table) would call
+        Coal for no pair, decided in one kernel call (`kernel.collision_idle`: the same
+        broad phase, reuse test, sphere prefilter and box face-plane bound); it then also
+        stores a recomputed broad phase, as `distances` would, and copies q into q_last
+        (the controller's common tick); otherwise nothing changes.
+        Needs a computed broad phase (after a first `distances`) and finite levers."""
+        if self._q_broad is None or not self._cache_ok or not self.geoms or not self.obstacles:
+            raise InvalidValue("no_narrow_phase needs a computed, reusable broad phase")
+        return bool(
+            kernel.collision_idle(
+                kb, JT, q, self.d_influence, self.broad_margin,
+                -1 if max_candidates is None else int(max_candidates), *self._idle_static,
+                self._q_broad, self._levers, self._near, self._skip_margin,
+                self._near_margin, self._dq, self._motion,
+                self._q_scratch if q_last is None else q_last,
+            )
+        )  # fmt: skip
 
     def distances(
         self, state: ControlState, all_pairs: bool = False, max_candidates: int | None = None
