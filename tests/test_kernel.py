@@ -448,3 +448,71 @@ def test_a_tick_with_a_user_task_keeps_the_builtin_rows():
     ref = ctrl.solver.solve_problem(build(levels, ctrl._limit_set, state))
     np.testing.assert_allclose(cmd.qdot, ref.xi_dot[:-1], atol=1e-12)
     assert len(levels[1]) == 2
+
+
+def test_preload_loads_cached_functions_before_their_first_call(tmp_path):
+    """A kernel function some earlier process compiled is loaded by `_jit.preload` (which
+    `LaparoscopeController` calls when it is built), not at its first call: a code path
+    first taken mid-loop (the checked tick, a rare branch) would otherwise stall that
+    tick for 20-40 ms while numba loads it."""
+    if not _jit.ENABLED:
+        pytest.skip("numba is not available")
+    mod = tmp_path / "kmod2.py"
+    mod.write_text(
+        textwrap.dedent(
+            """
+            from rcmctl.control._jit import njit
+
+            @njit
+            def g(x):
+                return x[0] + 1.0
+            """
+        )
+    )
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"), RCMCTL_NO_JIT="0")
+    head = "import sys, numpy as np; sys.path.insert(0, sys.argv[1]); import kmod2; "
+    from_rcmctl = "from rcmctl.control import _jit; "
+    subprocess.run(  # the first process compiles g into the cache
+        [sys.executable, "-c", head + "kmod2.g(np.zeros(2))", str(tmp_path)],
+        env=env, check=True,
+    )  # fmt: skip
+    probe = (
+        head + from_rcmctl + "before = len(kmod2.g.overloads); n = _jit.preload(); "
+        "print(before, len(kmod2.g.overloads), n, len(kmod2.g.stats.cache_hits), "
+        "_jit.preload())"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", probe, str(tmp_path)],
+        capture_output=True, text=True, env=env, check=True,
+    )  # fmt: skip
+    before, after, n, hits, again = map(int, res.stdout.split())
+    assert before == 0 and after == 1  # loaded without being called
+    assert n >= 1 and hits == 1  # from the cache, not compiled
+    assert again == 0  # once per process
+
+
+def test_controller_construction_preloads_the_checked_path():
+    """In a fresh process, building a controller loads every kernel function this user's
+    cache holds, e.g. the checked tick's `pair_row` (taken only when a collision pair
+    comes within d_influence), before any step."""
+    if not _jit.ENABLED:
+        pytest.skip("numba is not available")
+    code = (
+        "from rcmctl.problem import Problem, resolve_problem_path; "
+        "from rcmctl.control import LaparoscopeController, _jit, kernel; "
+        "p = Problem.load(resolve_problem_path('panda')); "
+        "before = len(kernel.pair_row.overloads); "
+        "c = LaparoscopeController.from_problem(p, hierarchy='pinv'); "
+        "cached = [d for d in _jit._DISPATCHERS if d._cache._cache_file._load_index()]; "
+        "print(before, len(cached), sum(1 for d in cached if not d.overloads), "
+        "bool(kernel.pair_row.overloads) or not kernel.pair_row._cache._cache_file._load_index())"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True,
+        env=dict(os.environ, RCMCTL_NO_JIT="0"),
+    )  # fmt: skip
+    before, n_cached, n_missing, pair_row_ready = res.stdout.split()
+    assert before == "0"  # importing the kernel loads nothing
+    assert int(n_cached) > 10  # the earlier tests of this module compiled the kernel
+    assert int(n_missing) == 0
+    assert pair_row_ready == "True"

@@ -53,11 +53,51 @@ ENABLED: bool = _numba is not None
 """Whether the kernel is compiled (numba present and RCMCTL_NO_JIT unset)."""
 
 
+_DISPATCHERS: list[Any] = []  # every compiled kernel function, for `preload`
+_n_preloaded = 0  # _DISPATCHERS[:_n_preloaded] were preloaded
+
+
 def njit(fn: F) -> F:
     """numba.njit(cache=True, error_model="numpy") of `fn`, or `fn` itself without numba."""
     if _numba is None:
         return fn
-    return _numba.njit(cache=True, error_model="numpy")(fn)  # type: ignore[no-any-return]
+    dispatcher = _numba.njit(cache=True, error_model="numpy")(fn)
+    _DISPATCHERS.append(dispatcher)
+    return dispatcher  # type: ignore[no-any-return]
+
+
+def preload() -> int:
+    """Load every kernel function the per-user cache holds, now, once per process.
+
+    numba loads (or compiles) a function at its first call, so a code path first taken
+    in the middle of a control loop (the checked tick when a collision pair first comes
+    within d_influence, a rare solver branch) would stall that tick by 20-40 ms while
+    its functions load. `LaparoscopeController` calls this when it is built (each kernel
+    module's functions once per process), so every function some earlier process
+    compiled is ready before the loop starts; only a function never compiled on this
+    machine (the first process after an install or an upgrade) still compiles at its
+    first call. Returns the number
+    of signatures loaded; a cache numba cannot read is skipped (the functions then load
+    lazily, as without this).
+    """
+    global _n_preloaded
+    if _numba is None:
+        return 0
+    todo, _n_preloaded = _DISPATCHERS[_n_preloaded:], len(_DISPATCHERS)
+    loaded = 0
+    for dispatcher in todo:
+        try:
+            # numba's cache index maps (signature, codegen magic, code hash) to a data file
+            index = dispatcher._cache._cache_file._load_index()
+            magic = dispatcher.targetctx.codegen().magic_tuple()
+            for key in index:
+                sig = key[0]
+                if key[1] == magic and sig not in dispatcher.overloads:
+                    dispatcher.compile(sig)  # a cache hit: loads, does not compile
+                    loaded += 1
+        except Exception:  # an unreadable cache entry only means a lazy load
+            continue
+    return loaded
 
 
 def python_function(fn: Callable[..., Any]) -> Callable[..., Any]:

@@ -39,7 +39,7 @@ if TYPE_CHECKING:
     from rcmctl.problem import Problem
 
 from rcmctl import _validate
-from rcmctl.control import kernel
+from rcmctl.control import _jit, kernel
 from rcmctl.control.alignment import AlignmentResult, RotationAligner
 from rcmctl.control.axial import AxialRegulator
 from rcmctl.control.command import Command, Diagnostics
@@ -352,6 +352,8 @@ class LaparoscopeController:
         }
         options = solver_options.get(hierarchy, {}) if isinstance(hierarchy, str) else {}
         self.solver: Solver = make_solver(hierarchy, **options)  # names a bad hierarchy
+        # every cached kernel function loaded now, not at the tick that first needs it
+        _jit.preload()
         self.hierarchy = hierarchy
         self.safety = SafetyMonitor(
             kinematics, self.p_trocar, cfg.rcm_stop, self.dt, cfg.jump_factor
