@@ -761,6 +761,19 @@ def damped_pinv(A, damping, thr, rtol, Ap, VVt, need_V):
 
 
 @njit
+def level_residuals(J, v, lev, L, n, xi, res):
+    """res[k] = ||J_k xi - v_k|| for the L levels stacked in rows lev[k]:lev[k + 1]."""
+    for k in range(L):
+        s2 = 0.0
+        for i in range(lev[k], lev[k + 1]):
+            s = -v[i]
+            for c in range(n):
+                s += J[i, c] * xi[c]
+            s2 += s * s
+        res[k] = math.sqrt(s2)
+
+
+@njit
 def pinv_solve(J, v, lev, G, h, scale_rows, damping, thr, rtol, tol, xi, res, scales, active):
     """`PinvSolver.solve_problem` on levels J[lev[k]:lev[k+1]], v (same rows) and limits
     G xi <= h.
@@ -866,14 +879,7 @@ def pinv_solve(J, v, lev, G, h, scale_rows, damping, thr, rtol, tol, xi, res, sc
         for r in range(mG):
             Gx[r] = 0.0
         flags = F_FAILED
-    for k in range(L):
-        s2 = 0.0
-        for i in range(lev[k], lev[k + 1]):
-            s = -v[i]
-            for c in range(n):
-                s += J[i, c] * xi[c]
-            s2 += s * s
-        res[k] = math.sqrt(s2)
+    level_residuals(J, v, lev, L, n, xi, res)
     nact = active_rows(G, h, Gx, tol, active)
     return nact, flags
 
@@ -1290,14 +1296,7 @@ def hqp_free(J, v, lev, G, h, reg, rtol, tol, xi, res, active):
             x[c] = x_free[c]
     for c in range(n):
         xi[c] = x[c]
-    for k in range(L):
-        s2 = 0.0
-        for i in range(lev[k], lev[k + 1]):
-            s = -v[i]
-            for c in range(n):
-                s += J[i, c] * xi[c]
-            s2 += s * s
-        res[k] = math.sqrt(s2)
+    level_residuals(J, v, lev, L, n, xi, res)
     Gx = np.empty(h.shape[0])
     for rr in range(h.shape[0]):
         s = 0.0

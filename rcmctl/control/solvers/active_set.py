@@ -509,14 +509,7 @@ def cascade(J, v, lev, G, h, reg, rtol, row_rtol2, qp2_tol, tol, x_start, use_st
             return 9, 0
     for c in range(n):
         xi[c] = x[c]
-    for k in range(L):
-        s2 = 0.0
-        for i in range(lev[k], lev[k + 1]):
-            s = -v[i]
-            for c in range(n):
-                s += J[i, c] * xi[c]
-            s2 += s * s
-        res[k] = math.sqrt(s2)
+    kernel.level_residuals(J, v, lev, L, n, xi, res)
     for i in range(m):
         s = 0.0
         for c in range(n):
