@@ -307,17 +307,6 @@ def lsi(A, b, G, h, x, max_iter, W):
 
 
 @njit
-def _meets_all(G, h, x):
-    for i in range(h.shape[0]):
-        s = 0.0
-        for c in range(G.shape[1]):
-            s += G[i, c] * x[c]
-        if not s <= h[i]:
-            return False
-    return True
-
-
-@njit
 def min_norm_start(G, h, x, max_iter):
     """A feasible start when some h_i < 0 (the robot beyond a limit, e.g. inside a
     collision margin), by the phase-1 problem on (x, t) solved with `lsi` itself:
@@ -400,7 +389,7 @@ def level1(J, v, reg, G, h, x_start, use_start, max_iter, x, W):
         for c in range(n):
             x[c] = 0.0
     elif not min_norm_start(G, h, x, max_iter):
-        if not use_start or not _meets_all(G, h, x_start):
+        if not use_start or not kernel._meets(G, h, x_start):
             return NO_START, 0, 0
         for c in range(n):
             x[c] = x_start[c]
