@@ -1191,6 +1191,18 @@ def null_basis(B, Z, use_Z, rtol, out):
 
 
 @njit
+def narrow_basis(B, Z, r, use_Z, rtol, work):
+    """Z[:, :r] <- an orthonormal basis of the null space of B within span(Z[:, :r]) (all
+    of R^n without use_Z), the step of the cascade from one level to the next; returns
+    the new r (`null_basis` into work, copied back)."""
+    r = null_basis(B, Z[:, :r], use_Z, rtol, work)
+    for i in range(Z.shape[0]):
+        for j in range(r):
+            Z[i, j] = work[i, j]
+    return r
+
+
+@njit
 def hqp_reduced(J, v, x, Z, reg, H, g, x_free):
     """A reduced level's QP data on x = x* + Z y (`HqpSolver._reduced_level`): H = c (J Z)^T
     (J Z) + reg I and g = -c (J Z)^T (v - J x*) + reg Z^T x* into H (r, r), g (r,), and
@@ -1272,11 +1284,8 @@ def hqp_free(J, v, lev, G, h, reg, rtol, tol, xi, res, active):
     a0, a1 = lev[0], lev[1]
     r = n
     for k in range(1, L):
-        r = null_basis(J[a0:a1], Z[:, :r], use_Z, rtol, Zn)
+        r = narrow_basis(J[a0:a1], Z, r, use_Z, rtol, Zn)
         use_Z = True
-        for i in range(n):
-            for j in range(r):
-                Z[i, j] = Zn[i, j]
         a0, a1 = lev[k], lev[k + 1]
         if r == 0:
             continue

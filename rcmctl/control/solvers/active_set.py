@@ -443,11 +443,8 @@ def cascade(J, v, lev, G, h, reg, rtol, row_rtol2, qp2_tol, tol, x_start, use_st
     r = n
     Gx = np.empty(m)
     for k in range(1, L):
-        r = kernel.null_basis(J[a0:a1], Z[:, :r], use_Z, rtol, Zn)
+        r = kernel.narrow_basis(J[a0:a1], Z, r, use_Z, rtol, Zn)
         use_Z = True
-        for i in range(n):
-            for j in range(r):
-                Z[i, j] = Zn[i, j]
         a0, a1 = lev[k], lev[k + 1]
         if r == 0:
             continue
