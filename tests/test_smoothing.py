@@ -95,3 +95,109 @@ def test_limits_broadcast_a_scalar_and_name_a_bad_shape_or_count():
             RuckigSmoother(dofs, 1e-3, 1.0, 1.0, 1.0)
     with pytest.raises(InvalidValue, match="dt"):
         RuckigSmoother(2, 0.0, 1.0, 1.0, 1.0)
+
+
+def test_state_kept_inside_ruckig_equals_writing_it_every_step():
+    """The smoother feeds its output back inside Ruckig (pass_to_input) and writes the state
+    from Python only after a reset or a fallback: bit for bit the same samples as a plain
+    Ruckig loop that writes the current state every step, through target changes, a
+    rejected input (fallback) and a reset with velocity."""
+    dt, n = 1e-3, 3
+    vmax, amax, jmax = np.array([1.0, 0.5, 2.0]), np.array([4.0, 3.0, 5.0]), 80.0
+    sm = RuckigSmoother(n, dt, vmax, amax, jmax)
+    otg, inp, out = ruckig.Ruckig(n, dt), ruckig.InputParameter(n), ruckig.OutputParameter(n)
+    inp.max_velocity, inp.max_acceleration = vmax.tolist(), amax.tolist()
+    inp.max_jerk, inp.target_acceleration = [jmax] * n, [0.0] * n
+    inp.synchronization = ruckig.Synchronization.No
+    p, v, a = np.zeros(n), np.zeros(n), np.zeros(n)
+    sm.reset(p)
+    rng = np.random.default_rng(3)
+    real = sm._otg
+
+    class RejectOnce:
+        calls = 0
+
+        def update(self, i, o):
+            RejectOnce.calls += 1
+            return ruckig.Result.ErrorInvalidInput if RejectOnce.calls == 150 else real.update(i, o)
+
+        def reset(self):
+            real.reset()
+
+    sm._otg = RejectOnce()
+    target, tv = rng.uniform(-1, 1, n), np.zeros(n)
+    for k in range(600):
+        if k % 33 == 0:
+            target, tv = rng.uniform(-1, 1, n), rng.uniform(-0.2, 0.2, n)
+        if k == 400:  # a reset with a velocity, as a re-anchoring does
+            p, v, a = p + 0.1, 0.5 * v, np.zeros(n)
+            sm.reset(p, v, a)
+            otg.reset()
+        got = sm.step(target, tv)
+        if k + 1 == 150:  # the rejected input: the documented rate-limited move
+            step = np.clip(target - p, -vmax * dt, vmax * dt)
+            p, v, a = p + step, step / dt, np.zeros(n)
+            assert got.fallback
+        else:
+            inp.current_position, inp.current_velocity = p.tolist(), v.tolist()
+            inp.current_acceleration = a.tolist()
+            inp.target_position, inp.target_velocity = target.tolist(), tv.tolist()
+            assert otg.update(inp, out) in (ruckig.Result.Working, ruckig.Result.Finished)
+            p, v = np.array(out.new_position), np.array(out.new_velocity)
+            a = np.array(out.new_acceleration)
+            assert not got.fallback
+        assert got.position.tobytes() == p.tobytes(), k
+        assert got.velocity.tobytes() == v.tobytes(), k
+        assert got.acceleration.tobytes() == a.tobytes(), k
+
+
+def test_reference_generator_targets_follow_every_change():
+    """The generator builds the smoother's targets once per change (set_targets, anchor,
+    re-anchoring, an assigned r_target): each change reaches the next advance, and two
+    generators fed the same calls give the same references bit for bit."""
+    import pinocchio as pin
+
+    from rcmctl.control.axial import AxialRegulator
+    from rcmctl.control.references import ReferenceGenerator
+    from rcmctl.control.state import ControlState
+    from rcmctl.problem import Problem
+
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    q0 = problem.q0_configuration(kin.robot)
+    lam0 = kin.lambda_at(q0, np.asarray(problem.p_trocar)).lam
+    kw = dict(joint_speed=0.25, lambda_speed=0.02, angular_speed=0.5, max_acceleration=2.0)
+    gens = [
+        ReferenceGenerator(kin.robot, 1e-3, AxialRegulator(0.0, 1.0), max_jerk=40.0, **kw)
+        for _ in range(2)
+    ]
+    state = ControlState(kin, q0, lam0)
+    for g in gens:
+        g.anchor(state, q0 + 0.05)
+    R0 = state.kinematics.R_cam_world
+    for g in gens:
+        g.set_targets(0.0, np.asarray(pin.exp3(np.array([0.0, 0.3, 0.0]))) @ R0, 0.01)
+        g.advance("track")
+    # an assigned r_target is streamed from the next advance on
+    gens[0].r_target = np.array([0.2, 0.0, 0.0])
+    gens[0].advance("track")
+    assert gens[0].smoother._last_target[-3:].tolist() == [0.2, 0.0, 0.0]
+    gens[1].r_target = np.array([0.2, 0.0, 0.0])
+    gens[1].advance("track")
+    for k in range(300):
+        for g in gens:
+            if k % 33 == 0:
+                g.set_targets(
+                    1e-3 * (k + 1), np.asarray(pin.exp3(np.array([0.0, 0.3, 0.01 * k]))) @ R0, 0.0
+                )
+            if k == 150:
+                g.reanchor_orientation()
+        (a, fa), (b, fb) = (g.advance("track") for g in gens)
+        assert fa == fb and a.mode == b.mode and a.axis_only == b.axis_only
+        for f in ("R_ref", "q_ref", "omega_ff", "v_ff"):
+            assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), (k, f)
+        assert (a.lambda_ref, a.lambda_dot_ff) == (b.lambda_ref, b.lambda_dot_ff)
+    # the streamed target is the latest one: lambda_target and r_target about the anchor
+    g = gens[0]
+    assert g.smoother._last_target[g.robot.nv] == g.lambda_target
+    np.testing.assert_array_equal(g.smoother._last_target[-3:], g.r_target)

@@ -7,10 +7,13 @@ Two objects:
   velocity (streamed: a moving target is followed without stopping at every setpoint,
   the known stop-and-go of zero-velocity streaming) and returns the next state of a
   trajectory that respects the velocity, acceleration and jerk limits. Its own output
-  is fed back as the next current state (`OutputParameter.pass_to_input`), so the
-  profile is continuous whatever the measured state does. Coordinates are not
-  time-synchronised (each follows its own target). At rest on an unchanged target it
-  returns its state without calling Ruckig, so a settled reference costs nothing.
+  is fed back as the next current state (`OutputParameter.pass_to_input`, inside Ruckig:
+  the state is written from Python only after a reset or a fallback), so the profile is
+  continuous whatever the measured state does; Ruckig recomputes its profile only when
+  the input changes (a new target, a reset, a fallback) and otherwise samples it.
+  Coordinates are not time-synchronised (each follows its own target). At rest on an
+  unchanged target it returns its state without calling Ruckig, so a settled reference
+  costs nothing.
   Fallback: if Ruckig rejects the input or fails (`RuckigError`, a `Result.Error*`), the
   step is a rate-limited move toward the target, |p_next - p| <= v_max dt, with zero
   acceleration, and `fallback` is flagged; Ruckig restarts from that state next tick.
@@ -50,6 +53,12 @@ _RUCKIG_OK = (ruckig.Result.Working, ruckig.Result.Finished)
 # [rad] |r| beyond which the orientation reference is re-anchored: the rotation vector
 # wraps at pi, so the anchor moves well before (see `ReferenceGenerator.reanchor_orientation`)
 REANCHOR_ANGLE = 2.0
+# joints whose configuration space is their tangent space (q (+) v = q + v in
+# pinocchio.integrate, the same IEEE additions): a model of these integrates in numpy
+_VECTOR_SPACE_JOINTS = frozenset(
+    f"JointModel{name}"
+    for name in ("RX", "RY", "RZ", "RevoluteUnaligned", "PX", "PY", "PZ", "PrismaticUnaligned")
+)
 
 
 @dataclass(frozen=True)
@@ -103,6 +112,7 @@ class RuckigSmoother:
         )
         self.max_jerk = _validate.positive_vector("max_jerk", max_jerk, self.dofs)
         self._v_target_max = 0.99 * self.max_velocity
+        self._v_target_min = -self._v_target_max
         self._otg = ruckig.Ruckig(self.dofs, self.dt)
         self._inp = ruckig.InputParameter(self.dofs)
         self._out = ruckig.OutputParameter(self.dofs)
@@ -116,6 +126,9 @@ class RuckigSmoother:
         self._acceleration = np.zeros(self.dofs)
         self._last_target: Vec | None = None
         self._finished = False
+        # whether Ruckig's input holds the state (_position, _velocity, _acceleration):
+        # after a successful update it does (pass_to_input); reset and fallback write it
+        self._in_sync = False
         self.initialized = False
 
     def reset(
@@ -138,6 +151,7 @@ class RuckigSmoother:
         )
         self._otg.reset()
         self._finished = False
+        self._in_sync = False
         self.initialized = True
 
     @property
@@ -175,10 +189,23 @@ class RuckigSmoother:
                 if target_velocity is None
                 else np.asarray(target_velocity, dtype=float)
             )
-        v_t = np.minimum(np.maximum(v_t, -self._v_target_max), self._v_target_max)
+        v_t = np.minimum(np.maximum(v_t, self._v_target_min), self._v_target_max)
+        return SmoothedState._new(*self._advance(p_t, v_t))
+
+    def clip_target_velocity(self, target_velocity: Vec) -> Vec:
+        """The target velocity `step` streams: clipped to 99 % of max_velocity (a new array)."""
+        return np.minimum(np.maximum(target_velocity, self._v_target_min), self._v_target_max)
+
+    def _advance(self, p_t: Vec, v_t: Vec) -> tuple[Vec, Vec, Vec, bool, str]:
+        """`step` on targets the caller built: p_t, v_t finite float arrays of `dofs`
+        entries, v_t already clipped (`clip_target_velocity`), neither modified afterwards
+        (p_t is kept to detect an unchanged target). Returns (position, velocity,
+        acceleration, fallback, result) of the new state."""
+        if not self.initialized:
+            raise InvalidValue("RuckigSmoother.step before reset(position)")
         if self._finished and not v_t.any() and np.array_equal(p_t, self._last_target):
             # at rest on an unchanged target: the next sample is the same (no Ruckig call)
-            return SmoothedState(
+            return (
                 self._position.copy(),
                 self._velocity.copy(),
                 self._acceleration.copy(),
@@ -187,33 +214,41 @@ class RuckigSmoother:
             )
         self._last_target = p_t
         inp = self._inp
-        inp.current_position = self._position.tolist()
-        inp.current_velocity = self._velocity.tolist()
-        inp.current_acceleration = self._acceleration.tolist()
+        out = self._out
+        if not self._in_sync:  # after a reset or a fallback: the state from Python
+            inp.current_position = self._position.tolist()
+            inp.current_velocity = self._velocity.tolist()
+            inp.current_acceleration = self._acceleration.tolist()
         inp.target_position = p_t.tolist()
         inp.target_velocity = v_t.tolist()
         try:
-            result = self._otg.update(inp, self._out)
+            result = self._otg.update(inp, out)
             ok = result in _RUCKIG_OK
             name = result.name
         except ruckig.RuckigError as exc:
             ok, name = False, f"RuckigError: {exc}".strip()
         if ok:
-            p = np.array(self._out.new_position)
-            v = np.array(self._out.new_velocity)
-            a = np.array(self._out.new_acceleration)
-            ok = math.isfinite(p.sum() + v.sum() + a.sum())
-        if not ok:
+            pva = np.array((out.new_position, out.new_velocity, out.new_acceleration))
+            p, v, a = pva[0], pva[1], pva[2]
+            s = pva.sum(axis=1)  # each row's sum, as p.sum(), v.sum(), a.sum()
+            ok = math.isfinite(s[0] + s[1] + s[2])
+        if ok:
+            # the next current state is this output: copied inside Ruckig, no round trip
+            # through Python lists (the same doubles `tolist()` of p, v, a would give)
+            out.pass_to_input(inp)
+            self._in_sync = True
+        else:
             step = np.clip(
                 p_t - self._position, -self.max_velocity * self.dt, self.max_velocity * self.dt
             )
             p = self._position + step
             v = step / self.dt
             a = np.zeros(self.dofs)
+            self._in_sync = False
         self._position, self._velocity, self._acceleration = p, v, a
         self._finished = ok and name == "Finished" and not v_t.any()
         # p, v, a are fresh arrays, replaced (never modified) by the next step: no copies
-        return SmoothedState._new(p, v, a, not ok, name)
+        return p, v, a, not ok, name
 
 
 @dataclass(frozen=True)
@@ -301,6 +336,14 @@ class ReferenceGenerator:
             [joint_speed * robot.velocity_limit, [lambda_speed], np.full(3, angular_speed)]
         )
         self.smoother = RuckigSmoother(nv + 4, dt, vmax, max_acceleration, max_jerk)
+        model = robot.model
+        # q_anchor (+) x is q_anchor + x for revolute / prismatic joints (not continuous)
+        self._vector_space = model.nq == model.nv and all(
+            j.shortname() in _VECTOR_SPACE_JOINTS for j in list(model.joints)[1:]
+        )
+        # the smoother's targets (p_t, clipped v_t), built once per change of the targets
+        # (camera rate) rather than every tick; None: to build at the next advance
+        self._targets: tuple[Vec, Vec] | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -317,6 +360,19 @@ class ReferenceGenerator:
         self.r_target = np.zeros(3)
         self._r_target_vel = np.zeros(3)
         self._last_stamp: float | None = None
+        self._targets = None
+
+    @property
+    def r_target(self) -> Vec:
+        """r_target, the rotation vector (about R_anchor) the orientation reference is
+        shaped toward. Assigning it (never modify it in place) takes effect at the next
+        `advance`."""
+        return self._r_target
+
+    @r_target.setter
+    def r_target(self, value: Vec) -> None:
+        self._r_target = value
+        self._targets = None
 
     def request_anchor(self) -> None:
         """Anchor again at the next tick's state (a new mode was commanded)."""
@@ -349,6 +405,7 @@ class ReferenceGenerator:
         self.axial.reset(state.lam)
         self._x_target[:nv] = pin.difference(self.robot.model, self.q_anchor, q_posture)
         self.smoother.reset(np.concatenate([np.zeros(nv), [state.lam], np.zeros(3)]))
+        self._build_targets()
 
     def set_targets(
         self, stamp: float | None, R_des: Vec | None, depth_error: float | None
@@ -379,6 +436,7 @@ class ReferenceGenerator:
             lam_t = self.axial.update(depth_error)
             self._x_target[-1] = lam_t
             self._x_target_vel[-1] = 0.0 if dt_cam is None else (lam_t - lam_prev) / dt_cam
+        self._build_targets()
 
     def reanchor_orientation(self) -> None:
         """Move the orientation reference's anchor to the current reference.
@@ -399,24 +457,38 @@ class ReferenceGenerator:
         pos = st.position.copy()
         pos[nv + 1 :] = 0.0
         self.smoother.reset(pos, st.velocity, st.acceleration)
+        self._build_targets()
+
+    def _build_targets(self) -> tuple[Vec, Vec]:
+        """The smoother's targets [x; lambda; r] and their clipped velocities, as fresh
+        arrays (the smoother keeps p_t): built where the targets change (camera rate, or an
+        anchor), not in the tick."""
+        targets = self._targets = (
+            np.concatenate([self._x_target, self._r_target]),
+            self.smoother.clip_target_velocity(
+                np.concatenate([self._x_target_vel, self._r_target_vel])
+            ),
+        )
+        return targets
 
     def advance(self, mode: str) -> tuple[References, bool]:
         """One tick of shaping: (the references of `mode`, whether Ruckig fell back)."""
         nv = self.robot.nv
         if self.smoothing:
-            sm = self.smoother.step(  # targets built here from validated inputs
-                np.concatenate([self._x_target, self.r_target]),
-                np.concatenate([self._x_target_vel, self._r_target_vel]),
-                validate=False,
-            )
-            x, x_dot = sm.position[: nv + 1], sm.velocity[: nv + 1]
-            r, r_dot = sm.position[nv + 1 :], sm.velocity[nv + 1 :]
-            fallback = sm.fallback
+            # targets built from validated inputs where they changed (or after r_target
+            # was assigned: here)
+            targets = self._targets or self._build_targets()
+            p, v, _, fallback, _ = self.smoother._advance(*targets)
+            x, x_dot = p[: nv + 1], v[: nv + 1]
+            r, r_dot = p[nv + 1 :], v[nv + 1 :]
         else:
             x, x_dot = self._x_target, np.zeros(nv + 1)
             r, r_dot = self.r_target, np.zeros(3)
             fallback = False
-        q_ref = pin.integrate(self.robot.model, self.q_anchor, x[:nv])
+        if self._vector_space:
+            q_ref = self.q_anchor + x[:nv]
+        else:
+            q_ref = np.asarray(pin.integrate(self.robot.model, self.q_anchor, x[:nv]))
         if mode == "track":
             E = np.asarray(pin.exp3(r))
             R_ref = E @ self.R_anchor
@@ -428,7 +500,5 @@ class ReferenceGenerator:
             omega_ff = np.zeros(3)
             axis_only = mode == "initialize"
             lam_ref, lam_ff = self.lambda_hold, 0.0
-        refs = References._new(
-            mode, R_ref, axis_only, lam_ref, np.asarray(q_ref), omega_ff, lam_ff, x_dot[:nv]
-        )
+        refs = References._new(mode, R_ref, axis_only, lam_ref, q_ref, omega_ff, lam_ff, x_dot[:nv])
         return refs, fallback
