@@ -257,48 +257,98 @@ def test_fast_tick_is_lockstep_with_the_checked_path(name, hierarchy, monkeypatc
         assert x[1:] == y[1:]
 
 
-@pytest.mark.parametrize("hierarchy", ["pinv", "hqp"])
-def test_fast_tick_with_an_obstacle_just_outside_influence_equals_the_checked_path(
-    hierarchy, monkeypatch
-):
-    """A box 3 mm beyond d_influence of the arm at the start: its pairs are within the
-    broad phase's margin, so the cached reuse test alone sends the ticks to the checked
-    path; the kernel's broad phase and box face-plane bound
-    (`CollisionChecker.no_narrow_phase`) keep them on the common tick, with the checked
-    path's commands bit for bit, active rows and diagnostics. (A round obstacle that
-    near needs Coal's narrow phase: the checked path.)"""
-    from rcmctl.control.controller import ControllerConfig
+def _near_obstacle_problem(margin: float, cfg):
+    """panda with a tilted box placed `margin` [m] beyond d_influence of the arm at q0
+    (negative: within it), moved along the closest pair's normal."""
     from rcmctl.control.limits.collision import CollisionChecker
     from rcmctl.problem import Obstacle
 
     base = Problem.load("panda")
     kin = base.kinematics()
-    cfg = ControllerConfig(velocity_scale=0.1)
     q0 = base.q0_configuration(kin.robot)
     probe = Obstacle("shelf", "box", (0.3, 0.3, 0.04), (0.3, 0.35, 0.5), (0.0, 0.0, 0.3))
     near = CollisionChecker(kin.robot, (probe,)).distances(
         ControlState(kin, q0, 0.7), all_pairs=True
     )[0]
-    shift = (near.distance - (cfg.d_influence + 0.003)) * near.normal  # toward the arm
-    ball = dataclasses.replace(probe, position=tuple(np.add(probe.position, shift)))
-    problem = dataclasses.replace(base, obstacles=(*base.obstacles, ball))
-    fast = LaparoscopeController.from_problem(problem, hierarchy=hierarchy, config=cfg)
-    checker = fast.collision.checker
+    shift = (near.distance - (cfg.d_influence + margin)) * near.normal  # toward the arm
+    shelf = dataclasses.replace(probe, position=tuple(np.add(probe.position, shift)))
+    return dataclasses.replace(base, obstacles=(*base.obstacles, shelf))
+
+
+def _counting_candidates(monkeypatch, ctrl) -> dict[bool, int]:
+    """{True: calls of the checker's `candidates` that found no pair for Coal, False: the
+    others}."""
+    checker = ctrl.collision.checker
     decided = {True: 0, False: 0}
-    no_narrow_phase = checker.no_narrow_phase
+    candidates = checker.candidates
 
     def counting(*args):
-        out = no_narrow_phase(*args)
-        decided[out] += 1
-        return out
+        n = candidates(*args)
+        decided[n == 0] += 1
+        return n
 
-    monkeypatch.setattr(checker, "no_narrow_phase", counting)
+    monkeypatch.setattr(checker, "candidates", counting)
+    return decided
+
+
+@pytest.mark.parametrize("hierarchy", ["pinv", "hqp"])
+def test_fast_tick_with_an_obstacle_just_outside_influence_equals_the_checked_path(
+    hierarchy, monkeypatch
+):
+    """A box 3 mm beyond d_influence of the arm at the start: its pairs are within the
+    broad phase's margin, so the cached reuse test alone does not decide the ticks; the
+    kernel's broad phase and box face-plane bound (`CollisionChecker.candidates`) find no
+    pair for Coal and keep them on the common tick, with the checked path's commands bit
+    for bit, active rows and diagnostics."""
+    from rcmctl.control.controller import ControllerConfig
+
+    cfg = ControllerConfig(velocity_scale=0.1)
+    problem = _near_obstacle_problem(0.003, cfg)
+    fast = LaparoscopeController.from_problem(problem, hierarchy=hierarchy, config=cfg)
+    decided = _counting_candidates(monkeypatch, fast)
     a = _closed_loop(fast, problem, 400, faults=False)
     checked = LaparoscopeController.from_problem(problem, hierarchy=hierarchy, config=cfg)
     monkeypatch.setattr(checked, "_make_fast", lambda: None)
     b = _closed_loop(checked, problem, 400, faults=False)
-    assert decided[True] > 20  # ticks the kernel's broad phase kept on the common tick
-    assert fast._fast.ticks >= decided[True]  # (the arm comes within d_influence later)
+    assert decided[True] > 20  # ticks the kernel's broad phase kept free of Coal
+    assert fast._fast.ticks > 350
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x[0], y[0])
+        assert x[1:] == y[1:]
+
+
+@pytest.mark.parametrize("hierarchy", ["pinv", "hqp"])
+def test_fast_tick_with_collision_rows_equals_the_checked_path(hierarchy, monkeypatch):
+    """A box 3 mm beyond d_influence of the arm at the start, d_safe 45 mm (d_influence 50
+    mm), with faults: the arm comes within influence and leaves it, and Coal's narrow
+    phase runs on the common tick, its collision rows joining the solve there
+    (`CollisionLimit.fill` into the limit set's buffers, back to padding when the pairs
+    leave), with the checked path's commands bit for bit, active rows (collision pairs
+    among them), minimum distances and stops."""
+    from rcmctl.control.controller import ControllerConfig
+
+    cfg = ControllerConfig(velocity_scale=0.1)
+    problem = _near_obstacle_problem(0.003, cfg)
+    problem = dataclasses.replace(problem, limits={**problem.limits, "d_safe": 0.045})
+    fast = LaparoscopeController.from_problem(problem, hierarchy=hierarchy, config=cfg)
+    rows_on_fast = 0
+    fast_step = fast._fast_step
+
+    def counting(*args):
+        nonlocal rows_on_fast
+        cmd = fast_step(*args)
+        rows_on_fast += cmd is not None and cmd.diagnostics.min_distance is not None
+        return cmd
+
+    monkeypatch.setattr(fast, "_fast_step", counting)
+    a = _closed_loop(fast, problem, 500)
+    checked = LaparoscopeController.from_problem(problem, hierarchy=hierarchy, config=cfg)
+    monkeypatch.setattr(checked, "_make_fast", lambda: None)
+    b = _closed_loop(checked, problem, 500)
+    live = np.array([x[8] is not None for x in a])
+    assert 100 < live.sum() < 450 and np.abs(np.diff(live.astype(int))).sum() >= 3  # in, out
+    assert sum(any(r.endswith("|shelf") for r in x[1]) for x in a) > 100  # active pair rows
+    assert rows_on_fast > 300  # collision rows solved on the common tick
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x[0], y[0])
         assert x[1:] == y[1:]

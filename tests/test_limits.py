@@ -120,9 +120,9 @@ def test_cached_broad_phase_never_skips_a_pair_within_influence(panda):
             v = 0.3 * rng.normal(size=kin.nv)  # [rad/s], 1 ms ticks
         q = kin.robot.integrate(q, v, 1e-3)
         state = ControlState(kin, q, 0.7)
-        q_before = checker._q_broad
+        q_before = None if checker._q_broad is None else checker._q_broad.copy()
         near = {d.pair for d in checker.distances(state)}
-        reused += checker._q_broad is q_before
+        reused += q_before is not None and np.array_equal(checker._q_broad, q_before)
         for d in checker.distances(state, all_pairs=True):
             if d.distance <= 0.05:
                 assert d.pair in near
@@ -280,15 +280,7 @@ def test_narrow_phase_is_skipped_only_when_no_pair_can_be_within_influence(panda
     ball = Obstacle("ball", "sphere", (0.05,), (0.3, 0.3, 0.5))
     checker = CollisionChecker(kin.robot, (*problem.obstacles, ball), d_influence=0.05)
     reference = CollisionChecker(kin.robot, (*problem.obstacles, ball), d_influence=0.05)
-    bounds_calls = 0
-    lower_bounds = checker._lower_bounds
-
-    def counting(*args):
-        nonlocal bounds_calls
-        bounds_calls += 1
-        return lower_bounds(*args)
-
-    checker._lower_bounds = counting
+    cached = 0  # ticks decided by the cached broad phase alone
     q = problem.q0_configuration(kin.robot)
     v = np.zeros(kin.nv)
     v[0] = 0.8  # [rad/s]: joint 1 swings the arm into the ball
@@ -296,6 +288,7 @@ def test_narrow_phase_is_skipped_only_when_no_pair_can_be_within_influence(panda
     for _ in range(800):
         q = kin.robot.integrate(q, v, 1e-3)
         state = ControlState(kin, q, 0.7)
+        cached += checker.idle(state)
         fast = checker.distances(state)
         reference._q_broad = None  # no cache: broad and narrow phase from scratch
         full = reference.distances(state)
@@ -304,15 +297,16 @@ def test_narrow_phase_is_skipped_only_when_no_pair_can_be_within_influence(panda
         ticks += 1
         empty += not full
     assert 100 < empty < ticks - 100  # far ticks and ticks with pairs within influence
-    assert bounds_calls < ticks  # and the far ticks were decided without any bound
+    assert cached > 100  # and far ticks were decided without any bound or Coal call
 
 
 @pytest.mark.parametrize("max_candidates", [None, 2, 16])
-def test_kernel_broad_phase_decides_as_the_coal_path(panda, monkeypatch, max_candidates):
-    """`CollisionChecker.no_narrow_phase` (`kernel.collision_idle`: broad phase, reuse
-    test, sphere prefilter, box face planes in one kernel call) says True exactly when
-    `distances` calls Coal for no pair, on a random walk near a box, a tilted box, a
-    sphere, a capsule and a cylinder; then it stores the broad phase `distances` stores."""
+def test_candidates_hand_coal_every_pair_within_influence(panda, monkeypatch, max_candidates):
+    """`CollisionChecker.candidates` (broad phase, reuse test, sphere prefilter, box face
+    planes in one kernel call) on a random walk near a box, a tilted box, a sphere, a
+    capsule and a cylinder: `distances` calls Coal exactly for the candidates; below the
+    cap every pair within d_influence (Coal from scratch on every pair) is a candidate and
+    is returned; no candidate at all means no pair within d_influence."""
     import coal
 
     problem, kin = panda
@@ -325,8 +319,9 @@ def test_kernel_broad_phase_decides_as_the_coal_path(panda, monkeypatch, max_can
         Obstacle("rod", "capsule", (0.03, 0.3), (0.3 + s, -0.35 - s, 0.6)),
         Obstacle("bar", "cylinder", (0.03, 0.4), (0.3 + s, 0.25 + s, 0.6), (1.0, 0.0, 0.0)),
     )
-    coal_path = CollisionChecker(kin.robot, obstacles, d_influence=0.02, broad_margin=0.05)
-    kernel_path = CollisionChecker(kin.robot, obstacles, d_influence=0.02, broad_margin=0.05)
+    d_inf = 0.02
+    checker = CollisionChecker(kin.robot, obstacles, d_influence=d_inf, broad_margin=0.05)
+    truth = CollisionChecker(kin.robot, obstacles, d_influence=d_inf, broad_margin=0.05)
     calls = 0
     distance = coal.distance
 
@@ -339,8 +334,7 @@ def test_kernel_broad_phase_decides_as_the_coal_path(panda, monkeypatch, max_can
     rng = np.random.default_rng(11)
     q = problem.q0_configuration(kin.robot)
     outcomes = {True: 0, False: 0}
-    beyond_reuse = 0  # idle ticks that the cached broad phase alone does not decide
-    q_last = np.empty(kin.robot.nq)
+    beyond_reuse = within = 0  # idle ticks the cached broad phase alone does not decide
     for i in range(600):
         if i % 40 == 0:
             v = 0.6 * rng.normal(size=kin.nv)  # [rad/s], 1 ms ticks: reuse and recompute
@@ -349,27 +343,26 @@ def test_kernel_broad_phase_decides_as_the_coal_path(panda, monkeypatch, max_can
         q = kin.robot.integrate(q, v, 1e-3)
         q = np.clip(q, kin.robot.lower, kin.robot.upper)
         state = ControlState(kin, q, 0.7)
-        if i == 0:
-            coal_path.distances(state, max_candidates=max_candidates)
-            kernel_path.distances(state, max_candidates=max_candidates)
-            continue
-        idle = kernel_path.no_narrow_phase(
-            state.model.JT, state.kb, state.q, max_candidates, q_last
-        )
-        cached = coal_path.idle(state)
+        near = {d.pair for d in truth.distances(state, all_pairs=True) if d.distance <= d_inf}
+        within += len(near)
+        cached = checker.idle(state)
+        # (it stores the broad phase it computes: `distances` then reuses it, same pairs)
+        n = checker.candidates(state.model.JT, state.kb, state.q, max_candidates)
+        cand = {checker._pair_names[g][k] for g, k in checker._cand[:n].tolist()}
+        q_broad, near_mask = checker._q_broad.copy(), checker._near.copy()
         calls = 0
-        ds = coal_path.distances(state, max_candidates=max_candidates)
-        beyond_reuse += idle and not cached
-        assert idle == (calls == 0), i
-        outcomes[idle] += 1
-        if idle:
-            assert ds == []
-            np.testing.assert_array_equal(q_last, state.q)
-        else:  # nothing stored: the Coal path's own call brings it up to date
-            kernel_path.distances(state, max_candidates=max_candidates)
-        np.testing.assert_array_equal(kernel_path._q_broad, coal_path._q_broad)
-        np.testing.assert_array_equal(kernel_path._near, coal_path._near)
-        np.testing.assert_array_equal(kernel_path._skip_margin, coal_path._skip_margin)
-        np.testing.assert_array_equal(kernel_path._near_margin, coal_path._near_margin)
+        ds = checker.distances(state, max_candidates=max_candidates)
+        assert calls == n, i
+        assert {d.pair for d in ds} <= cand
+        if max_candidates is None or n < max_candidates:
+            assert near <= cand, (i, near - cand)
+            assert {d.pair for d in ds} == near, i
+        if not n:
+            assert ds == [] and not near
+        beyond_reuse += not n and not cached
+        outcomes[not n] += 1
+        np.testing.assert_array_equal(q_broad, checker._q_broad)
+        np.testing.assert_array_equal(near_mask, checker._near)
     assert outcomes[True] > 50 and outcomes[False] > 50, outcomes
     assert beyond_reuse > 100
+    assert within > 20  # pairs within influence were there to be lost

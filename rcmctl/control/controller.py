@@ -689,9 +689,7 @@ class LaparoscopeController:
         nv = self._km.nv
         v = xi[:nv].copy()
         lam_dot = float(xi[nv])
-        min_d = None
-        if self.collision is not None and self.collision.last_distances:
-            min_d = float(self.collision.last_distances[0].distance)
+        min_d = None if self.collision is None else self.collision.last_min_distance
         lam_next = state.lam + lam_dot * self.dt
         self.safety.commanded(q_next, lam_next)
         diag = Diagnostics._new(
@@ -748,28 +746,42 @@ class LaparoscopeController:
         if s._q_last is not f.q:  # the checked path measured last: its q is the jump's base
             f.q[:] = s._q_last
         coll = self.collision
+        ls = self._limit_set
+        live = False  # collision rows of this tick in the buffers
         if coll is None:
             code, rcm_error = kernel.admit_tick(
                 q, lam, s._ticks_since, F, f.I, f.JT, f.FR, False, f.dq, f.no_levers, f.dq, f.dq
             )  # fmt: skip
         else:
             ch = coll.checker
-            if (
-                ch._q_broad is None
-                or not f.coll_ok
-                or self._limit_set._last_parts[3] is not coll._idle
-            ):
+            if ch._q_broad is None or not f.coll_ok:
                 return None
             code, rcm_error = kernel.admit_tick(
                 q, lam, s._ticks_since, F, f.I, f.JT, f.FR, True, ch._q_broad, ch._levers,
                 ch._skip_margin, ch._near_margin,
             )  # fmt: skip
-            if code == kernel.A_NEAR and ch.no_narrow_phase(  # no pair for Coal either
-                f.JT, f.kb, q, 2 * coll.max_pairs, f.q
-            ):
-                code = kernel.A_OK  # (q copied into f.q, a recomputed broad phase stored)
+            if code == kernel.A_NEAR:  # admitted; the broad phase does not decide alone
+                n = ch.candidates(f.JT, f.kb, q, 2 * coll.max_pairs)  # (stored as `rows`)
+                if n:
+                    if f.limit_mode == "all":  # rows scaled to by their h's sign: checked
+                        return None
+                    G, h = f.coll_rows
+                    labels = coll.fill(f.kb, f.JT, n, G, h)  # Coal's narrow phase
+                    live = labels is not coll._pad_labels
+                    if live:
+                        ls.part_written(f.coll_index, labels, None)
+                f.q[:] = q  # the admitted q (`admit_tick` copies it on A_OK only)
+                code = kernel.A_OK
         if code:
             return None
+        if coll is not None and not live:
+            coll.clear()
+            idle = f.coll_idle
+            if ls._last_parts[f.coll_index] is not idle:  # an earlier tick's rows are there
+                G, h = f.coll_rows
+                G[:] = 0.0
+                h[:] = idle.h
+                ls.part_written(f.coll_index, idle.labels, idle)
         # admitted: the monitor's record of the input (`check_input`'s, for rules 1-4)
         s._q_last, s._lam_last, s._ticks_since, s.rcm_error = f.q, lam, 1, rcm_error
         gen = self.reference_generator
@@ -785,7 +797,6 @@ class LaparoscopeController:
         omega_ff = None if orient is self._axis else refs.omega_ff
         v_ff = refs.v_ff
         q_next = np.empty(f.nq)
-        ls = self._limit_set
         v_ff = f.zeros_nv if v_ff is None else v_ff
         ori_ff, post_ff = 0.0 if omega_ff is None else 1.0, 0.0 if refs.v_ff is None else 1.0
         omega_ff = _ZERO3 if omega_ff is None else omega_ff
@@ -826,8 +837,6 @@ class LaparoscopeController:
         lam_dot = float(xi[nv])
         lam_next = lam + lam_dot * self.dt
         s._q_cmd, s._lam_cmd = q_next.copy(), lam_next  # `SafetyMonitor.commanded`
-        if coll is not None:
-            coll.last_distances = []  # (`CollisionLimit.rows` of an idle checker)
         diag = Diagnostics._new(
             {
                 "mode": self.mode,
@@ -840,7 +849,7 @@ class LaparoscopeController:
                 "stopped": False,
                 "reason": "",
                 "lambda_target": gen.lambda_target,
-                "min_distance": None,
+                "min_distance": coll.last_min_distance if live else None,
                 "smoothing_fallback": fallback,
                 "reference_time": t_ref,
             }
@@ -1037,6 +1046,10 @@ class _FastTick:
         self.coll_ok = coll is None or bool(
             coll.checker._cache_ok and coll.checker.geoms and coll.checker.obstacles
         )
+        if coll is not None:  # the collision limit's rows in the limit set's buffers
+            self.coll_index = ls.limits.index(coll)
+            self.coll_rows = ls.part_view(self.coll_index)
+            self.coll_idle = coll.idle_rows(nv + 1)
         self.ticks = 0  # fast ticks since it was built (tests)
 
 

@@ -1408,94 +1408,152 @@ def broad_update(lb, d_influence, broad_margin, near, skip_margin, near_margin):
 
 
 @njit
-def collision_idle(
+def collision_candidates(
     kb, JT, q, d_influence, broad_margin, max_candidates, geom_joint, center_joint, radii,
     box_idx, box_R, box_p, box_half, rnd_idx, rnd_R, rnd_p, rnd_r, verts, vstart, box_of,
-    q_broad, levers, near, skip_margin, near_margin, dq, motion, q_last,
+    placement, reusable, q_broad, levers, near, skip_margin, near_margin, dq, motion, cand,
+    poses,
 ):  # fmt: skip
-    """True when `CollisionChecker.distances(state, max_candidates=max_candidates)` (q the
-    state's configuration, kb its `fk` buffer) would make no Coal call: the broad phase
-    (`broad_motion`, else recomputed: `sphere_lower_bounds`, `broad_update`), the
-    geometries that moved as far as their kept pairs' margin, the sphere prefilter when
-    more than max_candidates pairs are kept (more than max_candidates pairs within
-    d_influence: False), and the box face-plane bound (`box_face_bounds`) leave no pair.
-    Then a recomputed broad phase is stored (q_broad, near, skip_margin, near_margin, as
-    the checker would) and q copied into q_last; otherwise nothing changes."""
+    """The pairs `CollisionChecker.distances(state, max_candidates=max_candidates)` hands
+    to Coal (q the state's configuration, kb its `fk` buffer; max_candidates < 0: None):
+
+    1. the broad phase: with `reusable` (a stored broad phase and finite levers) its reuse
+       test (`broad_motion`), else, or when the test fails, recomputed
+       (`sphere_lower_bounds`, `broad_update`) and stored in place (q_broad, near,
+       skip_margin, near_margin; motion zeroed);
+    2. the geometries that moved at least their kept pairs' margin;
+    3. when no cap is given or more pairs than the cap are kept, the sphere prefilter
+       (pairs whose current bounding sphere is within d_influence; beyond the cap, those
+       with the cap's smallest bounds, ties kept);
+    4. the box face-plane bound (`box_face_bounds`) dropping box pairs beyond d_influence.
+
+    cand[:count] gets the pairs (geometry, obstacle) in row-major order, poses[:count]
+    each pair's geometry world pose (`geom_poses`). Returns count."""
     nv = JT.shape[0]
     ng, no = near.shape[0], near.shape[1]
-    reuse, _ = broad_motion(JT, q_broad, q, levers, skip_margin, near_margin, dq, motion)
-    if reuse:
-        nr, sm, nm = near, skip_margin, near_margin
-    else:
+    reuse = False
+    if reusable:
+        reuse, _ = broad_motion(JT, q_broad, q, levers, skip_margin, near_margin, dq, motion)
+    if not reuse:
         lb = np.empty((ng, no))
         sphere_lower_bounds(
             kb, nv, geom_joint, center_joint, radii, np.arange(ng), box_idx, box_R, box_p,
             box_half, rnd_idx, rnd_R, rnd_p, rnd_r, lb,
         )  # fmt: skip
-        nr = np.empty((ng, no), dtype=np.bool_)
-        sm = np.empty(ng)
-        nm = np.empty(ng)
-        broad_update(lb, d_influence, broad_margin, nr, sm, nm)
+        broad_update(lb, d_influence, broad_margin, near, skip_margin, near_margin)
+        for i in range(q.shape[0]):
+            q_broad[i] = q[i]
         for g in range(ng):
             motion[g] = 0.0
-    count = 0
     nrows = 0
+    count = 0
     for g in range(ng):
-        if motion[g] >= nm[g]:
+        if motion[g] >= near_margin[g]:
             nrows += 1
             for k in range(no):
-                if nr[g, k]:
+                if near[g, k]:
                     count += 1
-    if nrows:
-        rows = np.empty(nrows, dtype=np.int64)
-        t = 0
-        for g in range(ng):
-            if motion[g] >= nm[g]:
-                rows[t] = g
-                t += 1
-        sel = nr[rows]
-        if max_candidates < 0 or count > max_candidates:  # the sphere prefilter
-            lb2 = np.empty((nrows, no))
-            sphere_lower_bounds(
-                kb, nv, geom_joint, center_joint, radii, rows, box_idx, box_R, box_p,
-                box_half, rnd_idx, rnd_R, rnd_p, rnd_r, lb2,
-            )  # fmt: skip
-            now = 0
-            for t in range(nrows):
-                for k in range(no):
-                    sel[t, k] = lb2[t, k] <= d_influence
-                    if sel[t, k]:
-                        now += 1
-            if max_candidates >= 0 and now > max_candidates:
-                return False
-        one_g = np.empty(1, dtype=np.int64)
-        one_b = np.empty(1, dtype=np.int64)
-        face = np.empty(1)
+    if nrows == 0:
+        return 0
+    rows = np.empty(nrows, dtype=np.int64)
+    t = 0
+    for g in range(ng):
+        if motion[g] >= near_margin[g]:
+            rows[t] = g
+            t += 1
+    sel = near[rows]
+    if max_candidates < 0 or count > max_candidates:  # the sphere prefilter
+        lb2 = np.empty((nrows, no))
+        sphere_lower_bounds(
+            kb, nv, geom_joint, center_joint, radii, rows, box_idx, box_R, box_p, box_half,
+            rnd_idx, rnd_R, rnd_p, rnd_r, lb2,
+        )  # fmt: skip
+        now = 0
         for t in range(nrows):
             for k in range(no):
-                if not sel[t, k]:
-                    continue
-                if box_of[k] < 0:
-                    return False  # a round obstacle's pair: Coal's
+                sel[t, k] = lb2[t, k] <= d_influence
+                if sel[t, k]:
+                    now += 1
+        if max_candidates >= 0 and now > max_candidates:
+            vals = np.empty(now)
+            i = 0
+            for t in range(nrows):
+                for k in range(no):
+                    if sel[t, k]:
+                        vals[i] = lb2[t, k]
+                        i += 1
+            cut = np.sort(vals)[max_candidates - 1]
+            for t in range(nrows):
+                for k in range(no):
+                    if sel[t, k] and not (lb2[t, k] <= cut):
+                        sel[t, k] = False
+    one_g = np.empty(1, dtype=np.int64)
+    one_b = np.empty(1, dtype=np.int64)
+    face = np.empty(1)
+    n = 0
+    for t in range(nrows):
+        for k in range(no):
+            if not sel[t, k]:
+                continue
+            if box_of[k] >= 0:
                 one_g[0] = rows[t]
                 one_b[0] = box_of[k]
                 box_face_bounds(
                     kb, nv, geom_joint, verts, vstart, one_g, one_b, box_R, box_p, box_half,
                     face,
                 )  # fmt: skip
-                if not (face[0] > d_influence):
-                    return False
-    if not reuse:
-        for i in range(q.shape[0]):
-            q_broad[i] = q[i]
-        for g in range(ng):
-            skip_margin[g] = sm[g]
-            near_margin[g] = nm[g]
-            for k in range(no):
-                near[g, k] = nr[g, k]
-    for i in range(q.shape[0]):
-        q_last[i] = q[i]
-    return True
+                if face[0] > d_influence:
+                    continue
+            cand[n, 0] = rows[t]
+            cand[n, 1] = k
+            n += 1
+    geom_poses(kb, nv, geom_joint, placement, cand[:n, 0], poses)
+    return n
+
+
+@njit
+def collision_pairs(kb, JT, geom_joint, cand, W, n, d_influence, normals, rows, order):
+    """The pairs of Coal's results W[:n] (per candidate `cand[t]`: d, the robot's and the
+    obstacle's witness points, Coal's normal) within d_influence that have a row
+    (`pair_row`: the unit normal into normals[t], n^T J_p into rows[t, :nv]), their
+    candidate indices sorted by distance into order (stable: candidate order among equal
+    distances, as `list.sort`). Returns their count."""
+    keep = np.empty(n, dtype=np.int64)
+    m = 0
+    for t in range(n):
+        d = W[t, 0]
+        if d > d_influence:
+            continue
+        if pair_row(
+            kb, JT, geom_joint[cand[t, 0]], W[t, 1:4], W[t, 4:7], d, W[t, 7:10], normals[t],
+            rows[t],
+        ):  # fmt: skip
+            keep[m] = t
+            m += 1
+    dist = np.empty(m)
+    for i in range(m):
+        dist[i] = W[keep[i], 0]
+    idx = np.argsort(dist, kind="mergesort")
+    for i in range(m):
+        order[i] = keep[idx[i]]
+    return m
+
+
+@njit
+def collision_limit_rows(W, rows, order, m, k, d_safe, escape, inactive, G, h):
+    """`CollisionLimit`'s rows of the m sorted pairs (`collision_pairs`): for the closest
+    h.shape[0], G_i = -n^T J_p, h_i = max(k (d - d_safe), -escape); the rest padding (G = 0,
+    h = inactive)."""
+    for i in range(h.shape[0]):
+        for j in range(G.shape[1]):
+            G[i, j] = 0.0
+        h[i] = inactive
+    for i in range(min(m, h.shape[0])):
+        t = order[i]
+        for j in range(G.shape[1]):
+            G[i, j] = -rows[t, j]
+        x = k * (W[t, 0] - d_safe)
+        h[i] = -escape if -escape > x else x  # Python's max(x, -escape)
 
 
 @njit

@@ -192,6 +192,23 @@ class LimitSet:
         the first k limits as the caller wrote them here."""
         return self._h
 
+    def part_view(self, i: int) -> tuple[Vec, Vec]:
+        """(G, h) views of limit i's rows in the buffers (after the first `rows`), for a
+        caller that writes them itself and then calls `part_written`."""
+        sl = self._slices[i]
+        return self._G[sl], self._h[sl]
+
+    def part_written(self, i: int, labels: tuple[str, ...], rows: LimitRows | None) -> None:
+        """Limit i's rows were written into `part_view`: with these labels, equal to the
+        read-only `rows` the limit returns again while nothing changes (its idle rows), or
+        to rows of this tick only (None: the next `rows` copies the limit's rows again)."""
+        self._last_parts[i] = rows
+        self._part_G[i] = None if rows is None else rows.G
+        if labels is not self._part_labels[i] and labels != self._part_labels[i]:
+            self._part_labels[i] = labels
+            self._labels = tuple(label for part in self._part_labels for label in part)
+            self._out = LimitRows(self._G, self._h, self._labels, self._kinds)
+
     def rows(self, state: ControlState, skip: int = 0) -> LimitRows:
         """The stacked rows at the state. `skip` > 0 (after a first full call) leaves the
         first `skip` limits' parts as they are in the buffers: a caller that computes their

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import coal
 import numpy as np
@@ -35,7 +36,6 @@ from rcmctl.kinematics.obstacles import Obstacle, coal_geometry
 from rcmctl.kinematics.robot import Robot
 
 Vec = NDArray[np.float64]
-_ZERO3 = np.zeros(3)
 
 
 @dataclass(frozen=True)
@@ -62,6 +62,19 @@ class Distance:
             },
         )  # fmt: skip
         return out
+
+
+class Pairs(NamedTuple):
+    """One narrow phase's pairs within influence (`CollisionChecker._pairs`): Coal's
+    results W (n, 10: d, robot witness point, obstacle witness point, Coal's normal), the
+    unit normals (n, 3), the rows n^T J_p (n, nv + 1), the indices of the pairs with a row
+    sorted by distance, and the candidates (n, 2: geometry, obstacle)."""
+
+    W: Vec
+    normals: Vec
+    rows: Vec
+    order: NDArray[np.int64]
+    cand: NDArray[np.int64]
 
 
 def _vertices(shape: coal.CollisionGeometry) -> Vec:
@@ -256,12 +269,20 @@ class CollisionChecker:
         self._dq = np.empty(robot.nv)
         self._motion = np.empty(len(self.geoms))
         self._q_scratch = np.empty(robot.nq)
-        # `kernel.collision_idle`'s constant arguments (`no_narrow_phase`)
-        self._idle_static = (
+        # `kernel.collision_candidates`' constant arguments, and its outputs (every pair)
+        self._cand_static = (
             self._geom_joint, self._center_joint, self._geom_radii, self._box_idx,
             self._box_R, self._box_p, self._box_half, self._rnd_idx, self._rnd_R, self._rnd_p,
-            self._rnd_r, self._verts, self._vstart, self._box_of,
+            self._rnd_r, self._verts, self._vstart, self._box_of, self._placement,
         )  # fmt: skip
+        n_pairs = ng * len(self.obstacles)
+        self._cand = np.zeros((n_pairs, 2), dtype=np.int64)
+        self._poses = np.zeros((n_pairs, 12))
+        self._pose_R = self._poses[:, :9].reshape(n_pairs, 3, 3)  # views
+        self._pose_p = self._poses[:, 9:]
+        self._tf = coal.Transform3s()
+        self._q_broad_buf = np.zeros(robot.nq)
+        self._shapes = [g.shape for g in self.geoms]
         self._request = coal.DistanceRequest()
         self._result = coal.DistanceResult()
 
@@ -269,47 +290,6 @@ class CollisionChecker:
     def pairs(self) -> list[str]:
         """Every (robot geometry, obstacle) pair name, in a fixed order."""
         return [f"{g.name}|{o.name}" for g in self.geoms for o in self.obstacles]
-
-    def _lower_bounds(self, state: ControlState, rows: NDArray[np.int64]) -> Vec:
-        """(len(rows), n_obstacles) lower bounds of the distances of the geometries `rows`'
-        bounding spheres to the obstacles at the state (`kernel.sphere_lower_bounds`):
-        exact distance to a box for box obstacles, bounding spheres otherwise."""
-        out = np.empty((rows.shape[0], len(self.obstacles)))
-        kernel.sphere_lower_bounds(
-            state.kb, state.nv, self._geom_joint, self._center_joint, self._geom_radii, rows,
-            self._box_idx, self._box_R, self._box_p, self._box_half, self._rnd_idx,
-            self._rnd_R, self._rnd_p, self._rnd_r, out,
-        )  # fmt: skip
-        return out
-
-    def _broad_phase(self, state: ControlState) -> tuple[Vec, Vec]:
-        """((n_geoms, n_obstacles) mask of the pairs that may be within d_influence,
-        (n_geoms,) bound of how far each geometry moved since the mask was computed).
-
-        With motion_g = sum_i levers[g, i] |(q (-) q_broad)_i| (an upper bound of the
-        displacement of g's bounding-sphere centre, so its lower bound shrank by at most
-        motion_g), the mask is reused while motion_g < the smallest margin lb - d_influence
-        of g's skipped pairs (>= broad_margin when computed): no skipped pair can have come
-        within d_influence (conservative, no false skip). Otherwise it is recomputed.
-        """
-        if self._q_broad is not None and self._cache_ok:
-            motion = self._motion
-            reuse, _ = kernel.broad_motion(
-                state.model.JT, self._q_broad, state.q, self._levers, self._skip_margin,
-                self._near_margin, self._dq, motion,
-            )  # fmt: skip
-            if reuse:
-                return self._near, motion
-        lb = self._lower_bounds(state, self._all_rows)
-        self._near = np.empty(lb.shape, dtype=bool)
-        self._skip_margin = np.empty(len(self.geoms))
-        self._near_margin = np.empty(len(self.geoms))
-        kernel.broad_update(
-            lb, self.d_influence, self.broad_margin, self._near, self._skip_margin,
-            self._near_margin,
-        )  # fmt: skip
-        self._q_broad = state.q.copy()
-        return self._near, np.zeros(len(self.geoms))
 
     def idle(self, state: ControlState) -> bool:
         """True when no pair can be within d_influence at the state without a narrow
@@ -323,32 +303,97 @@ class CollisionChecker:
         )  # fmt: skip
         return reuse and not near
 
-    def no_narrow_phase(
-        self,
-        JT: Vec,
-        kb: Vec,
-        q: Vec,
-        max_candidates: int | None,
-        q_last: Vec | None = None,
-    ) -> bool:
-        """True when `distances(state, max_candidates=max_candidates)` at the state of
-        configuration q (kb its `ControlState.kb`, JT its model's joint table) would call
-        Coal for no pair, decided in one kernel call (`kernel.collision_idle`: the same
-        broad phase, reuse test, sphere prefilter and box face-plane bound); it then also
-        stores a recomputed broad phase, as `distances` would, and copies q into q_last
-        (the controller's common tick); otherwise nothing changes.
-        Needs a computed broad phase (after a first `distances`) and finite levers."""
-        if self._q_broad is None or not self._cache_ok or not self.geoms or not self.obstacles:
-            raise InvalidValue("no_narrow_phase needs a computed, reusable broad phase")
-        return bool(
-            kernel.collision_idle(
-                kb, JT, q, self.d_influence, self.broad_margin,
-                -1 if max_candidates is None else int(max_candidates), *self._idle_static,
-                self._q_broad, self._levers, self._near, self._skip_margin,
-                self._near_margin, self._dq, self._motion,
-                self._q_scratch if q_last is None else q_last,
-            )
+    def candidates(self, JT: Vec, kb: Vec, q: Vec, max_candidates: int | None) -> int:
+        """How many pairs `distances(state, max_candidates=max_candidates)` hands to Coal
+        at the state of configuration q (kb its `ControlState.kb`, JT its model's joint
+        table), decided in one kernel call (`kernel.collision_candidates`), which also
+        stores the broad phase as `distances` does. The pairs and their geometries' world
+        poses are left in the checker's buffers for `_coal`.
+
+        The broad phase keeps, per geometry, the pairs whose bounding-sphere lower bound
+        lb (the exact sphere-box distance for a box, bounding spheres otherwise) is within
+        d_influence + broad_margin. With motion_g = sum_i levers[g, i] |(q (-) q_broad)_i|
+        (an upper bound of the displacement of g's bounding-sphere centre, so its lower
+        bound shrank by at most motion_g), the mask is reused while motion_g < the
+        smallest margin lb - d_influence of g's skipped pairs (>= broad_margin when
+        computed): no skipped pair can have come within d_influence (conservative, no
+        false skip). Otherwise it is recomputed. A geometry whose kept pairs were all
+        farther than d_influence + motion_g is still beyond d_influence: no narrow phase
+        for it. Above the cap (or without one), only the pairs whose current bounding
+        sphere is within d_influence remain (the cap's smallest bounds beyond it), and box
+        pairs that a face plane of the box separates by more than d_influence are dropped
+        (Coal would return them farther).
+        """
+        if not self.geoms or not self.obstacles:
+            return 0
+        n = kernel.collision_candidates(
+            kb, JT, q, self.d_influence, self.broad_margin,
+            -1 if max_candidates is None else int(max_candidates), *self._cand_static,
+            self._q_broad is not None and self._cache_ok, self._q_broad_buf, self._levers,
+            self._near, self._skip_margin, self._near_margin, self._dq, self._motion,
+            self._cand, self._poses,
         )  # fmt: skip
+        self._q_broad = self._q_broad_buf  # (written in place by the kernel)
+        return int(n)
+
+    def _coal(self, n: int, d_influence: float) -> Vec:
+        """Coal's distances of the first n pairs of the candidate buffers, (n, 10): d, the
+        robot's and the obstacle's witness points, Coal's normal (read in contact only);
+        the points are not read for a pair beyond d_influence (it gets no row). One
+        transform, updated in place when the geometry changes (pairs come grouped by
+        geometry)."""
+        W = np.empty((n, 10))
+        R, p = self._pose_R, self._pose_p
+        shapes, obs, obs_tf = self._shapes, self._obs_shapes, self._obs_tf
+        req, res = self._request, self._result
+        tf = self._tf
+        distance, clear = coal.distance, res.clear
+        dist = []
+        g_prev = -1
+        for t, (g, k) in enumerate(self._cand[:n].tolist()):
+            if g != g_prev:
+                tf.setRotation(R[t])
+                tf.setTranslation(p[t])
+                g_prev = g
+            clear()
+            d = distance(shapes[g], tf, obs[k], obs_tf[k], req, res)
+            dist.append(d)
+            if d > d_influence:
+                continue
+            W[t, 1:4] = res.getNearestPoint1()
+            W[t, 4:7] = res.getNearestPoint2()
+            if not d > 1e-9:  # `kernel.pair_row` takes Coal's normal in contact
+                W[t, 7:10] = res.normal
+        W[:, 0] = dist
+        return W
+
+    def _pairs(self, kb: Vec, JT: Vec, n: int, d_influence: float) -> Pairs:
+        """The narrow phase of the first n candidate pairs: Coal's distances (`_coal`), then
+        in one kernel call (`kernel.collision_pairs`) the pairs within d_influence with
+        their unit normals (obstacle -> robot) and rows n^T J_p (d_dot = n^T J_p v, J_p
+        the world-aligned point Jacobian of the robot's witness point), sorted by
+        distance."""
+        W = self._coal(n, d_influence)
+        normals = np.empty((n, 3))
+        rows = np.zeros((n, JT.shape[0] + 1))
+        order = np.empty(n, dtype=np.int64)
+        m = kernel.collision_pairs(
+            kb, JT, self._geom_joint, self._cand, W, n, d_influence, normals, rows, order
+        )
+        return Pairs(W, normals, rows, order[:m], self._cand[:n].copy())
+
+    def distance_list(self, pairs: Pairs, limit: int | None = None) -> list[Distance]:
+        """`Distance` objects of the sorted pairs (the first `limit`)."""
+        names = self._pair_names
+        W, cand = pairs.W, pairs.cand
+        out = []
+        for t in pairs.order[:limit].tolist():
+            d = Distance._new(
+                names[cand[t, 0]][cand[t, 1]], float(W[t, 0]), W[t, 1:4], W[t, 4:7],
+                pairs.normals[t], pairs.rows[t : t + 1],
+            )  # fmt: skip
+            out.append(d)
+        return out
 
     def distances(
         self, state: ControlState, all_pairs: bool = False, max_candidates: int | None = None
@@ -356,84 +401,30 @@ class CollisionChecker:
         """Pairs within `d_influence` (every pair with `all_pairs`), sorted by distance.
 
         `max_candidates` caps the narrow phase to the pairs with the smallest bounding-
-        sphere lower bounds (for a caller that keeps only the closest few pairs).
+        sphere lower bounds (for a caller that keeps only the closest few pairs); the
+        broad phase and the prefilters are `candidates`'.
 
         Reads the joint placements of the state's forward kinematics (`ControlState.kb`):
         no extra forward-kinematics pass.
         """
-        n = state.n
-        out: list[Distance] = []
         if not self.geoms or not self.obstacles:
-            return out
-        if all_pairs:
-            near = np.ones((len(self.geoms), len(self.obstacles)), dtype=bool)
-            rows = np.arange(len(self.geoms))
-        else:
-            near, motion = self._broad_phase(state)
-            # a geometry whose kept pairs were all farther than d_influence + motion at the
-            # broad phase is still beyond d_influence: no narrow phase for it
-            rows = np.flatnonzero(motion >= self._near_margin)
-            if not rows.size:
-                return out
-        rows = rows.astype(np.int64)
-        if not all_pairs and (max_candidates is None or int(near[rows].sum()) > max_candidates):
-            # the broad phase keeps a margin for its cache; the narrow phase only needs the
-            # pairs whose current bounding sphere is within d_influence (below the cap, GJK
-            # on a hull, 2-7 us a pair, is cheaper than this prefilter: the pairs it would
-            # drop are farther than d_influence and dropped after the narrow phase anyway)
-            lb = self._lower_bounds(state, rows)
-            now = lb <= self.d_influence
-            if max_candidates is not None and int(now.sum()) > max_candidates:
-                cut = np.partition(lb[now], max_candidates - 1)[max_candidates - 1]
-                now &= lb <= cut
-            near = np.zeros_like(near)
-            near[rows] = now
-            rows = rows[now.any(axis=1)]
-        sub_g, sub_k = np.nonzero(near[rows])
-        if not all_pairs and sub_g.size:
-            # drop the pairs with a box obstacle that a face plane of the box separates from
-            # the geometry by more than d_influence (Coal would return them farther)
-            boxes = self._box_of[sub_k]
-            isbox = np.flatnonzero(boxes >= 0)
-            if isbox.size:
-                lb = np.empty(isbox.size)
-                kernel.box_face_bounds(
-                    state.kb, state.nv, self._geom_joint, self._verts, self._vstart,
-                    rows[sub_g[isbox]], boxes[isbox], self._box_R, self._box_p,
-                    self._box_half, lb,
-                )  # fmt: skip
-                far = isbox[lb > self.d_influence]
-                if far.size:
-                    keep = np.ones(sub_g.size, dtype=bool)
-                    keep[far] = False
-                    sub_g, sub_k = sub_g[keep], sub_k[keep]
-        poses = np.empty((rows.shape[0], 12))
-        kernel.geom_poses(state.kb, state.nv, self._geom_joint, self._placement, rows, poses)
+            return []
         JT = state.model.JT
-        gi_prev = -1
-        for t, k in zip(sub_g.tolist(), sub_k.tolist(), strict=True):
-            gi = int(rows[t])
-            if gi != gi_prev:
-                g = self.geoms[gi]
-                oMg = coal.Transform3s(poses[t, :9].reshape(3, 3), poses[t, 9:])
-                gi_prev = gi
-            self._result.clear()
-            d = coal.distance(
-                g.shape, oMg, self._obs_shapes[k], self._obs_tf[k], self._request, self._result
-            )
-            if not all_pairs and d > self.d_influence:
-                continue
-            p1 = np.array(self._result.getNearestPoint1())
-            p2 = np.array(self._result.getNearestPoint2())
-            # the unit normal (obstacle -> robot) and n^T J_p (`kernel.pair_row`)
-            cn = _ZERO3 if d > 1e-9 else np.array(self._result.normal, dtype=float)
-            normal = np.empty(3)
-            J = np.zeros((1, n))
-            if not kernel.pair_row(state.kb, JT, g.joint, p1, p2, float(d), cn, normal, J[0]):
-                continue
-            out.append(Distance._new(self._pair_names[gi][k], float(d), p1, p2, normal, J))
-        out.sort(key=lambda x: x.distance)
-        return out
+        if all_pairs:
+            ng, no = len(self.geoms), len(self.obstacles)
+            self._cand[:, 0] = np.repeat(np.arange(ng), no)
+            self._cand[:, 1] = np.tile(np.arange(no), ng)
+            kernel.geom_poses(
+                state.kb, state.nv, self._geom_joint, self._placement, self._cand[:, 0],
+                self._poses,
+            )  # fmt: skip
+            n, d_influence = ng * no, np.inf
+        else:
+            n = self.candidates(JT, state.kb, state.q, max_candidates)
+            if not n:
+                return []
+            d_influence = self.d_influence
+        return self.distance_list(self._pairs(state.kb, JT, n, d_influence))
 
     def min_distance(self, state: ControlState) -> float:
         """Smallest robot-obstacle distance [m] over every pair (inf without obstacles)."""
@@ -469,30 +460,64 @@ class CollisionLimit(Limit):
             raise InvalidValue(f"max_pairs must be a positive integer, got {max_pairs}")
         self.max_pairs = int(max_pairs)
         self.escape_speed = _validate.in_range("escape_speed", escape_speed, 0.0, np.inf)
-        self.last_distances: list = []
+        self._last: Pairs | None = None  # the last tick's pairs (None: no pair near)
         self._idle: LimitRows | None = None  # all padding: the rows when no pair is near
+        pad = f"{self.name}:-"
+        self._pad_labels = (pad,) * self.max_pairs
+        self._labels = [[f"{self.name}:{p}" for p in row] for row in checker._pair_names]
+
+    @property
+    def last_distances(self) -> list[Distance]:
+        """The pairs of the last tick's rows, closest first (at most `max_pairs`)."""
+        if self._last is None:
+            return []
+        return self.checker.distance_list(self._last, self.max_pairs)
+
+    @property
+    def last_min_distance(self) -> float | None:
+        """[m] the smallest distance of the last tick's pairs (None: no pair near)."""
+        p = self._last
+        return None if p is None or not p.order.size else float(p.W[p.order[0], 0])
+
+    def clear(self) -> None:
+        """No pair near this tick (`last_distances` empty)."""
+        self._last = None
+
+    def idle_rows(self, n: int) -> LimitRows:
+        """The constant (read-only) all-padding rows for n = nv + 1 columns."""
+        if self._idle is None or self._idle.G.shape[1] != n:
+            G = np.zeros((self.max_pairs, n))
+            h = np.full(self.max_pairs, INACTIVE)
+            G.flags.writeable = h.flags.writeable = False
+            self._idle = LimitRows(G, h, self._pad_labels)
+        return self._idle
+
+    def fill(self, kb: Vec, JT: Vec, n: int, G: Vec, h: Vec) -> tuple[str, ...]:
+        """The rows of the checker's n candidate pairs (after `CollisionChecker.candidates`)
+        into G (max_pairs, nv + 1) and h (max_pairs,): the narrow phase, then
+        `kernel.collision_limit_rows`; returns the rows' labels."""
+        pairs = self.checker._pairs(kb, JT, n, self.checker.d_influence)
+        m = min(pairs.order.size, self.max_pairs)
+        kernel.collision_limit_rows(
+            pairs.W, pairs.rows, pairs.order, m, self.gain / self.dt, self.d_safe,
+            self.escape_speed, INACTIVE, G, h,
+        )  # fmt: skip
+        self._last = pairs
+        if not m:
+            return self._pad_labels
+        names, cand = self._labels, pairs.cand
+        used = [names[cand[t, 0]][cand[t, 1]] for t in pairs.order[:m].tolist()]
+        return (*used, *self._pad_labels[m:])
 
     def rows(self, state: ControlState) -> LimitRows:
         # narrow phase on the 2 max_pairs pairs with the smallest sphere bounds, keep max_pairs
-        if self.checker.idle(state):
-            ds = []
-        else:
-            ds = self.checker.distances(state, max_candidates=2 * self.max_pairs)
-            ds = ds[: self.max_pairs]
-        self.last_distances = ds
-        if not ds:  # the common case far from every obstacle: constant (read-only) rows
-            if self._idle is None or self._idle.G.shape[1] != state.n:
-                G = np.zeros((self.max_pairs, state.n))
-                h = np.full(self.max_pairs, INACTIVE)
-                G.flags.writeable = h.flags.writeable = False
-                self._idle = LimitRows(G, h, (f"{self.name}:-",) * self.max_pairs)
-            return self._idle
-        G = np.zeros((self.max_pairs, state.n))
-        h = np.full(self.max_pairs, INACTIVE)
-        labels = [f"{self.name}:-"] * self.max_pairs
-        k = self.gain / self.dt
-        for i, d in enumerate(ds):
-            G[i] = -d.jacobian[0]
-            h[i] = max(k * (d.distance - self.d_safe), -self.escape_speed)
-            labels[i] = f"{self.name}:{d.pair}"
-        return LimitRows(G, h, tuple(labels))
+        n = self.checker.candidates(state.model.JT, state.kb, state.q, 2 * self.max_pairs)
+        if not n:  # the common case far from every obstacle: constant (read-only) rows
+            self._last = None
+            return self.idle_rows(state.n)
+        G = np.empty((self.max_pairs, state.n))
+        h = np.empty(self.max_pairs)
+        labels = self.fill(state.kb, state.model.JT, n, G, h)
+        if labels is self._pad_labels:  # no pair within influence after all
+            return self.idle_rows(state.n)
+        return LimitRows(G, h, labels)
