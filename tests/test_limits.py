@@ -304,9 +304,10 @@ def test_narrow_phase_is_skipped_only_when_no_pair_can_be_within_influence(panda
 def test_candidates_hand_coal_every_pair_within_influence(panda, monkeypatch, max_candidates):
     """`CollisionChecker.candidates` (broad phase, reuse test, sphere prefilter, box face
     planes in one kernel call) on a random walk near a box, a tilted box, a sphere, a
-    capsule and a cylinder: `distances` calls Coal exactly for the candidates; below the
-    cap every pair within d_influence (Coal from scratch on every pair) is a candidate and
-    is returned; no candidate at all means no pair within d_influence."""
+    capsule and a cylinder: `distances` calls Coal exactly for the candidates and returns
+    pairs within d_influence only (Coal from scratch on every pair); below the cap every
+    pair within d_influence is a candidate and is returned (the cap ranks the pairs that
+    the bounds leave); no candidate at all means no pair within d_influence."""
     import coal
 
     problem, kin = panda
@@ -354,7 +355,8 @@ def test_candidates_hand_coal_every_pair_within_influence(panda, monkeypatch, ma
         ds = checker.distances(state, max_candidates=max_candidates)
         assert calls == n, i
         assert {d.pair for d in ds} <= cand
-        if max_candidates is None or n < max_candidates:
+        assert {d.pair for d in ds} <= near, i
+        if max_candidates is None or n < max_candidates:  # the cap cut no pair
             assert near <= cand, (i, near - cand)
             assert {d.pair for d in ds} == near, i
         if not n:

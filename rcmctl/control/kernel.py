@@ -398,12 +398,11 @@ def log3(R, out):
 @njit
 def jlog3(theta, w, Jl):
     """pinocchio::Jlog3(theta, log) into Jl (3, 3)."""
-    st, ct = math.sin(theta), math.cos(theta)
-    st_1mct = st / (1.0 - ct)
     if theta < PREC3:
         alpha = 1.0 / 12.0 + theta * theta / 720.0
         diag = 0.5 * (2.0 - theta * theta / 6.0)
-    else:
+    else:  # (1 - cos(theta) > 0 here: no 0 / 0 at theta = 0 in plain Python)
+        st_1mct = math.sin(theta) / (1.0 - math.cos(theta))
         alpha = 1.0 / (theta * theta) - st_1mct / (2.0 * theta)
         diag = 0.5 * (theta * st_1mct)
     for i in range(3):
@@ -1411,8 +1410,8 @@ def broad_update(lb, d_influence, broad_margin, near, skip_margin, near_margin):
 def collision_candidates(
     kb, JT, q, d_influence, broad_margin, max_candidates, geom_joint, center_joint, radii,
     box_idx, box_R, box_p, box_half, rnd_idx, rnd_R, rnd_p, rnd_r, verts, vstart, box_of,
-    placement, reusable, q_broad, levers, near, skip_margin, near_margin, dq, motion, cand,
-    poses,
+    placement, obs_R, obs_p, obs_sup, axis, reusable, q_broad, levers, near, skip_margin,
+    near_margin, dq, motion, cand, poses,
 ):  # fmt: skip
     """The pairs `CollisionChecker.distances(state, max_candidates=max_candidates)` hands
     to Coal (q the state's configuration, kb its `fk` buffer; max_candidates < 0: None):
@@ -1423,9 +1422,11 @@ def collision_candidates(
        skip_margin, near_margin; motion zeroed);
     2. the geometries that moved at least their kept pairs' margin;
     3. when no cap is given or more pairs than the cap are kept, the sphere prefilter
-       (pairs whose current bounding sphere is within d_influence; beyond the cap, those
-       with the cap's smallest bounds, ties kept);
-    4. the box face-plane bound (`box_face_bounds`) dropping box pairs beyond d_influence.
+       (pairs whose current bounding sphere is within d_influence);
+    4. each pair's lower bound (`pair_bound`: a box's face planes, the separation along
+       the pair's last witness direction `axis`) dropping pairs beyond d_influence;
+    5. beyond the cap, the pairs with the cap's smallest lower bounds (the larger of the
+       sphere's and the pair's; ties kept).
 
     cand[:count] gets the pairs (geometry, obstacle) in row-major order, poses[:count]
     each pair's geometry world pose (`geom_poses`). Returns count."""
@@ -1462,66 +1463,74 @@ def collision_candidates(
             rows[t] = g
             t += 1
     sel = near[rows]
+    key = np.empty((nrows, no))  # the pairs' lower bounds (the cap ranks by them)
     if max_candidates < 0 or count > max_candidates:  # the sphere prefilter
-        lb2 = np.empty((nrows, no))
         sphere_lower_bounds(
             kb, nv, geom_joint, center_joint, radii, rows, box_idx, box_R, box_p, box_half,
-            rnd_idx, rnd_R, rnd_p, rnd_r, lb2,
+            rnd_idx, rnd_R, rnd_p, rnd_r, key,
         )  # fmt: skip
-        now = 0
         for t in range(nrows):
             for k in range(no):
-                sel[t, k] = lb2[t, k] <= d_influence
-                if sel[t, k]:
-                    now += 1
-        if max_candidates >= 0 and now > max_candidates:
-            vals = np.empty(now)
-            i = 0
-            for t in range(nrows):
-                for k in range(no):
-                    if sel[t, k]:
-                        vals[i] = lb2[t, k]
-                        i += 1
-            cut = np.sort(vals)[max_candidates - 1]
-            for t in range(nrows):
-                for k in range(no):
-                    if sel[t, k] and not (lb2[t, k] <= cut):
-                        sel[t, k] = False
-    one_g = np.empty(1, dtype=np.int64)
-    one_b = np.empty(1, dtype=np.int64)
-    face = np.empty(1)
-    n = 0
+                sel[t, k] = key[t, k] <= d_influence
+    else:
+        key[:] = -np.inf
+    now = 0
     for t in range(nrows):
         for k in range(no):
             if not sel[t, k]:
                 continue
-            if box_of[k] >= 0:
-                one_g[0] = rows[t]
-                one_b[0] = box_of[k]
-                box_face_bounds(
-                    kb, nv, geom_joint, verts, vstart, one_g, one_b, box_R, box_p, box_half,
-                    face,
-                )  # fmt: skip
-                if face[0] > d_influence:
-                    continue
-            cand[n, 0] = rows[t]
-            cand[n, 1] = k
-            n += 1
+            bound = pair_bound(
+                kb, nv, geom_joint, verts, vstart, rows[t], k, box_of, box_R, box_p,
+                box_half, obs_R, obs_p, obs_sup, axis,
+            )  # fmt: skip
+            if bound > d_influence:  # Coal's distance (GJK's, >= the true one) is farther
+                sel[t, k] = False
+                continue
+            if bound > key[t, k]:
+                key[t, k] = bound
+            now += 1
+    if max_candidates >= 0 and now > max_candidates:  # the cap: the smallest bounds
+        vals = np.empty(now)
+        i = 0
+        for t in range(nrows):
+            for k in range(no):
+                if sel[t, k]:
+                    vals[i] = key[t, k]
+                    i += 1
+        cut = np.sort(vals)[max_candidates - 1]
+        for t in range(nrows):
+            for k in range(no):
+                if sel[t, k] and not (key[t, k] <= cut):
+                    sel[t, k] = False
+    n = 0
+    for t in range(nrows):
+        for k in range(no):
+            if sel[t, k]:
+                cand[n, 0] = rows[t]
+                cand[n, 1] = k
+                n += 1
     geom_poses(kb, nv, geom_joint, placement, cand[:n, 0], poses)
     return n
 
 
 @njit
-def collision_pairs(kb, JT, geom_joint, cand, W, n, d_influence, normals, rows, order):
+def collision_pairs(kb, JT, geom_joint, cand, W, n, d_influence, normals, rows, order, axis):
     """The pairs of Coal's results W[:n] (per candidate `cand[t]`: d, the robot's and the
     obstacle's witness points, Coal's normal) within d_influence that have a row
     (`pair_row`: the unit normal into normals[t], n^T J_p into rows[t, :nv]), their
     candidate indices sorted by distance into order (stable: candidate order among equal
-    distances, as `list.sort`). Returns their count."""
+    distances, as `list.sort`). Returns their count. Each separated pair's witness
+    direction (p1 - p2) / |p1 - p2| goes into axis[g, k] (`pair_bound`'s next axis)."""
     keep = np.empty(n, dtype=np.int64)
     m = 0
     for t in range(n):
         d = W[t, 0]
+        if d > 1e-9 and math.isfinite(d):
+            u0, u1, u2 = W[t, 1] - W[t, 4], W[t, 2] - W[t, 5], W[t, 3] - W[t, 6]
+            nn = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+            if math.isfinite(nn) and nn > 1e-12:
+                g, k = cand[t, 0], cand[t, 1]
+                axis[g, k, 0], axis[g, k, 1], axis[g, k, 2] = u0 / nn, u1 / nn, u2 / nn
         if d > d_influence:
             continue
         if pair_row(
@@ -1582,30 +1591,46 @@ def point_row(kb, JT, joint, p, nrm, out):
         j = int(JT[r, 1])
 
 
+# obstacle kinds of `pair_bound`'s support table (obs_sup: kind, then its sizes)
+OB_BOX, OB_SPHERE, OB_CAPSULE, OB_CYLINDER = 0.0, 1.0, 2.0, 3.0
+
+
 @njit
-def box_face_bounds(
-    kb, nv, geom_joint, verts, vstart, pair_g, pair_box, box_R, box_p, box_half, out
-):
-    """Lower bounds of the distances between geometries and box obstacles from the box's
-    face planes: for pair t (geometry pair_g[t], box pair_box[t]), the largest over the six
-    faces of the smallest signed distance of the geometry's vertices
-    (verts[vstart[g]:vstart[g + 1]], in its parent joint's frame; a convex geometry is the
-    hull of its vertices) to the face's plane: every point of the geometry is at least
-    that far from the box (the box lies on the inner side of each plane)."""
+def pair_bound(
+    kb, nv, geom_joint, verts, vstart, g, k, box_of, box_R, box_p, box_half, obs_R, obs_p,
+    obs_sup, axis,
+):  # fmt: skip
+    """A lower bound of the distance between geometry g (the hull of its vertices
+    verts[vstart[g]:vstart[g + 1]], in its parent joint's frame) and obstacle k, -inf if
+    none applies:
+
+    - a box: the largest over its six face planes of the smallest signed distance of the
+      vertices to the plane (every point of the geometry is at least that far from the
+      box, which lies on the inner side of each plane);
+    - with a finite unit axis n (obstacle -> robot; the pair's last witness direction):
+      the separation along n, min_v n.v - max_x n.x over the obstacle (its support:
+      box n.c + sum_j half_j |n.R_j|; sphere n.c + r; capsule n.c + L/2 |n.a| + r;
+      cylinder n.c + L/2 |n.a| + r sqrt(1 - (n.a)^2); a the obstacle's z axis): for any
+      unit n, |x - y| >= n.(x - y) >= that separation.
+    """
     OM = J_START + 9 * nv
-    lo = np.empty(6)
-    for t in range(pair_g.shape[0]):
-        g = pair_g[t]
-        b = pair_box[t]
-        o = OM + 12 * geom_joint[g]
-        for f in range(6):
-            lo[f] = np.inf
-        for i in range(vstart[g], vstart[g + 1]):
-            w0 = kb[o + 9] + kb[o] * verts[i, 0] + kb[o + 1] * verts[i, 1] + kb[o + 2] * verts[i, 2]
-            w1 = kb[o + 10] + kb[o + 3] * verts[i, 0] + kb[o + 4] * verts[i, 1]
-            w1 += kb[o + 5] * verts[i, 2]
-            w2 = kb[o + 11] + kb[o + 6] * verts[i, 0] + kb[o + 7] * verts[i, 1]
-            w2 += kb[o + 8] * verts[i, 2]
+    o = OM + 12 * geom_joint[g]
+    b = box_of[k]
+    use_axis = math.isfinite(axis[g, k, 0] + axis[g, k, 1] + axis[g, k, 2])
+    n0, n1, n2 = axis[g, k, 0], axis[g, k, 1], axis[g, k, 2]
+    lo = np.full(6, np.inf)
+    amin = np.inf
+    for i in range(vstart[g], vstart[g + 1]):
+        w0 = kb[o + 9] + kb[o] * verts[i, 0] + kb[o + 1] * verts[i, 1] + kb[o + 2] * verts[i, 2]
+        w1 = kb[o + 10] + kb[o + 3] * verts[i, 0] + kb[o + 4] * verts[i, 1]
+        w1 += kb[o + 5] * verts[i, 2]
+        w2 = kb[o + 11] + kb[o + 6] * verts[i, 0] + kb[o + 7] * verts[i, 1]
+        w2 += kb[o + 8] * verts[i, 2]
+        if use_axis:
+            x = n0 * w0 + n1 * w1 + n2 * w2
+            if x < amin:
+                amin = x
+        if b >= 0:
             for a in range(3):
                 loc = w0 * box_R[b, 0, a] + w1 * box_R[b, 1, a] + w2 * box_R[b, 2, a]
                 loc -= box_p[b, a]
@@ -1615,11 +1640,32 @@ def box_face_bounds(
                 x = -loc - box_half[b, a]
                 if x < lo[2 * a + 1]:
                     lo[2 * a + 1] = x
+    best = -np.inf
+    if b >= 0:
         best = lo[0]
         for f in range(1, 6):
             if lo[f] > best:
                 best = lo[f]
-        out[t] = best
+    if use_axis:
+        sup = n0 * obs_p[k, 0] + n1 * obs_p[k, 1] + n2 * obs_p[k, 2]
+        kind = obs_sup[k, 0]
+        if kind == OB_BOX:
+            for j in range(3):
+                c = n0 * obs_R[k, 0, j] + n1 * obs_R[k, 1, j] + n2 * obs_R[k, 2, j]
+                sup += obs_sup[k, 1 + j] * abs(c)
+        else:
+            c = n0 * obs_R[k, 0, 2] + n1 * obs_R[k, 1, 2] + n2 * obs_R[k, 2, 2]
+            r = obs_sup[k, 1]
+            if kind == OB_SPHERE:
+                sup += r
+            elif kind == OB_CAPSULE:
+                sup += obs_sup[k, 2] * abs(c) + r
+            else:  # cylinder
+                sup += obs_sup[k, 2] * abs(c) + r * math.sqrt(max(0.0, 1.0 - c * c))
+        sep = amin - sup
+        if sep > best:
+            best = sep
+    return best
 
 
 @njit

@@ -247,7 +247,7 @@ class CollisionChecker:
         self._rnd_p = np.array([self._obs_p[k] for k in self._round_idx]).reshape(-1, 3)
         self._rnd_r = np.array([self._round_r[k] for k in self._round_idx], dtype=float)
         self._all_rows = np.arange(ng, dtype=np.int64)
-        # the geometries' vertices in their parent joint's frame (`kernel.box_face_bounds`)
+        # the geometries' vertices in their parent joint's frame (`kernel.pair_bound`)
         verts, starts = [], [0]
         for g in self.geoms:
             pts = _vertices(g.shape)
@@ -269,11 +269,28 @@ class CollisionChecker:
         self._dq = np.empty(robot.nv)
         self._motion = np.empty(len(self.geoms))
         self._q_scratch = np.empty(robot.nq)
+        # every obstacle's pose and support (`kernel.pair_bound`), and each pair's last
+        # witness direction (NaN: none yet), the separating axis of its next lower bound
+        no = len(self.obstacles)
+        self._obs_Rs = np.array(self._obs_R).reshape(no, 3, 3)
+        self._obs_ps = np.array(self._obs_p).reshape(no, 3)
+        self._obs_sup = np.zeros((no, 4))
+        kinds = {"box": kernel.OB_BOX, "sphere": kernel.OB_SPHERE}
+        kinds.update(capsule=kernel.OB_CAPSULE, cylinder=kernel.OB_CYLINDER)
+        for k, o in enumerate(self.obstacles):
+            self._obs_sup[k, 0] = kinds[o.shape]
+            if o.shape == "box":
+                self._obs_sup[k, 1:] = self._half[k]
+            else:  # radius, half length (Coal's capsule and cylinder lie along local z)
+                self._obs_sup[k, 1] = o.size[0]
+                self._obs_sup[k, 2] = 0.5 * o.size[1] if len(o.size) > 1 else 0.0
+        self._axis = np.full((ng, no, 3), np.nan)
         # `kernel.collision_candidates`' constant arguments, and its outputs (every pair)
         self._cand_static = (
             self._geom_joint, self._center_joint, self._geom_radii, self._box_idx,
             self._box_R, self._box_p, self._box_half, self._rnd_idx, self._rnd_R, self._rnd_p,
             self._rnd_r, self._verts, self._vstart, self._box_of, self._placement,
+            self._obs_Rs, self._obs_ps, self._obs_sup, self._axis,
         )  # fmt: skip
         n_pairs = ng * len(self.obstacles)
         self._cand = np.zeros((n_pairs, 2), dtype=np.int64)
@@ -336,10 +353,10 @@ class CollisionChecker:
         self._q_broad = self._q_broad_buf  # (written in place by the kernel)
         return int(n)
 
-    def _coal(self, n: int, d_influence: float) -> Vec:
+    def _coal(self, n: int) -> Vec:
         """Coal's distances of the first n pairs of the candidate buffers, (n, 10): d, the
-        robot's and the obstacle's witness points, Coal's normal (read in contact only);
-        the points are not read for a pair beyond d_influence (it gets no row). One
+        robot's and the obstacle's witness points, Coal's normal (read in contact only;
+        a pair beyond d_influence gets no row, its points give its next bound's axis). One
         transform, updated in place when the geometry changes (pairs come grouped by
         geometry)."""
         W = np.empty((n, 10))
@@ -358,8 +375,6 @@ class CollisionChecker:
             clear()
             d = distance(shapes[g], tf, obs[k], obs_tf[k], req, res)
             dist.append(d)
-            if d > d_influence:
-                continue
             W[t, 1:4] = res.getNearestPoint1()
             W[t, 4:7] = res.getNearestPoint2()
             if not d > 1e-9:  # `kernel.pair_row` takes Coal's normal in contact
@@ -373,13 +388,14 @@ class CollisionChecker:
         their unit normals (obstacle -> robot) and rows n^T J_p (d_dot = n^T J_p v, J_p
         the world-aligned point Jacobian of the robot's witness point), sorted by
         distance."""
-        W = self._coal(n, d_influence)
+        W = self._coal(n)
         normals = np.empty((n, 3))
         rows = np.zeros((n, JT.shape[0] + 1))
         order = np.empty(n, dtype=np.int64)
         m = kernel.collision_pairs(
-            kb, JT, self._geom_joint, self._cand, W, n, d_influence, normals, rows, order
-        )
+            kb, JT, self._geom_joint, self._cand, W, n, d_influence, normals, rows, order,
+            self._axis,
+        )  # fmt: skip
         return Pairs(W, normals, rows, order[:m], self._cand[:n].copy())
 
     def distance_list(self, pairs: Pairs, limit: int | None = None) -> list[Distance]:
