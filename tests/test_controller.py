@@ -340,14 +340,18 @@ def test_bench_control_reports_ticks_without_the_reference_shaping():
     ctrl.track(Target(pixel=(300.0, 200.0)), q0, lam0)
     d = ctrl.step(q0, lam0).diagnostics
     assert 0.0 < d.reference_time < d.step_time
-    lines = bench_control(problem, ticks=300)
-    names = ["pinv 2 levels", "pinv 3 levels", "hqp 2 levels", "hqp 3 levels"]
-    for name in names:  # tick, whole step, free vs limit-active
-        assert sum(line.lstrip().startswith(name) for line in lines) == 3, name
-    assert sum(line.lstrip().startswith("PlaCo (hard RCM task)") for line in lines) == 2
-    from rcmctl.bench.control import RATIO_GOALS
+    from rcmctl.bench.control import RATIO_GOALS, SCHEDULES
 
-    assert sum(line.startswith("goal ") for line in lines) == len(RATIO_GOALS) + len(names)
+    lines = bench_control(problem, ticks=300)
+    heads = [i for i, line in enumerate(lines) if line.startswith("schedule: ")]
+    assert [lines[i][len("schedule: ") :] for i in heads] == list(SCHEDULES)
+    names = ["pinv 2 levels", "pinv 3 levels", "hqp 2 levels", "hqp 3 levels"]
+    for a, b in zip(heads, [*heads[1:], len(lines)], strict=True):  # each schedule's run
+        part = lines[a + 1 : b]
+        for name in names:  # tick, whole step, free vs limit-active
+            assert sum(line.lstrip().startswith(name) for line in part) == 3, name
+        assert sum(line.lstrip().startswith("PlaCo (hard RCM task)") for line in part) == 2
+        assert sum(line.startswith("goal ") for line in part) == len(RATIO_GOALS) + len(names)
 
 
 def test_safety_monitor_latches_and_holds_the_state():

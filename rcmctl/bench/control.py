@@ -1,18 +1,28 @@
 """`rcmctl bench control`: tick time of the hierarchies and of PlaCo, side by side.
 
-One closed-loop tracking run (targets changing at camera rate, alignment outside the
-timed region) steps every solver once per tick, round-robin, so that all of them see
-the same machine load. A tick, the unit the 1 ms budget (p99 < 1 ms at 1 kHz) applies
-to, is `step(q, lam)` without its reference shaping: state update (FK + Jacobians),
-tasks, every limit (joint position, joint and lambda velocity, insertion range, Coal
-collision distances to the problem's obstacles) and the solve. PlaCo solves the
-equivalent RCM problem (hard position task on a frame carried by a virtual prismatic
-joint along the shaft) fed with the same references, which an rcmctl controller shapes
-itself (Ruckig step, `Diagnostics.reference_time`); the whole step
-(`Diagnostics.step_time`), references included, is reported too. PlaCo's tick is what its
-authors' loop does (`PlacoRcmSolver.step`: the state vector written in one array
-operation, the targets, `update_kinematics()` + `solve(True)`, the state read back); its
-wall and CPU times stop before the adapter builds its `Diagnostics`.
+Every method runs its own closed-loop tracking run (targets changing at camera rate,
+alignment outside the timed region), and the runs advance in turn in one process, so
+that all of them see the same machine load. Two schedules, each a fresh run:
+
+- interleaved: every method one tick in turn. Between two ticks of a method the four
+  others run, which evicts the caches it left; this costs PlaCo's C++ more than
+  rcmctl's ticks (the interpreter and the numba kernels are shared by the four rcmctl
+  controllers and stay warm), so it flatters rcmctl's ratios.
+- blocked: BLOCK (50) ticks of a method in turn, as on a robot, where one controller
+  runs every tick; each tick finds the caches its own loop left.
+
+A tick, the unit the 1 ms budget (p99 < 1 ms at 1 kHz) applies to, is `step(q, lam)`
+without its reference shaping: state update (FK + Jacobians), tasks, every limit (joint
+position, joint and lambda velocity, insertion range, Coal collision distances to the
+problem's obstacles) and the solve. PlaCo solves the equivalent RCM problem (hard
+position task on a frame carried by a virtual prismatic joint along the shaft) fed with
+the references an rcmctl hqp controller shapes for itself (Ruckig step,
+`Diagnostics.reference_time`) in its own closed loop on the same targets, computed once
+before the timed runs; the whole step (`Diagnostics.step_time`), references included, is
+reported too. PlaCo's tick is what its authors' loop does (`PlacoRcmSolver.step`: the
+state vector written in one array operation, the targets, `update_kinematics()` +
+`solve(True)`, the state read back); its wall and CPU times stop before the adapter
+builds its `Diagnostics`.
 
 Wall time is what a real-time loop sees; on a shared machine its p99 is dominated by
 the scheduler (another process running for a few ms), so each line also gives the p99
@@ -32,6 +42,7 @@ from rcmctl.control.controller import ControllerConfig, LaparoscopeController, T
 from rcmctl.problem import Problem
 
 CAMERA_PERIOD = 33  # ticks between camera frames (~30 Hz at 1 kHz)
+PLACO = "PlaCo (hard RCM task)"
 
 
 def _targets(intr, n: int, rng: np.random.Generator) -> list[tuple[float, float]]:
@@ -45,10 +56,48 @@ def _targets(intr, n: int, rng: np.random.Generator) -> list[tuple[float, float]
     return out
 
 
+# the schedules: every method one tick in turn, or blocks of BLOCK ticks per method in turn
+BLOCK = 50
+SCHEDULES = {
+    "interleaved (every method one tick in turn)": 1,
+    f"blocked ({BLOCK} ticks per method in turn)": BLOCK,
+}
+
+
 def bench_control(problem: Problem, ticks: int, with_placo: bool = True) -> list[str]:
-    """Run the comparison; returns the report lines."""
+    """Run the comparison under both schedules (`SCHEDULES`); returns the report lines."""
     kin = problem.kinematics()
     intr = problem.intrinsics()
+    q0 = problem.q0_configuration(kin.robot)
+    lam0 = kin.lambda_at(q0, np.asarray(problem.p_trocar)).lam
+    pixels = _targets(intr, ticks // CAMERA_PERIOD + 1, np.random.default_rng(0))
+    refs = _placo_references(problem, kin, q0, lam0, pixels, ticks) if with_placo else None
+    lines: list[str] = []
+    for title, block in SCHEDULES.items():
+        lines.append(f"schedule: {title}")
+        lines += _run(problem, kin, q0, lam0, pixels, refs, ticks, block)
+    return lines
+
+
+def _placo_references(problem, kin, q0, lam0, pixels, ticks: int) -> list:
+    """The references PlaCo is given, tick by tick: those of an rcmctl hqp controller's
+    own closed loop on the same targets (computed once, untimed, before the timed runs:
+    PlaCo's loop then runs with nothing but PlaCo in it)."""
+    ref_ctrl = LaparoscopeController.from_problem(problem, hierarchy="hqp", kinematics=kin)
+    q, lam = q0.copy(), lam0
+    out = []
+    for i in range(ticks):
+        if i % CAMERA_PERIOD == 0:
+            ref_ctrl.track(Target(pixel=pixels[i // CAMERA_PERIOD], stamp=i * 1e-3), q, lam)
+        cmd = ref_ctrl.step(q, lam)
+        q, lam = cmd.q_next, cmd.lam_next
+        out.append(ref_ctrl.references)
+    return out
+
+
+def _run(problem, kin, q0, lam0, pixels, refs, ticks: int, block: int) -> list[str]:
+    """One timed run: fresh controllers and peer, every method's own closed loop advanced
+    `block` ticks at a time, round-robin, until each has run `ticks` ticks."""
     variants = {
         "pinv 2 levels": ("pinv", False),
         "pinv 3 levels": ("pinv", True),
@@ -61,68 +110,74 @@ def bench_control(problem: Problem, ticks: int, with_placo: bool = True) -> list
         )
         for name, (h, post) in variants.items()
     }
-    q0 = problem.q0_configuration(kin.robot)
-    lam0 = kin.lambda_at(q0, np.asarray(problem.p_trocar)).lam
-    states = {name: (q0.copy(), lam0) for name in ctrls}
-    times = {name: np.empty(ticks) for name in ctrls}
-    steps = {name: np.empty(ticks) for name in ctrls}
-    cpu = {name: np.empty(ticks) for name in ctrls}
-    active = {name: np.zeros(ticks, dtype=bool) for name in ctrls}  # a limit row active
-    peer = ref_ctrl = None
-    if with_placo:
+    names: list[str] = list(ctrls)
+    peer = None
+    if refs is not None:
         from rcmctl.peers.placo_rcm import PlacoRcmSolver
 
         peer = PlacoRcmSolver(
             kin, problem.p_trocar, lambda_range=(problem.lambda_min, problem.lambda_max)
         )
-        ref_ctrl = LaparoscopeController.from_problem(problem, hierarchy="hqp", kinematics=kin)
-        states["PlaCo (hard RCM task)"] = (q0.copy(), lam0)
-        states["_ref"] = (q0.copy(), lam0)
-        times["PlaCo (hard RCM task)"] = np.empty(ticks)
-        steps["PlaCo (hard RCM task)"] = times["PlaCo (hard RCM task)"]  # given its references
-        cpu["PlaCo (hard RCM task)"] = np.empty(ticks)
-    pixels = _targets(intr, ticks // CAMERA_PERIOD + 1, np.random.default_rng(0))
-    rcm_max = dict.fromkeys(times, 0.0)
+        names.append(PLACO)
+    times = {name: np.empty(ticks) for name in names}
+    steps = {name: np.empty(ticks) for name in ctrls}
+    if peer is not None:
+        steps[PLACO] = times[PLACO]  # PlaCo is given its references
+    cpu = {name: np.empty(ticks) for name in names}
+    active = {name: np.zeros(ticks, dtype=bool) for name in ctrls}  # a limit row active
+    rcm_max = dict.fromkeys(names, 0.0)
     gc_was_enabled = gc.isenabled()
-    gc.disable()  # like timeit: a collection pause is not the solver's (run one per frame)
+    gc.disable()  # like timeit: a collection pause is not the solver's (run between blocks)
     try:
-        _loop(ticks, ctrls, ref_ctrl, peer, states, times, steps, cpu, rcm_max, pixels, active)
+        states = {name: (q0.copy(), lam0) for name in names}
+        for start in range(0, ticks, block):
+            stop = min(start + block, ticks)
+            for name in names:
+                if name == PLACO:
+                    _placo_block(peer, refs, states, times, cpu, rcm_max, start, stop)
+                else:
+                    _block(ctrls[name], name, pixels, states, times, steps, cpu, rcm_max,
+                           active, start, stop)  # fmt: skip
+                if block > 1:
+                    gc.collect(0)  # young generation only, outside the timed region
+            if block == 1 and start % CAMERA_PERIOD == CAMERA_PERIOD - 1:
+                gc.collect(0)
     finally:
         if gc_was_enabled:
             gc.enable()
-    return _lines(ctrls, times, steps, cpu, rcm_max, ticks, with_placo, active)
+    return _lines(ctrls, times, steps, cpu, rcm_max, ticks, peer is not None, active)
 
 
-def _loop(ticks, ctrls, ref_ctrl, peer, states, times, steps, cpu, rcm_max, pixels, active) -> None:
-    """The timed closed loop (every solver steps once per tick, round-robin)."""
-    for i in range(ticks):
-        if i % CAMERA_PERIOD == CAMERA_PERIOD - 1:
-            gc.collect(0)  # young generation only, outside the timed region
+def _block(ctrl, name, pixels, states, times, steps, cpu, rcm_max, active, start, stop):
+    """Ticks start..stop of one rcmctl controller's closed loop (targets at camera rate)."""
+    q, lam = states[name]
+    t_tick, t_step, t_cpu, act = times[name], steps[name], cpu[name], active[name]
+    for i in range(start, stop):
         if i % CAMERA_PERIOD == 0:
-            target = Target(pixel=pixels[i // CAMERA_PERIOD], stamp=i * 1e-3)
-            for name, ctrl in ctrls.items():
-                ctrl.track(target, *states[name])
-            if ref_ctrl is not None:
-                ref_ctrl.track(target, *states["_ref"])
-        for name, ctrl in ctrls.items():
-            c0 = time.thread_time()
-            cmd = ctrl.step(*states[name])
-            cpu[name][i] = time.thread_time() - c0
-            states[name] = (cmd.q_next, cmd.lam_next)
-            d = cmd.diagnostics
-            steps[name][i] = d.step_time
-            times[name][i] = d.step_time - d.reference_time
-            rcm_max[name] = max(rcm_max[name], d.rcm_error)
-            active[name][i] = bool(d.active_limits)
-        if peer is not None and ref_ctrl is not None:
-            cmd = ref_ctrl.step(*states["_ref"])
-            states["_ref"] = (cmd.q_next, cmd.lam_next)
-            name = "PlaCo (hard RCM task)"
-            pc = peer.step(*states[name], ref_ctrl.references)
-            cpu[name][i] = peer.last_cpu_time  # the timed part only, like step_time
-            states[name] = (pc.q_next, pc.lam_next)
-            times[name][i] = pc.diagnostics.step_time
-            rcm_max[name] = max(rcm_max[name], pc.diagnostics.rcm_error)
+            ctrl.track(Target(pixel=pixels[i // CAMERA_PERIOD], stamp=i * 1e-3), q, lam)
+        c0 = time.thread_time()
+        cmd = ctrl.step(q, lam)
+        t_cpu[i] = time.thread_time() - c0
+        q, lam = cmd.q_next, cmd.lam_next
+        d = cmd.diagnostics
+        t_step[i] = d.step_time
+        t_tick[i] = d.step_time - d.reference_time
+        rcm_max[name] = max(rcm_max[name], d.rcm_error)
+        act[i] = bool(d.active_limits)
+    states[name] = (q, lam)
+
+
+def _placo_block(peer, refs, states, times, cpu, rcm_max, start, stop):
+    """Ticks start..stop of PlaCo's closed loop, given the reference controller's
+    references of each tick."""
+    q, lam = states[PLACO]
+    for i in range(start, stop):
+        pc = peer.step(q, lam, refs[i])
+        cpu[PLACO][i] = peer.last_cpu_time  # the timed part only, like step_time
+        q, lam = pc.q_next, pc.lam_next
+        times[PLACO][i] = pc.diagnostics.step_time
+        rcm_max[PLACO] = max(rcm_max[PLACO], pc.diagnostics.rcm_error)
+    states[PLACO] = (q, lam)
 
 
 # goals: tick median / lean PlaCo's median, and the whole step's p99 [s]
@@ -133,7 +188,7 @@ WHOLE_STEP_P99_GOAL = 3e-4
 def _lines(ctrls, times, steps, cpu, rcm_max, ticks: int, with_placo: bool, active) -> list[str]:
     warm = min(200, ticks // 10)
     lines = []
-    base = np.median(times["PlaCo (hard RCM task)"][warm:]) if with_placo else None
+    base = np.median(times[PLACO][warm:]) if with_placo else None
     for name, t in times.items():
         t = t[warm:]
         line = report(name, t)
