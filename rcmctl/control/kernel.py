@@ -1481,7 +1481,7 @@ def collision_candidates(
                 continue
             bound = pair_bound(
                 kb, nv, geom_joint, verts, vstart, rows[t], k, box_of, box_R, box_p,
-                box_half, obs_R, obs_p, obs_sup, axis,
+                box_half, obs_R, obs_p, obs_sup, axis, d_influence,
             )  # fmt: skip
             if bound > d_influence:  # Coal's distance (GJK's, >= the true one) is farther
                 sel[t, k] = False
@@ -1520,7 +1520,8 @@ def collision_pairs(kb, JT, geom_joint, cand, W, n, d_influence, normals, rows, 
     (`pair_row`: the unit normal into normals[t], n^T J_p into rows[t, :nv]), their
     candidate indices sorted by distance into order (stable: candidate order among equal
     distances, as `list.sort`). Returns their count. Each separated pair's witness
-    direction (p1 - p2) / |p1 - p2| goes into axis[g, k] (`pair_bound`'s next axis)."""
+    direction (p1 - p2) / |p1 - p2| goes into axis[g, k, :3] (`pair_bound`'s next axis),
+    every pair's distance into axis[g, k, 3]."""
     keep = np.empty(n, dtype=np.int64)
     m = 0
     for t in range(n):
@@ -1531,6 +1532,7 @@ def collision_pairs(kb, JT, geom_joint, cand, W, n, d_influence, normals, rows, 
             if math.isfinite(nn) and nn > 1e-12:
                 g, k = cand[t, 0], cand[t, 1]
                 axis[g, k, 0], axis[g, k, 1], axis[g, k, 2] = u0 / nn, u1 / nn, u2 / nn
+        axis[cand[t, 0], cand[t, 1], 3] = d  # (NaN: no shortcut, > d_influence fails)
         if d > d_influence:
             continue
         if pair_row(
@@ -1596,75 +1598,98 @@ OB_BOX, OB_SPHERE, OB_CAPSULE, OB_CYLINDER = 0.0, 1.0, 2.0, 3.0
 
 
 @njit
-def pair_bound(
-    kb, nv, geom_joint, verts, vstart, g, k, box_of, box_R, box_p, box_half, obs_R, obs_p,
-    obs_sup, axis,
-):  # fmt: skip
-    """A lower bound of the distance between geometry g (the hull of its vertices
-    verts[vstart[g]:vstart[g + 1]], in its parent joint's frame) and obstacle k, -inf if
-    none applies:
-
-    - a box: the largest over its six face planes of the smallest signed distance of the
-      vertices to the plane (every point of the geometry is at least that far from the
-      box, which lies on the inner side of each plane);
-    - with a finite unit axis n (obstacle -> robot; the pair's last witness direction):
-      the separation along n, min_v n.v - max_x n.x over the obstacle (its support:
-      box n.c + sum_j half_j |n.R_j|; sphere n.c + r; capsule n.c + L/2 |n.a| + r;
-      cylinder n.c + L/2 |n.a| + r sqrt(1 - (n.a)^2); a the obstacle's z axis): for any
-      unit n, |x - y| >= n.(x - y) >= that separation.
-    """
-    OM = J_START + 9 * nv
-    o = OM + 12 * geom_joint[g]
-    b = box_of[k]
-    use_axis = math.isfinite(axis[g, k, 0] + axis[g, k, 1] + axis[g, k, 2])
-    n0, n1, n2 = axis[g, k, 0], axis[g, k, 1], axis[g, k, 2]
-    lo = np.full(6, np.inf)
+def _axis_bound(kb, o, verts, i0, i1, k, n0, n1, n2, obs_R, obs_p, obs_sup):
+    """The separation along the unit axis n (obstacle -> robot) between the vertices
+    verts[i0:i1] (joint frame; world pose at kb[o:o + 12]) and obstacle k: min_v n.v - the
+    obstacle's support (`pair_bound`)."""
     amin = np.inf
-    for i in range(vstart[g], vstart[g + 1]):
+    for i in range(i0, i1):
         w0 = kb[o + 9] + kb[o] * verts[i, 0] + kb[o + 1] * verts[i, 1] + kb[o + 2] * verts[i, 2]
         w1 = kb[o + 10] + kb[o + 3] * verts[i, 0] + kb[o + 4] * verts[i, 1]
         w1 += kb[o + 5] * verts[i, 2]
         w2 = kb[o + 11] + kb[o + 6] * verts[i, 0] + kb[o + 7] * verts[i, 1]
         w2 += kb[o + 8] * verts[i, 2]
-        if use_axis:
-            x = n0 * w0 + n1 * w1 + n2 * w2
-            if x < amin:
-                amin = x
-        if b >= 0:
-            for a in range(3):
-                loc = w0 * box_R[b, 0, a] + w1 * box_R[b, 1, a] + w2 * box_R[b, 2, a]
-                loc -= box_p[b, a]
-                x = loc - box_half[b, a]
-                if x < lo[2 * a]:
-                    lo[2 * a] = x
-                x = -loc - box_half[b, a]
-                if x < lo[2 * a + 1]:
-                    lo[2 * a + 1] = x
+        x = n0 * w0 + n1 * w1 + n2 * w2
+        if x < amin:
+            amin = x
+    sup = n0 * obs_p[k, 0] + n1 * obs_p[k, 1] + n2 * obs_p[k, 2]
+    kind = obs_sup[k, 0]
+    if kind == OB_BOX:
+        for j in range(3):
+            c = n0 * obs_R[k, 0, j] + n1 * obs_R[k, 1, j] + n2 * obs_R[k, 2, j]
+            sup += obs_sup[k, 1 + j] * abs(c)
+    else:
+        c = n0 * obs_R[k, 0, 2] + n1 * obs_R[k, 1, 2] + n2 * obs_R[k, 2, 2]
+        r = obs_sup[k, 1]
+        if kind == OB_SPHERE:
+            sup += r
+        elif kind == OB_CAPSULE:
+            sup += obs_sup[k, 2] * abs(c) + r
+        else:  # cylinder
+            sup += obs_sup[k, 2] * abs(c) + r * math.sqrt(max(0.0, 1.0 - c * c))
+    return amin - sup
+
+
+@njit
+def _face_bound(kb, o, verts, i0, i1, b, box_R, box_p, box_half):
+    """The largest over box b's six face planes of the smallest signed distance of the
+    vertices verts[i0:i1] to the plane (`pair_bound`)."""
+    lo0 = lo1 = lo2 = lo3 = lo4 = lo5 = np.inf
+    for i in range(i0, i1):
+        w0 = kb[o + 9] + kb[o] * verts[i, 0] + kb[o + 1] * verts[i, 1] + kb[o + 2] * verts[i, 2]
+        w1 = kb[o + 10] + kb[o + 3] * verts[i, 0] + kb[o + 4] * verts[i, 1]
+        w1 += kb[o + 5] * verts[i, 2]
+        w2 = kb[o + 11] + kb[o + 6] * verts[i, 0] + kb[o + 7] * verts[i, 1]
+        w2 += kb[o + 8] * verts[i, 2]
+        loc = w0 * box_R[b, 0, 0] + w1 * box_R[b, 1, 0] + w2 * box_R[b, 2, 0] - box_p[b, 0]
+        lo0 = min(lo0, loc - box_half[b, 0])
+        lo1 = min(lo1, -loc - box_half[b, 0])
+        loc = w0 * box_R[b, 0, 1] + w1 * box_R[b, 1, 1] + w2 * box_R[b, 2, 1] - box_p[b, 1]
+        lo2 = min(lo2, loc - box_half[b, 1])
+        lo3 = min(lo3, -loc - box_half[b, 1])
+        loc = w0 * box_R[b, 0, 2] + w1 * box_R[b, 1, 2] + w2 * box_R[b, 2, 2] - box_p[b, 2]
+        lo4 = min(lo4, loc - box_half[b, 2])
+        lo5 = min(lo5, -loc - box_half[b, 2])
+    return max(lo0, lo1, lo2, lo3, lo4, lo5)
+
+
+@njit
+def pair_bound(
+    kb, nv, geom_joint, verts, vstart, g, k, box_of, box_R, box_p, box_half, obs_R, obs_p,
+    obs_sup, axis, d_influence,
+):  # fmt: skip
+    """A lower bound of the distance between geometry g (the hull of its vertices
+    verts[vstart[g]:vstart[g + 1]], in its parent joint's frame) and obstacle k, as far as
+    it takes to decide whether the pair is beyond d_influence; -inf if none applies:
+
+    - with a finite unit axis n (axis[g, k, :3], obstacle -> robot: the pair's last
+      witness direction): the separation along n, min_v n.v - max_x n.x over the obstacle
+      (its support: box n.c + sum_j half_j |n.R_j|; sphere n.c + r; capsule
+      n.c + L/2 |n.a| + r; cylinder n.c + L/2 |n.a| + r sqrt(1 - (n.a)^2); a the
+      obstacle's z axis): for any unit n, |x - y| >= n.(x - y) >= that separation;
+    - a box, when that does not exceed d_influence: the largest over its six face planes
+      of the smallest signed distance of the vertices to the plane (every point of the
+      geometry is at least that far from the box, which lies on the inner side of each
+      plane).
+
+    A pair whose last Coal distance (axis[g, k, 3]) was within d_influence gets -inf
+    without either (it goes to Coal).
+    """
+    if axis[g, k, 3] <= d_influence:
+        return -np.inf
+    o = J_START + 9 * nv + 12 * geom_joint[g]
+    i0, i1 = vstart[g], vstart[g + 1]
     best = -np.inf
+    n0, n1, n2 = axis[g, k, 0], axis[g, k, 1], axis[g, k, 2]
+    if math.isfinite(n0 + n1 + n2):
+        best = _axis_bound(kb, o, verts, i0, i1, k, n0, n1, n2, obs_R, obs_p, obs_sup)
+        if best > d_influence:
+            return best
+    b = box_of[k]
     if b >= 0:
-        best = lo[0]
-        for f in range(1, 6):
-            if lo[f] > best:
-                best = lo[f]
-    if use_axis:
-        sup = n0 * obs_p[k, 0] + n1 * obs_p[k, 1] + n2 * obs_p[k, 2]
-        kind = obs_sup[k, 0]
-        if kind == OB_BOX:
-            for j in range(3):
-                c = n0 * obs_R[k, 0, j] + n1 * obs_R[k, 1, j] + n2 * obs_R[k, 2, j]
-                sup += obs_sup[k, 1 + j] * abs(c)
-        else:
-            c = n0 * obs_R[k, 0, 2] + n1 * obs_R[k, 1, 2] + n2 * obs_R[k, 2, 2]
-            r = obs_sup[k, 1]
-            if kind == OB_SPHERE:
-                sup += r
-            elif kind == OB_CAPSULE:
-                sup += obs_sup[k, 2] * abs(c) + r
-            else:  # cylinder
-                sup += obs_sup[k, 2] * abs(c) + r * math.sqrt(max(0.0, 1.0 - c * c))
-        sep = amin - sup
-        if sep > best:
-            best = sep
+        face = _face_bound(kb, o, verts, i0, i1, b, box_R, box_p, box_half)
+        if face > best:
+            best = face
     return best
 
 

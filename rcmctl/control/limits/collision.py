@@ -284,7 +284,7 @@ class CollisionChecker:
             else:  # radius, half length (Coal's capsule and cylinder lie along local z)
                 self._obs_sup[k, 1] = o.size[0]
                 self._obs_sup[k, 2] = 0.5 * o.size[1] if len(o.size) > 1 else 0.0
-        self._axis = np.full((ng, no, 3), np.nan)
+        self._axis = np.full((ng, no, 4), np.nan)  # (and the pair's last Coal distance)
         # `kernel.collision_candidates`' constant arguments, and its outputs (every pair)
         self._cand_static = (
             self._geom_joint, self._center_joint, self._geom_radii, self._box_idx,
