@@ -94,6 +94,12 @@ def test_log3_and_jlog3_match_pinocchio_on_every_branch():
             kernel.jlog3(theta, w, Jl)
             if angle < 3.0:
                 np.testing.assert_allclose(Jl, pin.Jlog3(R), atol=1e-9)
+    # the identity (theta = 0), in the plain-Python fallback too (no 0 / 0 there)
+    for jlog3 in (kernel.jlog3, _jit.python_function(kernel.jlog3)):
+        for theta in (0.0, kernel.log3(np.eye(3), w)):  # (log3 gives 2.2e-16 there)
+            w[:] = 0.0
+            jlog3(theta, w, Jl)
+            np.testing.assert_allclose(Jl, np.eye(3), atol=1e-15)
 
 
 def _svd_damped_pinv(A, damping, thr, rtol):
