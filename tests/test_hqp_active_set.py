@@ -52,7 +52,7 @@ def _level1(J, v, reg, G, h, start=None, max_iter=64, fn=AS.level1):
     x = np.empty(n)
     W = np.empty(n, dtype=np.int64)
     use = start is not None
-    st, it, k = fn(J, v, reg, G, h, start if use else x, use, max_iter, x, W)
+    st, it, k = fn(J, v, reg, G, h, start if use else x, use, max_iter, x, W, 0)
     return x, st, it, W[:k]
 
 
@@ -92,6 +92,39 @@ def test_random_problems_match_tight_proxqp(reg):
         else:
             np.testing.assert_allclose(grad, 0.0, atol=1e-9)
     assert active_seen > 40  # the rows bind on most of them
+
+
+@pytest.mark.parametrize("fn", [AS.level1, _jit.python_function(AS.level1)])
+def test_a_working_set_guess_gives_the_optimum_in_one_subproblem(fn):
+    """`lsi`'s guess (the last tick's working set): the right set returns the cold
+    optimum in one subproblem, also after a small change of the problem (the next tick);
+    a wrong, partial, duplicated or out-of-range guess changes nothing (the cold
+    iteration runs)."""
+    rng = np.random.default_rng(23)
+    n = 8
+    checked = 0
+    for _ in range(40):
+        J, v, G, h = _random_lsi(rng)
+        _, st0, _, W0 = _level1(J, v, 1e-9, G, h, fn=fn)
+        assert st0 == AS.SOLVED
+        if W0.size < 2:
+            continue
+        checked += 1
+        v2 = v + 1e-4 * rng.normal(size=v.shape)  # the next tick: same active rows
+        xc, _, _, Wc = _level1(J, v2, 1e-9, G, h, fn=fn)
+        wrong = np.array([i for i in range(G.shape[0]) if i not in W0][: W0.size])
+        for guess, hit in ((W0, True), (W0[:1], False), (wrong, False),
+                           (np.r_[W0[:1], W0[:1]], False), (np.r_[W0[:1], 99], False)):  # fmt: skip
+            x = np.empty(n)
+            W = np.zeros(n, dtype=np.int64)
+            W[: guess.size] = guess
+            st, it, k = fn(J, v2, 1e-9, G, h, x, False, 64, x, W, guess.size)
+            assert st == AS.SOLVED
+            np.testing.assert_allclose(x, xc, rtol=0.0, atol=1e-10)
+            assert sorted(W[:k].tolist()) == sorted(Wc.tolist())
+            if hit and sorted(guess.tolist()) == sorted(Wc.tolist()):
+                assert it == 1  # one subproblem
+    assert checked > 10
 
 
 def test_duplicate_zero_and_degenerate_rows():
@@ -237,7 +270,7 @@ for _ in range(15):
     J = rng.normal(size=(6, 8)); v = rng.normal(size=6)
     G = rng.normal(size=(25, 8)); h = rng.uniform(0.0, 0.3, size=25)
     x = np.empty(8); W = np.empty(8, dtype=np.int64)
-    st, it, k = AS.level1(J, v, 1e-9, G, h, x, False, 64, x, W)
+    st, it, k = AS.level1(J, v, 1e-9, G, h, x, False, 64, x, W, 0)
     out.append([st, it, sorted(W[:k].tolist()), x.tolist()])
 print(json.dumps({"jit": _jit.ENABLED, "out": out}))
 """

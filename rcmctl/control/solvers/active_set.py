@@ -56,6 +56,7 @@ MU_RTOL = 1e-12  # a working row leaves when its unit-row multiplier < -this (1 
 FEAS_RTOL = 1e-9  # a result must meet G x <= h + this (1 + |h|)
 PIVOT_RTOL = 1e-13  # a working set whose QR pivot is below this * |G_i| is singular
 PHASE1_REG = 1e-6  # the weight of ||x||^2 in `min_norm_start`'s phase-1 problem
+GUESS_RTOL = 1e-12  # a guessed working set's minimiser must meet G x <= h + this (1 + |h|)
 
 
 @njit
@@ -224,10 +225,48 @@ def _multipliers(A, b, x, k, Q, R, grad, mu):
 
 
 @njit
-def lsi(A, b, G, h, x, max_iter, W):
+def _kkt_guess(A, b, G, h, W, k, xw, Q, R, CT, M, f, y, v, grad, mu, gnorm, mu_tol):
+    """True when the working set W[:k] is the optimum's (`lsi`'s guess): W's rows distinct
+    and in range, its subproblem's minimiser xw meets every row to GUESS_RTOL (1 + |h|) and
+    the working rows' multipliers (unit rows) are >= -mu_tol."""
+    m = h.shape[0]
+    for j in range(k):
+        if W[j] < 0 or W[j] >= m or gnorm[W[j]] == 0.0:
+            return False
+        for i in range(j):
+            if W[i] == W[j]:
+                return False
+    if not _eqp(A, b, G, h, W, k, xw, Q, R, CT, M, f, y, v):
+        return False
+    tot = 0.0
+    for c in range(xw.shape[0]):
+        tot += xw[c]
+    if not math.isfinite(tot):
+        return False
+    for i in range(m):
+        s = 0.0
+        for c in range(xw.shape[0]):
+            s += G[i, c] * xw[c]
+        if s - h[i] > GUESS_RTOL * (1.0 + abs(h[i])):
+            return False
+    _multipliers(A, b, xw, k, Q, R, grad, mu)
+    for j in range(k):
+        if not mu[j] * gnorm[W[j]] >= -mu_tol:
+            return False
+    return True
+
+
+@njit
+def lsi(A, b, G, h, x, max_iter, W, k_guess):
     """min ||A x - b||^2 s.t. G x <= h from the feasible point x (in: the start, out: the
     optimum); A (p, n) with full column rank. W (>= n ints) receives the final working
-    set. Returns (status, iterations, |W|): SOLVED, MAX_ITER or SINGULAR."""
+    set. Returns (status, iterations, |W|): SOLVED, MAX_ITER or SINGULAR.
+
+    k_guess > 0: W[:k_guess] is a guess of the optimum's working set (the last tick's):
+    its equality-constrained minimiser is taken as the optimum, in one subproblem, when it
+    meets every other row (to `GUESS_RTOL` (1 + |h|)) and the working rows' multipliers are
+    non-negative (the KKT conditions of the strictly convex problem: the unique optimum,
+    which the iteration from x would reach); otherwise the iteration runs from x."""
     p, n = A.shape
     m = h.shape[0]
     Q = np.empty((n, n))
@@ -255,6 +294,11 @@ def lsi(A, b, G, h, x, max_iter, W):
             s += A[i, c] * b[i]
         atb += s * s
     mu_tol = MU_RTOL * (1.0 + math.sqrt(atb))
+    if 0 < k_guess <= n and _kkt_guess(A, b, G, h, W, k_guess, xw, Q, R, CT, M, f, y, v, grad,
+                                       mu, gnorm, mu_tol):  # fmt: skip
+        for c in range(n):
+            x[c] = xw[c]
+        return SOLVED, 1, k_guess
     k = 0
     for it in range(max_iter):
         if not _eqp(A, b, G, h, W, k, xw, Q, R, CT, M, f, y, v):
@@ -339,7 +383,7 @@ def min_norm_start(G, h, x, max_iter):
     z = np.zeros(n + 1)
     z[n] = t0
     Wa = np.empty(n + 1, dtype=np.int64)
-    st, _, _ = lsi(A, b, Ga, ha, z, max_iter, Wa)
+    st, _, _ = lsi(A, b, Ga, ha, z, max_iter, Wa, 0)
     if st != SOLVED or not abs(z[n]) <= FEAS_RTOL:
         return False
     for c in range(n):
@@ -354,13 +398,14 @@ def min_norm_start(G, h, x, max_iter):
 
 
 @njit
-def level1(J, v, reg, G, h, x_start, use_start, max_iter, x, W):
+def level1(J, v, reg, G, h, x_start, use_start, max_iter, x, W, k_guess):
     """The HQP's level 1, min c ||J x - v||^2 + reg ||x||^2 s.t. G x <= h (c = 1 / max(1,
     the largest squared row norm of J), `kernel.hqp_level1`'s scale), into x by `lsi`:
     started from 0 when h >= 0, else from `min_norm_start`'s point, else from x_start
     (use_start) if it meets every row.
     Returns (status, iterations, |W|); NO_START without a feasible start, INACCURATE if
-    the result breaks a row by more than FEAS_RTOL (1 + |h|)."""
+    the result breaks a row by more than FEAS_RTOL (1 + |h|). W[:k_guess]: `lsi`'s guess
+    of the working set (k_guess 0: none)."""
     mJ, n = J.shape
     m = h.shape[0]
     mx = 1.0
@@ -393,7 +438,7 @@ def level1(J, v, reg, G, h, x_start, use_start, max_iter, x, W):
             return NO_START, 0, 0
         for c in range(n):
             x[c] = x_start[c]
-    st, it, k = lsi(A, b, G, h, x, max_iter, W)
+    st, it, k = lsi(A, b, G, h, x, max_iter, W, k_guess)
     if st != SOLVED:
         return st, it, k
     tot = 0.0
@@ -412,7 +457,7 @@ def level1(J, v, reg, G, h, x_start, use_start, max_iter, x, W):
 
 @njit
 def cascade(J, v, lev, G, h, reg, rtol, row_rtol2, qp2_tol, tol, x_start, use_start, max_iter,
-            xi, x1, res, active):  # fmt: skip
+            xi, x1, res, active, W1):  # fmt: skip
     """`HqpSolver`'s constrained cascade in one call, for robots whose reduced levels have at
     most 2 free variables: level 1 by its closed form (`kernel.hqp_level1`) when that meets
     G x <= h, else by `level1`; each lower level k on x = x* + Z_k y (Z_k from
@@ -422,7 +467,9 @@ def cascade(J, v, lev, G, h, reg, rtol, row_rtol2, qp2_tol, tol, x_start, use_st
     Writes xi, level 1's point x1, the residuals, the active rows (tol (1 + |h|),
     `kernel.active_rows`) and returns (code, |active|): code 0 when every level was solved
     so, else the `level1` status + 1 (or 9: a level with 3 or more free variables, or a
-    non-finite or singular level) and the caller runs the general cascade."""
+    non-finite or singular level) and the caller runs the general cascade. W1 (n + 1
+    ints): level 1's working set W1[:W1[n]], in (`lsi`'s guess) and out (kept as it was
+    when the closed form holds or level 1 fails)."""
     n = J.shape[1]
     L = lev.shape[0] - 1
     m = h.shape[0]
@@ -431,9 +478,15 @@ def cascade(J, v, lev, G, h, reg, rtol, row_rtol2, qp2_tol, tol, x_start, use_st
     J0 = J[lev[0] : lev[1]]
     v0 = v[lev[0] : lev[1]]
     if not (kernel.hqp_level1(J0, v0, reg, x) and kernel._meets(G, h, x)):
-        st, _, _ = level1(J0, v0, reg, G, h, x_start, use_start, max_iter, x, W)
+        k_guess = W1[n]
+        for j in range(min(max(k_guess, 0), n)):
+            W[j] = W1[j]
+        st, _, k1 = level1(J0, v0, reg, G, h, x_start, use_start, max_iter, x, W, k_guess)
         if st != SOLVED:
             return st + 1, 0
+        for j in range(k1):
+            W1[j] = W[j]
+        W1[n] = k1
     for c in range(n):
         x1[c] = x[c]
     Z = np.eye(n)

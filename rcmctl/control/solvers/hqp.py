@@ -111,6 +111,8 @@ class HqpSolver(Solver):
         self.max_iter = int(max_iter)
         self.active_set = bool(active_set)
         self._x1: Vec | None = None  # the last level-1 optimum (the active set's 2nd start)
+        # the last level-1 working set W[:W[n]] (the active set's guess; `active_set.lsi`)
+        self._W1 = np.zeros(1, dtype=np.int64)
         self._warm = False  # the active-set functions compiled / loaded for this process
         self._qps: list = []
         self._dims: list[tuple[int, int, int, bool] | None] = []
@@ -121,6 +123,7 @@ class HqpSolver(Solver):
 
     def reset(self) -> None:
         self._x1 = None
+        self._W1 = np.zeros(1, dtype=np.int64)
         self._qps, self._dims = [], []
         self._split_kinds = None
         self._n_rows = -1
@@ -268,14 +271,14 @@ class HqpSolver(Solver):
         active_set.cascade(
             J, v, lev, G, h, self.regularization, GRAM_RANK_RTOL, _ROW_RTOL2, 1e-12, 1e-6, x,
             False, self.ACTIVE_SET_MAX_ITER, np.empty(n), np.empty(n), np.empty(L),
-            np.empty(h.shape[0], dtype=np.int64),
+            np.empty(h.shape[0], dtype=np.int64), np.zeros(n + 1, dtype=np.int64),
         )  # fmt: skip
         J0 = np.ascontiguousarray(J[lev[0] : lev[1]], dtype=float)
         v0 = np.ascontiguousarray(v[lev[0] : lev[1]], dtype=float)
         active_set.level1(
             J0, v0, self.regularization, np.ascontiguousarray(G, dtype=float),
             np.ascontiguousarray(h, dtype=float), x, False, self.ACTIVE_SET_MAX_ITER,
-            np.empty(n), np.empty(n, dtype=np.int64),
+            np.empty(n), np.empty(n, dtype=np.int64), 0,
         )  # fmt: skip
         self._warm = True
 
@@ -289,7 +292,7 @@ class HqpSolver(Solver):
             np.ascontiguousarray(J, dtype=float), np.ascontiguousarray(v, dtype=float),
             self.regularization, np.ascontiguousarray(rows.G, dtype=float),
             np.ascontiguousarray(rows.h, dtype=float), start, start is not x,
-            self.ACTIVE_SET_MAX_ITER, x, np.empty(n, dtype=np.int64),
+            self.ACTIVE_SET_MAX_ITER, x, np.empty(n, dtype=np.int64), 0,
         )  # fmt: skip
         if st != active_set.SOLVED:
             return x, False
@@ -381,9 +384,13 @@ class HqpSolver(Solver):
             # (falls through to the general cascade below if it cannot finish)
             start = self._x1 if self._x1 is not None and self._x1.shape == (n,) else xi
             x1 = np.empty(n)
+            W1 = self._W1
+            if W1.shape[0] != n + 1:
+                W1 = self._W1 = np.zeros(n + 1, dtype=np.int64)
             code, nact = active_set.cascade(
                 J, v, lev, G, h, self.regularization, GRAM_RANK_RTOL, _ROW_RTOL2, 1e-12,
                 1e-6, start, start is not xi, self.ACTIVE_SET_MAX_ITER, xi, x1, res, active,
+                W1,
             )  # fmt: skip
             ok = code == 0
             if ok:
