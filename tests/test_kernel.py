@@ -102,6 +102,29 @@ def test_log3_and_jlog3_match_pinocchio_on_every_branch():
             np.testing.assert_allclose(Jl, np.eye(3), atol=1e-15)
 
 
+def test_null_basis_spans_the_null_space_full_rank_or_not():
+    """`kernel.null_basis` (the HQP cascade's step between levels): an orthonormal basis of
+    the null space of B within span(Z), the projector of an SVD null space, whether B Z
+    has full row rank (the QR path) or not (rank-deficient, wide, empty: the eigen path),
+    in the plain-Python fallback too."""
+    import scipy.linalg as sl
+
+    rng = np.random.default_rng(4)
+    for fn in (kernel.null_basis, _jit.python_function(kernel.null_basis)):
+        for m, rank, use_Z in [(6, 6, False), (1, 1, True), (6, 5, False), (3, 2, True),
+                               (9, 8, False), (2, 2, True), (0, 0, False)]:  # fmt: skip
+            n = 8
+            B = rng.normal(size=(m, rank)) @ rng.normal(size=(rank, n)) if m else np.zeros((0, n))
+            Z = np.linalg.qr(rng.normal(size=(n, 4)))[0] if use_Z else np.zeros((n, 0))
+            out = np.empty((n, n))
+            r = fn(B, Z, use_Z, 1e-7, out)
+            N = out[:, :r]
+            ref = Z @ sl.null_space(B @ Z) if use_Z else sl.null_space(B) if m else np.eye(n)
+            assert r == ref.shape[1], (m, rank, use_Z)
+            np.testing.assert_allclose(N.T @ N, np.eye(r), atol=1e-12)
+            np.testing.assert_allclose(N @ N.T, ref @ ref.T, atol=1e-10)
+
+
 def _svd_damped_pinv(A, damping, thr, rtol):
     """The damped pseudo-inverse from the SVD (an independent formula)."""
     U, s, Vt = np.linalg.svd(A, full_matrices=False)

@@ -1145,10 +1145,76 @@ def hqp_level1(J, v, reg, x):
 
 
 @njit
+def _householder(M, col, row0, v):
+    """Householder vector v (len M.shape[0] - row0) that zeroes M[row0 + 1:, col];
+    returns (v^T v, the new diagonal entry); v^T v = 0 when the column is already zero."""
+    m = M.shape[0]
+    s = 0.0
+    for i in range(row0, m):
+        s += M[i, col] * M[i, col]
+    nrm = math.sqrt(s)
+    if nrm == 0.0:
+        for i in range(m - row0):
+            v[i] = 0.0
+        return 0.0, 0.0
+    alpha = -nrm if M[row0, col] >= 0.0 else nrm
+    for i in range(m - row0):
+        v[i] = M[row0 + i, col]
+    v[0] -= alpha
+    vv = 0.0
+    for i in range(m - row0):
+        vv += v[i] * v[i]
+    return vv, alpha
+
+
+@njit
+def _apply_left(M, row0, c0, v, vv):
+    """M[row0:, c0:] = (I - 2 v v^T / vv) M[row0:, c0:]."""
+    m, k = M.shape
+    for c in range(c0, k):
+        s = 0.0
+        for i in range(m - row0):
+            s += v[i] * M[row0 + i, c]
+        f = 2.0 * s / vv
+        for i in range(m - row0):
+            M[row0 + i, c] -= f * v[i]
+
+
+@njit
+def _qr_full(CT, k, Q, R, v):
+    """Householder QR of CT[:, :k] (n, k), k <= n: Q (n, n) orthogonal, R[:k, :k] upper,
+    CT[:, :k] = Q[:, :k] R[:k, :k]."""
+    n = CT.shape[0]
+    for i in range(n):
+        for j in range(n):
+            Q[i, j] = 1.0 if i == j else 0.0
+        for j in range(k):
+            R[i, j] = CT[i, j]
+    for j in range(k):
+        vv, alpha = _householder(R[:, :k], j, j, v)
+        if vv == 0.0:
+            continue
+        _apply_left(R[:, :k], j, j, v, vv)
+        R[j, j] = alpha
+        for i in range(j + 1, n):
+            R[i, j] = 0.0
+        # Q = Q (I - 2 v v^T / vv) on Q's columns j..n-1
+        for r in range(n):
+            s = 0.0
+            for i in range(n - j):
+                s += Q[r, j + i] * v[i]
+            f = 2.0 * s / vv
+            for i in range(n - j):
+                Q[r, j + i] -= f * v[i]
+
+
+@njit
 def null_basis(B, Z, use_Z, rtol, out):
     """Orthonormal basis of the null space of B within span(Z) (all of R^n without use_Z)
     into out[:, :r]; returns r (`solvers.linalg.null_basis`: the eigen-decomposition of
-    (B Z)^T (B Z), directions with eigenvalues up to rtol^2 max(1, the largest) null)."""
+    (B Z)^T (B Z), directions with eigenvalues up to rtol^2 max(1, the largest) null; when
+    B Z has full row rank by a Cholesky certificate, the same null space from a
+    Householder QR, without the eigen-decomposition)."""
     m = B.shape[0]
     n = B.shape[1] if not use_Z else Z.shape[0]
     r_in = B.shape[1] if not use_Z else Z.shape[1]
@@ -1164,6 +1230,39 @@ def null_basis(B, Z, use_Z, rtol, out):
                 BZ[i, j] = s
             else:
                 BZ[i, j] = B[i, j]
+    if 0 < m < r_in:
+        # full row rank certified: (B Z) (B Z)^T - tau I positive definite, tau = rtol^2
+        # max(1, its trace) >= the rank limit below, so the m non-zero eigenvalues of
+        # (B Z)^T (B Z) are above it and the null space is the complement of B Z's rows:
+        # the last r_in - m columns of the Householder QR of (B Z)^T
+        M = np.empty((m, m))
+        tr = 0.0
+        for i in range(m):
+            for j in range(i + 1):
+                s = 0.0
+                for k in range(r_in):
+                    s += BZ[i, k] * BZ[j, k]
+                M[i, j] = s
+                M[j, i] = s
+            tr += M[i, i]
+        if _cholesky(M, np.zeros((m, m)), rtol * rtol * max(1.0, tr)):
+            CT = np.empty((r_in, m))
+            for i in range(r_in):
+                for j in range(m):
+                    CT[i, j] = BZ[j, i]
+            Qf = np.empty((r_in, r_in))
+            _qr_full(CT, m, Qf, np.empty((r_in, m)), np.empty(r_in))
+            r = r_in - m
+            for i in range(n):
+                for j in range(r):
+                    if use_Z:
+                        s = 0.0
+                        for k in range(r_in):
+                            s += Z[i, k] * Qf[k, m + j]
+                        out[i, j] = s
+                    else:
+                        out[i, j] = Qf[i, m + j]
+            return r
     Q = np.empty((r_in, r_in))
     for i in range(r_in):
         for j in range(i + 1):

@@ -41,6 +41,7 @@ import numpy as np
 
 from rcmctl.control import kernel
 from rcmctl.control._jit import njit
+from rcmctl.control.kernel import _apply_left, _householder, _qr_full
 
 # status codes of `lsi` / `level1`
 SOLVED, MAX_ITER, NO_START, SINGULAR, INACCURATE = 0, 1, 2, 3, 4
@@ -57,70 +58,6 @@ FEAS_RTOL = 1e-9  # a result must meet G x <= h + this (1 + |h|)
 PIVOT_RTOL = 1e-13  # a working set whose QR pivot is below this * |G_i| is singular
 PHASE1_REG = 1e-6  # the weight of ||x||^2 in `min_norm_start`'s phase-1 problem
 GUESS_RTOL = 1e-12  # a guessed working set's minimiser must meet G x <= h + this (1 + |h|)
-
-
-@njit
-def _householder(M, col, row0, v):
-    """Householder vector v (len M.shape[0] - row0) that zeroes M[row0 + 1:, col];
-    returns (v^T v, the new diagonal entry); v^T v = 0 when the column is already zero."""
-    m = M.shape[0]
-    s = 0.0
-    for i in range(row0, m):
-        s += M[i, col] * M[i, col]
-    nrm = math.sqrt(s)
-    if nrm == 0.0:
-        for i in range(m - row0):
-            v[i] = 0.0
-        return 0.0, 0.0
-    alpha = -nrm if M[row0, col] >= 0.0 else nrm
-    for i in range(m - row0):
-        v[i] = M[row0 + i, col]
-    v[0] -= alpha
-    vv = 0.0
-    for i in range(m - row0):
-        vv += v[i] * v[i]
-    return vv, alpha
-
-
-@njit
-def _apply_left(M, row0, c0, v, vv):
-    """M[row0:, c0:] = (I - 2 v v^T / vv) M[row0:, c0:]."""
-    m, k = M.shape
-    for c in range(c0, k):
-        s = 0.0
-        for i in range(m - row0):
-            s += v[i] * M[row0 + i, c]
-        f = 2.0 * s / vv
-        for i in range(m - row0):
-            M[row0 + i, c] -= f * v[i]
-
-
-@njit
-def _qr_full(CT, k, Q, R, v):
-    """Householder QR of CT[:, :k] (n, k), k <= n: Q (n, n) orthogonal, R[:k, :k] upper,
-    CT[:, :k] = Q[:, :k] R[:k, :k]."""
-    n = CT.shape[0]
-    for i in range(n):
-        for j in range(n):
-            Q[i, j] = 1.0 if i == j else 0.0
-        for j in range(k):
-            R[i, j] = CT[i, j]
-    for j in range(k):
-        vv, alpha = _householder(R[:, :k], j, j, v)
-        if vv == 0.0:
-            continue
-        _apply_left(R[:, :k], j, j, v, vv)
-        R[j, j] = alpha
-        for i in range(j + 1, n):
-            R[i, j] = 0.0
-        # Q = Q (I - 2 v v^T / vv) on Q's columns j..n-1
-        for r in range(n):
-            s = 0.0
-            for i in range(n - j):
-                s += Q[r, j + i] * v[i]
-            f = 2.0 * s / vv
-            for i in range(n - j):
-                Q[r, j + i] -= f * v[i]
 
 
 @njit
