@@ -621,15 +621,16 @@ class LaparoscopeController:
         was seen yet) and a jump beyond `jump_factor` x the velocity limits hold the last
         command; an RCM error above `rcm_stop` holds the measured state.
 
-        The common tick (pinv without extra tasks or limits, no stop latched, no anchor
-        pending, no collision pair for Coal's narrow phase: every pair provably beyond
-        d_influence by the broad phase, its reuse test or the prefilters,
-        `CollisionChecker.no_narrow_phase`) runs as two kernel calls on data packed once
-        (`_fast_step`: `kernel.admit_tick`, then `kernel.pinv_fast`); any other tick, and
-        any tick whose input the admission does not pass as is, takes the checked path
-        (`SafetyMonitor.check_input`, the limits' objects, `_solve`), which decides what
-        the tick does. Both compute the same
-        numbers with the same kernel functions.
+        The common tick (pinv or hqp without extra tasks or limits, no stop latched, no
+        anchor pending) runs as two kernel calls on data packed once (`_fast_step`:
+        `kernel.admit_tick`, then `kernel.pinv_fast`, or `kernel.build_fast` and the
+        cascade), plus, when the broad phase's cached bound does not put every collision
+        pair beyond d_influence, the collision narrow phase (`CollisionChecker.candidates`,
+        Coal for the pairs left, `CollisionLimit.fill` into the limit rows); any other
+        tick, and any tick whose input the admission does not pass as is, takes the
+        checked path (`SafetyMonitor.check_input`, the limits' objects, `_solve`), which
+        decides what the tick does. Both compute the same numbers with the same kernel
+        functions.
         """
         t0 = time.perf_counter()
         fast = self._fast

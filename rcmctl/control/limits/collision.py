@@ -13,7 +13,15 @@ with the distance rate d_dot = n^T J_p v, J_p the world-aligned point Jacobian o
 robot witness point: J_p = J_lin(joint) - [p - p_joint]x J_ang(joint) (from the control
 kernel's forward kinematics, `kernel.point_row`). A bounding-sphere
 broad phase skips pairs farther than `d_influence` before calling Coal, and is itself
-reused while the robot provably cannot have closed the smallest skipped margin.
+reused while the robot provably cannot have closed the smallest skipped margin; a pair
+it keeps still goes to Coal only if no lower bound of its distance (a box's face planes,
+the separation along the pair's last witness direction) puts it beyond `d_influence`.
+
+Per tick: one kernel call decides the pairs for Coal (`CollisionChecker.candidates`),
+Python calls Coal for each of them (`_coal`), and one kernel call turns the results into
+sorted pairs and rows (`kernel.collision_pairs`, `kernel.collision_limit_rows`); the
+controller's common tick runs all three and writes the rows into the limit set's
+buffers (`CollisionLimit.fill`).
 """
 
 from __future__ import annotations
