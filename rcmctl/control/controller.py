@@ -817,22 +817,44 @@ class LaparoscopeController:
                 active = tuple([labels[i] for i in f.active[:nact].tolist()])
             else:
                 active = ()
-        else:  # hqp: the rows in one kernel call, the cascade on them (`_solve`'s)
-            m = kernel.build_fast(
-                prog, lam, refs.R_ref, refs.q_ref, v_ff, omega_ff, orient.max_speed or 0.0,
-                refs.lambda_ref, refs.lambda_dot_ff, ori_ff, post_ff, F, f.I, f.JT, self._J,
-                ls._h,
+        else:  # hqp: rows, the cascade's closed forms and q_next in one kernel call
+            sv = self.solver
+            m, code, nact, orient_err = kernel.hqp_fast(
+                prog, lam, refs.R_ref, refs.q_ref, v_ff, omega_ff, R_goal, axis_only,
+                orient.max_speed or 0.0, refs.lambda_ref, refs.lambda_dot_ff, ori_ff,
+                post_ff, F, f.I, f.JT, self._J, ls._G, ls._h,
+                sv.regularization, GRAM_RANK_RTOL, _ACTIVE_TOL, q_next,  # type: ignore[union-attr]
             )  # fmt: skip
-            sol = self.solver.solve_stacked(  # type: ignore[union-attr]
-                self._J[:m], f.v[:m], f.lev[: L + 1], ls._out
-            )
-            xi = sol.xi_dot
-            if not math.isfinite(xi.sum()):  # the checked path's rule 5 (a latched stop)
-                stop = s.check_velocity(_Admitted(f.q.copy(), lam), xi)  # type: ignore[arg-type]
-                if stop is not None:
-                    return self._stop(stop, t0)
-            orient_err = kernel.finish(f.JT, f.q, xi, self.dt, q_next, f.kb, R_goal, axis_only)
-            residuals, status, active = sol.residuals, sol.status, sol.active_limits
+            if code == 0:  # no limit binds: `HqpSolver.solve_stacked`'s first case
+                o = f.o_xi
+                xi = F[o : o + f.nv + 1]
+                o = f.o_res
+                residuals = tuple(F[o : o + L].tolist())
+                status = _SOLVED[L]
+                if nact:
+                    labels = ls._labels
+                    active = tuple([labels[i] for i in f.active[:nact].tolist()])
+                else:
+                    active = ()
+            else:
+                if code == 1:  # a limit binds: the constrained cascade on the same rows
+                    sol = sv.solve_stacked(  # type: ignore[union-attr]
+                        self._J[:m], f.v[:m], f.lev[: L + 1], ls._out, free_failed=True
+                    )
+                    xi = sol.xi_dot
+                    residuals, status, active = sol.residuals, sol.status, sol.active_limits
+                else:
+                    o = f.o_xi
+                    xi = F[o : o + f.nv + 1].copy()
+                    o = f.o_res
+                    residuals, status = tuple(F[o : o + L].tolist()), _SOLVED[L]
+                    labels = ls._labels
+                    active = tuple([labels[i] for i in f.active[:nact].tolist()])
+                if not math.isfinite(xi.sum()):  # the checked path's rule 5 (a latched stop)
+                    stop = s.check_velocity(_Admitted(f.q.copy(), lam), xi)  # type: ignore[arg-type]
+                    if stop is not None:
+                        return self._stop(stop, t0)
+                orient_err = kernel.finish(f.JT, f.q, xi, self.dt, q_next, f.kb, R_goal, axis_only)
         nv = f.nv
         v = xi[:nv].copy()
         lam_dot = float(xi[nv])

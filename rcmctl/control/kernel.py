@@ -1413,6 +1413,44 @@ def hqp_free(J, v, lev, G, h, reg, rtol, tol, xi, res, active):
     return True, active_rows(G, h, Gx, tol, active)
 
 
+@njit
+def hqp_fast(
+    prog, lam, R_ref, q_ref, v_ff, omega_ff, R_goal, axis_only, max_w, lam_ref, lam_ff,
+    ori_ff, post_ff, F, I, JT, J, G, h, reg, rtol, tol, q_next,
+):  # fmt: skip
+    """The hqp common tick after `admit_tick` in one call: `build_fast` (the rows into J
+    and F's v, the built-in limits' h into h), `hqp_free` on them (G, h: every limit row)
+    into F's xi and res and I's active rows, and, when no limit binds and xi is finite,
+    `finish` (q_next). Returns (rows m, code, active rows, orientation error): code 0 done;
+    1 a limit binds (the caller runs the constrained cascade on J[:m], F's v[:m], I's
+    lev); 2 no limit binds but xi is not finite (the caller's stop)."""
+    m = build_fast(
+        prog, lam, R_ref, q_ref, v_ff, omega_ff, max_w, lam_ref, lam_ff, ori_ff, post_ff, F,
+        I, JT, J, h,
+    )  # fmt: skip
+    n = JT.shape[0] + 1
+    L = prog[prog.shape[0] - 1, 0] + 1
+    olev, ov, oxi = I[I_LEV], I[I_V], I[I_XI]
+    xi = F[oxi : oxi + n]
+    ok, nact = hqp_free(
+        J[:m], F[ov : ov + m], I[olev : olev + L + 1], G, h, reg, rtol, tol, xi,
+        F[I[I_RES] : I[I_RES] + L], I[I[I_ACT] :],
+    )  # fmt: skip
+    if not ok:
+        return m, 1, 0, 0.0
+    tot = 0.0
+    for c in range(n):
+        tot += xi[c]
+    if not math.isfinite(tot):
+        return m, 2, nact, 0.0
+    oq = I[I_Q]
+    err = finish(
+        JT, F[oq : oq + I[I_NQ]], xi, F[F_DT], q_next,
+        F[I[I_KB] : I[I_KB] + J_START + 9 * (n - 1) + 15 * n], R_goal, axis_only,
+    )  # fmt: skip
+    return m, 0, nact, err
+
+
 # ---------------------------------------------------------------------------------------
 # collision geometry (the Coal narrow phase itself stays in Python)
 # ---------------------------------------------------------------------------------------

@@ -362,10 +362,18 @@ class HqpSolver(Solver):
         return self.solve_stacked(J, v, lev, problem.limits, problem)
 
     def solve_stacked(
-        self, J: Vec, v: Vec, lev: NDArray[np.int64], rows: LimitRows, problem=None
+        self,
+        J: Vec,
+        v: Vec,
+        lev: NDArray[np.int64],
+        rows: LimitRows,
+        problem=None,
+        free_failed: bool = False,
     ) -> Solution:
         """`solve_problem` on the levels stacked: level k is J[lev[k]:lev[k+1]] (J, v
-        contiguous); `problem` the same as a `HierarchyProblem` if the caller has it."""
+        contiguous); `problem` the same as a `HierarchyProblem` if the caller has it;
+        `free_failed`: the caller ran `kernel.hqp_free` on these rows and a limit binds
+        (the controller's common tick, `kernel.hqp_fast`)."""
         t0 = time.perf_counter()
         n = J.shape[1]
         L = lev.shape[0] - 1
@@ -374,9 +382,12 @@ class HqpSolver(Solver):
         G = rows.G if rows.size else np.zeros((0, n))
         h = rows.h if rows.size else np.zeros(0)
         xi, res, active = np.empty(n), np.empty(L), np.empty(h.shape[0], dtype=np.int64)
-        ok, nact = kernel.hqp_free(
-            J, v, lev, G, h, self.regularization, GRAM_RANK_RTOL, 1e-6, xi, res, active
-        )
+        if free_failed:
+            ok, nact = False, 0
+        else:
+            ok, nact = kernel.hqp_free(
+                J, v, lev, G, h, self.regularization, GRAM_RANK_RTOL, 1e-6, xi, res, active
+            )
         if self.active_set and not self._warm:
             self._warm_up(J, v, lev, G, h)
         if not ok and self.active_set:
