@@ -60,8 +60,10 @@ from rcmctl.control.solvers import (
     PinvSolver,
     Solution,
     Solver,
+    active_set,
     make_solver,
 )
+from rcmctl.control.solvers.hqp import ROW_RTOL2
 from rcmctl.control.state import ControlState, kernel_model
 from rcmctl.control.tasks import (
     InsertionTask,
@@ -817,17 +819,28 @@ class LaparoscopeController:
                 active = tuple([labels[i] for i in f.active[:nact].tolist()])
             else:
                 active = ()
-        else:  # hqp: rows, the cascade's closed forms and q_next in one kernel call
+        else:  # hqp: rows, the cascade and q_next in one kernel call
             sv = self.solver
-            m, code, nact, orient_err = kernel.hqp_fast(
+            n = f.nv + 1
+            x1 = sv._x1  # type: ignore[union-attr]
+            use_start = x1 is not None and x1.shape == (n,)
+            W1 = sv._W1  # type: ignore[union-attr]
+            if W1.shape[0] != n + 1:
+                W1 = sv._W1 = np.zeros(n + 1, dtype=np.int64)  # type: ignore[union-attr]
+            x1_new = np.empty(n)
+            m, code, nact, orient_err = active_set.fast_tick(
                 prog, lam, refs.R_ref, refs.q_ref, v_ff, omega_ff, R_goal, axis_only,
                 orient.max_speed or 0.0, refs.lambda_ref, refs.lambda_dot_ff, ori_ff,
                 post_ff, F, f.I, f.JT, self._J, ls._G, ls._h,
-                sv.regularization, GRAM_RANK_RTOL, _ACTIVE_TOL, q_next,  # type: ignore[union-attr]
+                sv.regularization, GRAM_RANK_RTOL, ROW_RTOL2, 1e-12, _ACTIVE_TOL,  # type: ignore[union-attr]
+                sv.active_set, x1 if use_start else x1_new, use_start,  # type: ignore[union-attr]
+                sv.ACTIVE_SET_MAX_ITER, x1_new, W1, q_next,  # type: ignore[union-attr]
             )  # fmt: skip
-            if code == 0:  # no limit binds: `HqpSolver.solve_stacked`'s first case
+            if code == 4 or code == 5:
+                sv._x1 = x1_new  # type: ignore[union-attr]
+            if code != 1:  # solved in the kernel: `HqpSolver.solve_stacked`'s outputs
                 o = f.o_xi
-                xi = F[o : o + f.nv + 1]
+                xi = F[o : o + n] if code in (0, 4) else F[o : o + n].copy()
                 o = f.o_res
                 residuals = tuple(F[o : o + L].tolist())
                 status = _SOLVED[L]
@@ -836,20 +849,14 @@ class LaparoscopeController:
                     active = tuple([labels[i] for i in f.active[:nact].tolist()])
                 else:
                     active = ()
-            else:
-                if code == 1:  # a limit binds: the constrained cascade on the same rows
-                    sol = sv.solve_stacked(  # type: ignore[union-attr]
-                        self._J[:m], f.v[:m], f.lev[: L + 1], ls._out, free_failed=True
-                    )
-                    xi = sol.xi_dot
-                    residuals, status, active = sol.residuals, sol.status, sol.active_limits
-                else:
-                    o = f.o_xi
-                    xi = F[o : o + f.nv + 1].copy()
-                    o = f.o_res
-                    residuals, status = tuple(F[o : o + L].tolist()), _SOLVED[L]
-                    labels = ls._labels
-                    active = tuple([labels[i] for i in f.active[:nact].tolist()])
+            else:  # the general cascade (ProxQP levels) on the same rows
+                sol = sv.solve_stacked(  # type: ignore[union-attr]
+                    self._J[:m], f.v[:m], f.lev[: L + 1], ls._out, free_failed=True,
+                    cascade_failed=True,
+                )  # fmt: skip
+                xi = sol.xi_dot
+                residuals, status, active = sol.residuals, sol.status, sol.active_limits
+            if code not in (0, 4):
                 if not math.isfinite(xi.sum()):  # the checked path's rule 5 (a latched stop)
                     stop = s.check_velocity(_Admitted(f.q.copy(), lam), xi)  # type: ignore[arg-type]
                     if stop is not None:

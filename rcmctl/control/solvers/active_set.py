@@ -492,3 +492,47 @@ def cascade(J, v, lev, G, h, reg, rtol, row_rtol2, qp2_tol, tol, x_start, use_st
             s += G[i, c] * xi[c]
         Gx[i] = s
     return 0, kernel.active_rows(G, h, Gx, tol, active)
+
+
+@njit
+def fast_tick(
+    prog, lam, R_ref, q_ref, v_ff, omega_ff, R_goal, axis_only, max_w, lam_ref, lam_ff,
+    ori_ff, post_ff, F, I, JT, J, G, h, reg, rtol, row_rtol2, qp2_tol, tol, use_cascade,
+    x_start, use_start, max_iter, x1, W1, q_next,
+):  # fmt: skip
+    """The hqp common tick after `admit_tick` in one call: `kernel.hqp_fast` and, when a
+    limit binds and use_cascade, `cascade` on the same rows (xi, res and the active rows
+    into F's and I's blocks, level 1's point into x1, its working set in W1) and
+    `kernel.finish`. Returns (rows m, code, active rows, orientation error): code 0 done
+    by the closed forms, 4 done by the cascade (x1 is the new level-1 start), 1 the
+    cascade did not run or finish (the caller's general cascade on J[:m]), 2 and 5 as 0
+    and 4 but xi not finite (the caller's stop; nothing finished)."""
+    m, code, nact, err = kernel.hqp_fast(
+        prog, lam, R_ref, q_ref, v_ff, omega_ff, R_goal, axis_only, max_w, lam_ref, lam_ff,
+        ori_ff, post_ff, F, I, JT, J, G, h, reg, rtol, tol, q_next,
+    )  # fmt: skip
+    if code != 1 or not use_cascade:
+        return m, code, nact, err
+    n = JT.shape[0] + 1
+    L = prog[prog.shape[0] - 1, 0] + 1
+    olev, ov, oxi = I[kernel.I_LEV], I[kernel.I_V], I[kernel.I_XI]
+    xi = F[oxi : oxi + n]
+    c2, nact = cascade(
+        J[:m], F[ov : ov + m], I[olev : olev + L + 1], G, h, reg, rtol, row_rtol2, qp2_tol,
+        tol, x_start, use_start, max_iter, xi, x1, F[I[kernel.I_RES] : I[kernel.I_RES] + L],
+        I[I[kernel.I_ACT] :], W1,
+    )  # fmt: skip
+    if c2 != 0:
+        return m, 1, 0, 0.0
+    tot = 0.0
+    for c in range(n):
+        tot += xi[c]
+    if not math.isfinite(tot):
+        return m, 5, nact, 0.0
+    oq = I[kernel.I_Q]
+    okb = I[kernel.I_KB]
+    err = kernel.finish(
+        JT, F[oq : oq + I[kernel.I_NQ]], xi, F[kernel.F_DT], q_next,
+        F[okb : okb + kernel.J_START + 9 * (n - 1) + 15 * n], R_goal, axis_only,
+    )  # fmt: skip
+    return m, 4, nact, err

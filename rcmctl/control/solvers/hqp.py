@@ -20,7 +20,7 @@ from rcmctl.errors import InvalidValue
 from rcmctl.kinematics.tolerances import GRAM_RANK_RTOL, ROW_RTOL
 
 Vec = NDArray[np.float64]
-_ROW_RTOL2 = ROW_RTOL**2  # == 1e-24 exactly
+ROW_RTOL2 = ROW_RTOL**2  # == 1e-24 exactly
 _PQP = proxqp  # the baseline build: see _proxqp
 _STATUS = {
     _PQP.PROXQP_SOLVED: "solved",
@@ -269,7 +269,7 @@ class HqpSolver(Solver):
         L = lev.shape[0] - 1
         x = np.zeros(n)
         active_set.cascade(
-            J, v, lev, G, h, self.regularization, GRAM_RANK_RTOL, _ROW_RTOL2, 1e-12, 1e-6, x,
+            J, v, lev, G, h, self.regularization, GRAM_RANK_RTOL, ROW_RTOL2, 1e-12, 1e-6, x,
             False, self.ACTIVE_SET_MAX_ITER, np.empty(n), np.empty(n), np.empty(L),
             np.empty(h.shape[0], dtype=np.int64), np.zeros(n + 1, dtype=np.int64),
         )  # fmt: skip
@@ -320,7 +320,7 @@ class HqpSolver(Solver):
         CZ = G @ Z
         d = np.maximum(rows.h - G @ x, 0.0)  # x* feasible: rows violated at x* get no worse
         # rows constant on the feasible set (G_i Z = 0, e.g. padding) cannot change
-        live = np.square(CZ).sum(axis=1) > _ROW_RTOL2 * (1.0 + np.square(G).sum(axis=1))
+        live = np.square(CZ).sum(axis=1) > ROW_RTOL2 * (1.0 + np.square(G).sum(axis=1))
         CZ, d = CZ[live], d[live]
         if r == 1:
             y = qp_1d(H, g, CZ, d)
@@ -369,11 +369,13 @@ class HqpSolver(Solver):
         rows: LimitRows,
         problem=None,
         free_failed: bool = False,
+        cascade_failed: bool = False,
     ) -> Solution:
         """`solve_problem` on the levels stacked: level k is J[lev[k]:lev[k+1]] (J, v
         contiguous); `problem` the same as a `HierarchyProblem` if the caller has it;
-        `free_failed`: the caller ran `kernel.hqp_free` on these rows and a limit binds
-        (the controller's common tick, `kernel.hqp_fast`)."""
+        `free_failed`: the caller ran `kernel.hqp_free` on these rows and a limit binds;
+        `cascade_failed`: and `active_set.cascade` did not finish (the controller's common
+        tick, `active_set.fast_tick`)."""
         t0 = time.perf_counter()
         n = J.shape[1]
         L = lev.shape[0] - 1
@@ -390,7 +392,7 @@ class HqpSolver(Solver):
             )
         if self.active_set and not self._warm:
             self._warm_up(J, v, lev, G, h)
-        if not ok and self.active_set:
+        if not ok and self.active_set and not cascade_failed:
             # a limit binds: the cascade with level 1's exact active-set QP, one call
             # (falls through to the general cascade below if it cannot finish)
             start = self._x1 if self._x1 is not None and self._x1.shape == (n,) else xi
@@ -399,7 +401,7 @@ class HqpSolver(Solver):
             if W1.shape[0] != n + 1:
                 W1 = self._W1 = np.zeros(n + 1, dtype=np.int64)
             code, nact = active_set.cascade(
-                J, v, lev, G, h, self.regularization, GRAM_RANK_RTOL, _ROW_RTOL2, 1e-12,
+                J, v, lev, G, h, self.regularization, GRAM_RANK_RTOL, ROW_RTOL2, 1e-12,
                 1e-6, start, start is not xi, self.ACTIVE_SET_MAX_ITER, xi, x1, res, active,
                 W1,
             )  # fmt: skip
