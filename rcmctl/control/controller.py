@@ -626,9 +626,10 @@ class LaparoscopeController:
         The common tick (pinv or hqp without extra tasks or limits, no stop latched, no
         anchor pending) runs as two kernel calls on data packed once (`_fast_step`:
         `kernel.admit_tick`, then `kernel.pinv_fast`, or `active_set.fast_tick`: the rows,
-        the cascade and q_next), plus, when the broad phase's cached bound does not put every collision
-        pair beyond d_influence, the collision narrow phase (`CollisionChecker.candidates`,
-        Coal for the pairs left, `CollisionLimit.fill` into the limit rows); any other
+        the cascade and q_next), plus, when the broad phase's cached bound does not put
+        every collision pair beyond d_influence, the collision narrow phase
+        (`CollisionChecker.candidates`, Coal for the pairs left, `CollisionLimit.fill`
+        into the limit rows); any other
         tick, and any tick whose input the admission does not pass as is, takes the
         checked path (`SafetyMonitor.check_input`, the limits' objects, `_solve`), which
         decides what the tick does. Both compute the same numbers with the same kernel
