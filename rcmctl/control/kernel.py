@@ -654,6 +654,22 @@ def _cholesky(M, L, shift):
 
 
 @njit
+def _row_gram(A, M):
+    """M = A A^T (m, m) for A (m, n); returns its trace."""
+    m, n = A.shape
+    tr = 0.0
+    for i in range(m):
+        for j in range(i + 1):
+            s = 0.0
+            for k in range(n):
+                s += A[i, k] * A[j, k]
+            M[i, j] = s
+            M[j, i] = s
+        tr += M[i, i]
+    return tr
+
+
+@njit
 def damped_pinv(A, damping, thr, rtol, Ap, VVt, need_V):
     """Damped pseudo-inverse A^# (n, m) into Ap and, when need_V, the projector V V^T
     (n, n) onto A's row space into VVt (`solvers.linalg.damped_pinv`'s rules: one row in
@@ -683,15 +699,7 @@ def damped_pinv(A, damping, thr, rtol, Ap, VVt, need_V):
                     VVt[i, k] = (A[0, i] / s_) * (A[0, k] / s_)
         return 0
     M = np.empty((m, m))
-    tr = 0.0
-    for i in range(m):
-        for j in range(i + 1):
-            s = 0.0
-            for k in range(n):
-                s += A[i, k] * A[j, k]
-            M[i, j] = s
-            M[j, i] = s
-        tr += M[i, i]
+    tr = _row_gram(A, M)
     L = np.zeros((m, m))
     if thr * thr > rtol * rtol * max(1.0, tr) and _cholesky(M, L, thr * thr):
         _cholesky(M, L, 0.0)
@@ -1236,15 +1244,7 @@ def null_basis(B, Z, use_Z, rtol, out):
         # (B Z)^T (B Z) are above it and the null space is the complement of B Z's rows:
         # the last r_in - m columns of the Householder QR of (B Z)^T
         M = np.empty((m, m))
-        tr = 0.0
-        for i in range(m):
-            for j in range(i + 1):
-                s = 0.0
-                for k in range(r_in):
-                    s += BZ[i, k] * BZ[j, k]
-                M[i, j] = s
-                M[j, i] = s
-            tr += M[i, i]
+        tr = _row_gram(BZ, M)
         if _cholesky(M, np.zeros((m, m)), rtol * rtol * max(1.0, tr)):
             CT = np.empty((r_in, m))
             for i in range(r_in):
@@ -1438,17 +1438,26 @@ def hqp_fast(
     )  # fmt: skip
     if not ok:
         return m, 1, 0, 0.0
+    finite, err = finish_fast(F, I, JT, xi, q_next, R_goal, axis_only)
+    return m, 0 if finite else 2, nact, err
+
+
+@njit
+def finish_fast(F, I, JT, xi, q_next, R_goal, axis_only):
+    """`finish` on the packed blocks (the admitted q, dt, the kinematics buffer) when xi
+    is finite: (True, orientation error), else (False, 0) and q_next untouched."""
     tot = 0.0
-    for c in range(n):
+    for c in range(xi.shape[0]):
         tot += xi[c]
     if not math.isfinite(tot):
-        return m, 2, nact, 0.0
-    oq = I[I_Q]
+        return False, 0.0
+    n = JT.shape[0] + 1
+    oq, okb = I[I_Q], I[I_KB]
     err = finish(
         JT, F[oq : oq + I[I_NQ]], xi, F[F_DT], q_next,
-        F[I[I_KB] : I[I_KB] + J_START + 9 * (n - 1) + 15 * n], R_goal, axis_only,
+        F[okb : okb + J_START + 9 * (n - 1) + 15 * n], R_goal, axis_only,
     )  # fmt: skip
-    return m, 0, nact, err
+    return True, err
 
 
 # ---------------------------------------------------------------------------------------

@@ -524,15 +524,5 @@ def fast_tick(
     )  # fmt: skip
     if c2 != 0:
         return m, 1, 0, 0.0
-    tot = 0.0
-    for c in range(n):
-        tot += xi[c]
-    if not math.isfinite(tot):
-        return m, 5, nact, 0.0
-    oq = I[kernel.I_Q]
-    okb = I[kernel.I_KB]
-    err = kernel.finish(
-        JT, F[oq : oq + I[kernel.I_NQ]], xi, F[kernel.F_DT], q_next,
-        F[okb : okb + kernel.J_START + 9 * (n - 1) + 15 * n], R_goal, axis_only,
-    )  # fmt: skip
-    return m, 4, nact, err
+    finite, err = kernel.finish_fast(F, I, JT, xi, q_next, R_goal, axis_only)
+    return m, 4 if finite else 5, nact, err
