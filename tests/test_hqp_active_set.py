@@ -294,3 +294,36 @@ def test_plain_python_path_is_lockstep_with_the_compiled_one():
     for a, b in zip(fast["out"], slow["out"], strict=True):
         assert a[:3] == b[:3]
         np.testing.assert_allclose(a[3], b[3], atol=1e-12)
+
+
+_DUPLICATE = r"""
+import json, sys
+import numpy as np
+from rcmctl.control import _jit
+from rcmctl.control.solvers import active_set as AS
+d = json.load(open("tests/data/lsi_duplicate_row.json"))
+A, b, G, h = (np.array([float.fromhex(x) for x in d[k]["hex"]]).reshape(d[k]["shape"])
+              for k in ("A", "b", "G", "h"))
+n = A.shape[1]
+x = np.zeros(n)
+W = np.zeros(n, dtype=np.int64)
+st, it, k = AS.lsi(A, b, G, h, x, 64, W, 0)
+print(json.dumps({"jit": _jit.ENABLED, "st": int(st), "k": int(k), "n": n}))
+"""
+
+
+@pytest.mark.parametrize("no_jit", [False, True])
+def test_a_row_dependent_on_a_full_working_set_stops_the_iteration(no_jit):
+    """A recorded problem (4 variables, 11 rows, row 1 = 2 x row 0 with h_1 = 2 h_0, the
+    start x = 0 feasible) where rounding lets a row block a step after n rows are in the
+    working set: `lsi` reports SINGULAR (the HQP then runs its general cascade) instead of
+    writing past its n-entry working set (heap corruption compiled, IndexError in plain
+    Python), in both builds."""
+    env = dict(os.environ, RCMCTL_NO_JIT="1" if no_jit else "0")
+    res = subprocess.run(
+        [sys.executable, "-c", _DUPLICATE], capture_output=True, text=True, env=env, cwd=ROOT
+    )
+    assert res.returncode == 0, res.stderr[-2000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["jit"] is (not no_jit)
+    assert out["st"] == AS.SINGULAR and out["k"] <= out["n"]

@@ -95,6 +95,8 @@ def _eqp(A, b, G, h, W, k, x, Q, R, CT, M, f, y, v):
     of G_W^T for the multipliers. Returns False if the working rows are (numerically)
     dependent or the least-squares factor is singular."""
     p, n = A.shape
+    if k > n:
+        return False
     for j in range(k):
         for i in range(n):
             CT[i, j] = G[W[j], i]
@@ -263,6 +265,8 @@ def lsi(A, b, G, h, x, max_iter, W, k_guess):
         for c in range(n):
             x[c] += alpha * step[c]
         if block >= 0:
+            if k >= n:  # n working rows fix x: a further blocking row is dependent on
+                return SINGULAR, it + 1, k  # them (a duplicate, a degenerate vertex)
             W[k] = block
             inW[block] = True
             k += 1

@@ -46,8 +46,9 @@ def null_basis(J: Vec, Z: Vec | None, n: int, rank_tol: float = GRAM_RANK_RTOL) 
     """Orthonormal basis (n, r) of the null space of J within span(Z) (Z None: R^n).
 
     From the eigen-decomposition of (J Z)^T (J Z); directions whose singular value is
-    below rank_tol * max(1, s_max) count as null (the damped pseudo-inverse's rank rule).
-    The arithmetic is the control kernel's (`kernel.null_basis`).
+    below rank_tol * max(1, s_max) count as null (the damped pseudo-inverse's rank rule);
+    when J Z has full row rank by a Cholesky certificate, the same null space from a
+    Householder QR. The arithmetic is the control kernel's (`kernel.null_basis`).
     """
     J = np.ascontiguousarray(J, dtype=float)
     if Z is None:
