@@ -201,3 +201,71 @@ def test_reference_generator_targets_follow_every_change():
     g = gens[0]
     assert g.smoother._last_target[g.robot.nv] == g.lambda_target
     np.testing.assert_array_equal(g.smoother._last_target[-3:], g.r_target)
+
+
+def test_the_step_taken_at_the_new_targets_equals_the_tick_s_own_step():
+    """`set_targets` takes the next tick's smoother step (Ruckig's profile recomputed at
+    camera rate): the references equal, bit for bit, those of a generator that steps only
+    in `advance`, also when the targets change twice before a tick, r_target is assigned,
+    the orientation is re-anchored, a tick is skipped (a rejected measurement), or the
+    generator anchors or resets between the new targets and the tick."""
+    import pinocchio as pin
+
+    from rcmctl.control.axial import AxialRegulator
+    from rcmctl.control.references import ReferenceGenerator
+    from rcmctl.control.state import ControlState
+    from rcmctl.problem import Problem
+
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    q0 = problem.q0_configuration(kin.robot)
+    lam0 = kin.lambda_at(q0, np.asarray(problem.p_trocar)).lam
+    kw = dict(joint_speed=0.25, lambda_speed=0.02, angular_speed=0.5, max_acceleration=2.0)
+    ahead, plain = (
+        ReferenceGenerator(kin.robot, 1e-3, AxialRegulator(0.0, 1.0), max_jerk=40.0, **kw)
+        for _ in range(2)
+    )
+    plain._step_ahead = lambda: None  # steps in `advance` only
+    state = ControlState(kin, q0, lam0)
+    R0 = state.kinematics.R_cam_world
+    taken = 0
+    for g in (ahead, plain):
+        g.anchor(state, q0 + 0.05)
+    for k in range(600):
+        events = []
+        if k % 33 == 0:
+            events.append("targets")
+        if k % 99 == 5:
+            events += ["targets", "targets", "depth"]  # targets again before a tick
+        if k == 140:
+            events += ["targets", "r_target"]
+        if k == 200:
+            events += ["targets", "reanchor"]
+        if k == 330:
+            events += ["targets", "anchor"]
+        if k == 430:
+            events += ["targets", "reset", "anchor", "targets"]
+        for g in (ahead, plain):
+            for e in events:
+                if e == "targets":
+                    w = np.array([0.0, 0.3, 0.002 * k + 0.01 * len(events)])
+                    g.set_targets(1e-3 * k, np.asarray(pin.exp3(w)) @ R0, 0.002 * np.sin(k))
+                elif e == "depth":  # the alignment failed: the depth target only
+                    g.set_targets(1e-3 * k + 5e-4, None, 0.004)
+                elif e == "r_target":
+                    g.r_target = np.array([0.2, 0.0, 0.1])
+                elif e == "reanchor":
+                    g.reanchor_orientation()
+                elif e == "anchor":
+                    g.anchor(state, q0 - 0.03)
+                elif e == "reset":
+                    g.reset()
+        taken += ahead._next is not None
+        if k % 50 == 17:  # a rejected measurement: no tick
+            continue
+        (a, fa), (b, fb) = ahead.advance("track"), plain.advance("track")
+        assert fa == fb and a.mode == b.mode and a.axis_only == b.axis_only
+        for f in ("R_ref", "q_ref", "omega_ff", "v_ff"):
+            assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), (k, f)
+        assert (a.lambda_ref, a.lambda_dot_ff) == (b.lambda_ref, b.lambda_dot_ff), k
+    assert taken > 20  # steps were taken at the new targets

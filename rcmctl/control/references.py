@@ -160,6 +160,24 @@ class RuckigSmoother:
             self._position.copy(), self._velocity.copy(), self._acceleration.copy(), False, "state"
         )
 
+    def _snapshot(self) -> tuple:
+        """The state a step starts from (`_restore` takes it back; the arrays are replaced,
+        never modified, by a step: no copies)."""
+        return (
+            self._position, self._velocity, self._acceleration, self._finished,
+            self._last_target,
+        )  # fmt: skip
+
+    def _restore(self, snapshot: tuple) -> None:
+        """Undo the steps since `snapshot`: its state, written into Ruckig from Python at
+        the next step (which recomputes the profile from it)."""
+        (
+            self._position, self._velocity, self._acceleration, self._finished,
+            self._last_target,
+        ) = snapshot  # fmt: skip
+        self._otg.reset()
+        self._in_sync = False
+
     def step(
         self,
         target_position: ArrayLike,
@@ -344,6 +362,11 @@ class ReferenceGenerator:
         # the smoother's targets (p_t, clipped v_t), built once per change of the targets
         # (camera rate) rather than every tick; None: to build at the next advance
         self._targets: tuple[Vec, Vec] | None = None
+        # the next tick's smoother step, taken when the targets change (`set_targets`,
+        # camera rate: Ruckig recomputes its profile there, not in the tick), and the
+        # smoother's state before it (to undo it if something changes before that tick)
+        self._next: tuple | None = None
+        self._before_next: tuple | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -361,6 +384,23 @@ class ReferenceGenerator:
         self._r_target_vel = np.zeros(3)
         self._last_stamp: float | None = None
         self._targets = None
+        self._next = self._before_next = None
+
+    def _undo_next(self) -> None:
+        """Take back the precomputed step (`set_targets`) before its tick: the smoother is
+        again at the state the tick would step from."""
+        if self._next is not None:
+            self.smoother._restore(self._before_next)  # type: ignore[arg-type]
+            self._next = self._before_next = None
+
+    def _step_ahead(self) -> None:
+        """Take the next tick's smoother step now, on the new targets (`set_targets`)."""
+        sm = self.smoother
+        if not self.smoothing or not sm.initialized:
+            return
+        targets = self._targets or self._build_targets()
+        self._before_next = sm._snapshot()
+        self._next = sm._advance(*targets)
 
     @property
     def r_target(self) -> Vec:
@@ -371,6 +411,7 @@ class ReferenceGenerator:
 
     @r_target.setter
     def r_target(self, value: Vec) -> None:
+        self._undo_next()
         self._r_target = value
         self._targets = None
 
@@ -392,6 +433,7 @@ class ReferenceGenerator:
         """
         nv = self.robot.nv
         self.pending = False
+        self._next = self._before_next = None  # (the smoother restarts below)
         self.q_anchor = state.q.copy()
         self.lambda_hold = state.lam
         self.R_hold = state.kinematics.R_cam_world.copy()
@@ -417,8 +459,11 @@ class ReferenceGenerator:
         R_des: the alignment's orientation (None: the alignment failed, keep the target);
         r_target = log(R_des R_anchor^T), re-anchoring first when |r_target| would exceed
         REANCHOR_ANGLE. depth_error e_d (None: no axial update): lambda_target from the
-        axial regulation.
+        axial regulation. The next tick's smoother step is taken here (Ruckig recomputes
+        its profile for the new targets at camera rate, not in the 1 kHz tick); anything
+        that changes the smoother before that tick undoes it first.
         """
+        self._undo_next()
         dt_cam = None
         if stamp is not None and self._last_stamp is not None and stamp > self._last_stamp:
             dt_cam = stamp - self._last_stamp
@@ -437,6 +482,7 @@ class ReferenceGenerator:
             self._x_target[-1] = lam_t
             self._x_target_vel[-1] = 0.0 if dt_cam is None else (lam_t - lam_prev) / dt_cam
         self._build_targets()
+        self._step_ahead()
 
     def reanchor_orientation(self) -> None:
         """Move the orientation reference's anchor to the current reference.
@@ -447,6 +493,7 @@ class ReferenceGenerator:
         new anchor. Velocity and acceleration of r are kept (exact at r = 0 up to the
         right Jacobian, which is the identity there).
         """
+        self._undo_next()
         nv = self.robot.nv
         st = self.smoother.state
         r = st.position[nv + 1 :]
@@ -475,10 +522,14 @@ class ReferenceGenerator:
         """One tick of shaping: (the references of `mode`, whether Ruckig fell back)."""
         nv = self.robot.nv
         if self.smoothing:
-            # targets built from validated inputs where they changed (or after r_target
-            # was assigned: here)
-            targets = self._targets or self._build_targets()
-            p, v, _, fallback, _ = self.smoother._advance(*targets)
+            if self._next is not None:  # taken when the targets changed (`set_targets`)
+                p, v, _, fallback, _ = self._next
+                self._next = self._before_next = None
+            else:
+                # targets built from validated inputs where they changed (or after r_target
+                # was assigned: here)
+                targets = self._targets or self._build_targets()
+                p, v, _, fallback, _ = self.smoother._advance(*targets)
             x, x_dot = p[: nv + 1], v[: nv + 1]
             r, r_dot = p[nv + 1 :], v[nv + 1 :]
         else:
