@@ -205,10 +205,12 @@ def test_reference_generator_targets_follow_every_change():
 
 def test_the_step_taken_at_the_new_targets_equals_the_tick_s_own_step():
     """`set_targets` takes the next tick's smoother step (Ruckig's profile recomputed at
-    camera rate): the references equal, bit for bit, those of a generator that steps only
-    in `advance`, also when the targets change twice before a tick, r_target is assigned,
-    the orientation is re-anchored, a tick is skipped (a rejected measurement), or the
-    generator anchors or resets between the new targets and the tick."""
+    camera rate, on the smoother's spare Ruckig): the references equal, bit for bit,
+    those of a generator that steps only in `advance`, also when the targets change twice
+    before a tick, frames change nothing (the same frame again, r_target assigned its own
+    value, failed alignments), r_target is assigned, the orientation is re-anchored, a
+    tick is skipped (a rejected measurement), or the generator anchors or resets between
+    the new targets and the tick."""
     import pinocchio as pin
 
     from rcmctl.control.axial import AxialRegulator
@@ -252,6 +254,7 @@ def test_the_step_taken_at_the_new_targets_equals_the_tick_s_own_step():
                     g.set_targets(1e-3 * k, np.asarray(pin.exp3(w)) @ R0, 0.002 * np.sin(k))
                 elif e == "depth":  # the alignment failed: the depth target only
                     g.set_targets(1e-3 * k + 5e-4, None, 0.004)
+
                 elif e == "r_target":
                     g.r_target = np.array([0.2, 0.0, 0.1])
                 elif e == "reanchor":
@@ -269,3 +272,29 @@ def test_the_step_taken_at_the_new_targets_equals_the_tick_s_own_step():
             assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), (k, f)
         assert (a.lambda_ref, a.lambda_dot_ff) == (b.lambda_ref, b.lambda_dot_ff), k
     assert taken > 20  # steps were taken at the new targets
+    # frames without stamps whose target changes every other frame, each followed by
+    # something that changes nothing: the same frame again, r_target given its own
+    # value, a failed alignment without depth (the live Ruckig keeps sampling its profile)
+    for event in ("same", "r_same", "failed"):
+        ahead, plain = (
+            ReferenceGenerator(kin.robot, 1e-3, AxialRegulator(0.0, 1.0), max_jerk=40.0, **kw)
+            for _ in range(2)
+        )
+        plain._step_ahead = lambda: None
+        for g in (ahead, plain):
+            g.anchor(state, q0 + 0.05)
+        for k in range(300):
+            for g in (ahead, plain):
+                if k % 33 == 0:
+                    R = np.asarray(pin.exp3(np.array([0.0, 0.3, 0.002 * (k // 66)]))) @ R0
+                    g.set_targets(None, R, None)
+                    if event == "same":
+                        g.set_targets(None, R, None)
+                    elif event == "r_same":
+                        g.r_target = g.r_target.copy()
+                    else:
+                        g.set_targets(None, None, None)
+            (a, _), (b, _) = ahead.advance("track"), plain.advance("track")
+            for f in ("R_ref", "q_ref", "omega_ff", "v_ff"):
+                assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), (event, k, f)
+            assert (a.lambda_ref, a.lambda_dot_ff) == (b.lambda_ref, b.lambda_dot_ff)

@@ -116,23 +116,33 @@ class RuckigSmoother:
         self.max_jerk = _validate.positive_vector("max_jerk", max_jerk, self.dofs)
         self._v_target_max = 0.99 * self.max_velocity
         self._v_target_min = -self._v_target_max
-        self._otg = ruckig.Ruckig(self.dofs, self.dt)
-        self._inp = ruckig.InputParameter(self.dofs)
-        self._out = ruckig.OutputParameter(self.dofs)
-        self._inp.max_velocity = self.max_velocity.tolist()
-        self._inp.max_acceleration = self.max_acceleration.tolist()
-        self._inp.max_jerk = self.max_jerk.tolist()
-        self._inp.target_acceleration = [0.0] * self.dofs
-        self._inp.synchronization = ruckig.Synchronization.No  # independent coordinates
+        # the live Ruckig (otg, input, output) and a spare one, on which a step is taken
+        # ahead of its tick (`_step_on`, `ReferenceGenerator.set_targets`) without
+        # touching the live one; `_take` swaps them when that step is taken
+        self._otg, self._inp, self._out = self._ruckig()
+        self._spare = self._ruckig()
         self._position = np.zeros(self.dofs)
         self._velocity = np.zeros(self.dofs)
         self._acceleration = np.zeros(self.dofs)
         self._last_target: Vec | None = None
+        self._last_target_vel: Vec | None = None
         self._finished = False
         # whether Ruckig's input holds the state (_position, _velocity, _acceleration):
         # after a successful update it does (pass_to_input); reset and fallback write it
         self._in_sync = False
         self.initialized = False
+
+    def _ruckig(self) -> tuple:
+        """A Ruckig with its input (the limits set) and output."""
+        otg = ruckig.Ruckig(self.dofs, self.dt)
+        inp = ruckig.InputParameter(self.dofs)
+        out = ruckig.OutputParameter(self.dofs)
+        inp.max_velocity = self.max_velocity.tolist()
+        inp.max_acceleration = self.max_acceleration.tolist()
+        inp.max_jerk = self.max_jerk.tolist()
+        inp.target_acceleration = [0.0] * self.dofs
+        inp.synchronization = ruckig.Synchronization.No  # independent coordinates
+        return otg, inp, out
 
     def reset(
         self,
@@ -162,24 +172,6 @@ class RuckigSmoother:
         return SmoothedState(
             self._position.copy(), self._velocity.copy(), self._acceleration.copy(), False, "state"
         )
-
-    def _snapshot(self) -> tuple:
-        """The state a step starts from (`_restore` takes it back; the arrays are replaced,
-        never modified, by a step: no copies)."""
-        return (
-            self._position, self._velocity, self._acceleration, self._finished,
-            self._last_target,
-        )  # fmt: skip
-
-    def _restore(self, snapshot: tuple) -> None:
-        """Undo the steps since `snapshot`: its state, written into Ruckig from Python at
-        the next step (which recomputes the profile from it)."""
-        (
-            self._position, self._velocity, self._acceleration, self._finished,
-            self._last_target,
-        ) = snapshot  # fmt: skip
-        self._otg.reset()
-        self._in_sync = False
 
     def step(
         self,
@@ -224,26 +216,45 @@ class RuckigSmoother:
         acceleration, fallback, result) of the new state."""
         if not self.initialized:
             raise InvalidValue("RuckigSmoother.step before reset(position)")
+        step = self._step_on(False, p_t, v_t)
+        self._take(step)
+        return step[:5]
+
+    def _samples(self, p_t: Vec, v_t: Vec) -> bool:
+        """Whether a step on these targets only samples the live Ruckig's profile (the
+        state in sync, the same targets as the last step): no profile to recompute."""
+        return (
+            self._in_sync
+            and np.array_equal(p_t, self._last_target)
+            and np.array_equal(v_t, self._last_target_vel)
+        )
+
+    def _step_on(self, spare: bool, p_t: Vec, v_t: Vec) -> tuple:
+        """The next state on the targets (`_advance`'s arithmetic), changing nothing of
+        the smoother but the Ruckig it runs on: the live one, or with `spare` the spare
+        one, reset and given the state from Python (what the live one computes when the
+        targets changed, bit for bit: a recomputed profile from the same input). Returns
+        (position, velocity, acceleration, fallback, result, p_t, v_t, finished, in sync
+        after, on the spare, the state changed) for `_take`."""
         if self._finished and not v_t.any() and np.array_equal(p_t, self._last_target):
             # at rest on an unchanged target: the next sample is the same (no Ruckig call)
             return (
-                self._position.copy(),
-                self._velocity.copy(),
-                self._acceleration.copy(),
-                False,
-                "Finished",
-            )
-        self._last_target = p_t
-        inp = self._inp
-        out = self._out
-        if not self._in_sync:  # after a reset or a fallback: the state from Python
+                self._position.copy(), self._velocity.copy(), self._acceleration.copy(),
+                False, "Finished", p_t, v_t, True, self._in_sync, spare, False,
+            )  # fmt: skip
+        if spare:
+            otg, inp, out = self._spare
+            otg.reset()
+        else:
+            otg, inp, out = self._otg, self._inp, self._out
+        if spare or not self._in_sync:  # after a reset or a fallback: the state from Python
             inp.current_position = self._position.tolist()
             inp.current_velocity = self._velocity.tolist()
             inp.current_acceleration = self._acceleration.tolist()
         inp.target_position = p_t.tolist()
         inp.target_velocity = v_t.tolist()
         try:
-            result = self._otg.update(inp, out)
+            result = otg.update(inp, out)
             ok = result in _RUCKIG_OK
             name = result.name
         except ruckig.RuckigError as exc:
@@ -257,7 +268,6 @@ class RuckigSmoother:
             # the next current state is this output: copied inside Ruckig, no round trip
             # through Python lists (the same doubles `tolist()` of p, v, a would give)
             out.pass_to_input(inp)
-            self._in_sync = True
         else:
             step = np.clip(
                 p_t - self._position, -self.max_velocity * self.dt, self.max_velocity * self.dt
@@ -265,11 +275,24 @@ class RuckigSmoother:
             p = self._position + step
             v = step / self.dt
             a = np.zeros(self.dofs)
-            self._in_sync = False
-        self._position, self._velocity, self._acceleration = p, v, a
-        self._finished = ok and name == "Finished" and not v_t.any()
+        finished = ok and name == "Finished" and not v_t.any()
+        return p, v, a, not ok, name, p_t, v_t, finished, ok, spare, True
+
+    def _take(self, step: tuple) -> None:
+        """Make a `_step_on` result the smoother's state (a step on the spare Ruckig makes
+        it the live one)."""
+        p, v, a, fallback, _, p_t, v_t, finished, in_sync, spare, changed = step
+        if not changed:  # (at rest on an unchanged target)
+            return
+        if spare and not fallback:
+            live = (self._otg, self._inp, self._out)
+            self._otg, self._inp, self._out = self._spare
+            self._spare = live
+        self._last_target, self._last_target_vel = p_t, v_t
         # p, v, a are fresh arrays, replaced (never modified) by the next step: no copies
-        return p, v, a, not ok, name
+        self._position, self._velocity, self._acceleration = p, v, a
+        self._finished = finished
+        self._in_sync = in_sync and (spare or not fallback)
 
 
 @dataclass(frozen=True)
@@ -369,7 +392,6 @@ class ReferenceGenerator:
         # camera rate: Ruckig recomputes its profile there, not in the tick), and the
         # smoother's state before it (to undo it if something changes before that tick)
         self._next: tuple | None = None
-        self._before_next: tuple | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -387,23 +409,25 @@ class ReferenceGenerator:
         self._r_target_vel = np.zeros(3)
         self._last_stamp: float | None = None
         self._targets = None
-        self._next = self._before_next = None
+        self._next = None
 
     def _undo_next(self) -> None:
-        """Take back the precomputed step (`set_targets`) before its tick: the smoother is
-        again at the state the tick would step from."""
-        if self._next is not None:
-            self.smoother._restore(self._before_next)  # type: ignore[arg-type]
-            self._next = self._before_next = None
+        """Drop the step computed ahead (`set_targets`) before its tick: it ran on the
+        smoother's spare Ruckig, so nothing else changed."""
+        self._next = None
 
     def _step_ahead(self) -> None:
-        """Take the next tick's smoother step now, on the new targets (`set_targets`)."""
+        """Compute the next tick's smoother step now, on the new targets (`set_targets`),
+        on the smoother's spare Ruckig; not when that step would only sample the live
+        profile (the targets did not change: nothing to recompute)."""
         sm = self.smoother
         if not self.smoothing or not sm.initialized:
             return
         targets = self._targets or self._build_targets()
-        self._before_next = sm._snapshot()
-        self._next = sm._advance(*targets)
+        if sm._samples(*targets):
+            self._next = None
+            return
+        self._next = sm._step_on(True, *targets)
 
     @property
     def r_target(self) -> Vec:
@@ -436,7 +460,7 @@ class ReferenceGenerator:
         """
         nv = self.robot.nv
         self.pending = False
-        self._next = self._before_next = None  # (the smoother restarts below)
+        self._next = None  # (the smoother restarts below)
         self.q_anchor = state.q.copy()
         self.lambda_hold = state.lam
         self.R_hold = state.kinematics.R_cam_world.copy()
@@ -525,9 +549,10 @@ class ReferenceGenerator:
         """One tick of shaping: (the references of `mode`, whether Ruckig fell back)."""
         nv = self.robot.nv
         if self.smoothing:
-            if self._next is not None:  # taken when the targets changed (`set_targets`)
-                p, v, _, fallback, _ = self._next
-                self._next = self._before_next = None
+            if self._next is not None:  # computed when the targets changed (`set_targets`)
+                step, self._next = self._next, None
+                self.smoother._take(step)
+                p, v, _, fallback, _ = step[:5]
             else:
                 # targets built from validated inputs where they changed (or after r_target
                 # was assigned: here)
