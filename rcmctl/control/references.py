@@ -29,10 +29,10 @@ Two objects:
 
   Targets arrive with a velocity estimated from consecutive camera stamps,
   (target_k - target_{k-1}) / (stamp_k - stamp_{k-1}), so the streamed reference follows a
-  moving target without lag. The smoother step of the tick after new targets is taken
-  when they arrive (`set_targets`, at camera rate: Ruckig recomputes its profile there,
-  not in the 1 kHz tick), so between `set_targets` and that tick `smoother.state` is one
-  step ahead; anything that changes the smoother before the tick undoes the step first.
+  moving target without lag. The smoother step of the tick after new targets is
+  computed when they arrive (`set_targets`, at camera rate: Ruckig recomputes its profile
+  there, not in the 1 kHz tick), on the smoother's spare Ruckig, and taken at that tick;
+  anything that changes the smoother before the tick drops it.
 """
 
 from __future__ import annotations
