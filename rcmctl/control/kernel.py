@@ -1129,13 +1129,8 @@ def hqp_level1(J, v, reg, x):
     m, n = J.shape
     c = _objective_scale(J)
     M = np.empty((m, m))
+    _row_gram(J, M)
     for i in range(m):
-        for j in range(i + 1):
-            s = 0.0
-            for k in range(n):
-                s += J[i, k] * J[j, k]
-            M[i, j] = s
-            M[j, i] = s
         M[i, i] += reg / c
     L = np.zeros((m, m))
     if not _cholesky(M, L, 0.0):
@@ -1264,13 +1259,7 @@ def null_basis(B, Z, use_Z, rtol, out):
                         out[i, j] = Qf[i, m + j]
             return r
     Q = np.empty((r_in, r_in))
-    for i in range(r_in):
-        for j in range(i + 1):
-            s = 0.0
-            for k in range(m):
-                s += BZ[k, i] * BZ[k, j]
-            Q[i, j] = s
-            Q[j, i] = s
+    _row_gram(BZ.T, Q)  # (B Z)^T (B Z)
     w, W = np.linalg.eigh(Q)
     lim = rtol * rtol * max(1.0, w[r_in - 1])
     r = 0
