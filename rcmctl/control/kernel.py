@@ -1311,13 +1311,10 @@ def hqp_reduced(J, v, x, Z, reg, H, g, x_free):
         for k in range(n):
             s -= J[i, k] * x[k]
         res[i] = s
+    _row_gram(JZ.T, H)  # (J Z)^T (J Z)
     for a in range(r):
-        for b in range(a + 1):
-            s = 0.0
-            for i in range(m):
-                s += JZ[i, a] * JZ[i, b]
-            H[a, b] = c * s
-            H[b, a] = c * s
+        for b in range(r):
+            H[a, b] = c * H[a, b]
         H[a, a] += reg
         s = 0.0
         t = 0.0

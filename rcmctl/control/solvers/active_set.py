@@ -164,6 +164,18 @@ def _multipliers(A, b, x, k, Q, R, grad, mu):
 
 
 @njit
+def _meets_to(G, h, x, rtol):
+    """G x <= h + rtol (1 + |h|) on every row."""
+    for i in range(h.shape[0]):
+        s = 0.0
+        for c in range(x.shape[0]):
+            s += G[i, c] * x[c]
+        if s - h[i] > rtol * (1.0 + abs(h[i])):
+            return False
+    return True
+
+
+@njit
 def _kkt_guess(A, b, G, h, W, k, xw, Q, R, CT, M, f, y, v, grad, mu, gnorm, mu_tol):
     """True when the working set W[:k] is the optimum's (`lsi`'s guess): W's rows distinct
     and in range, its subproblem's minimiser xw meets every row to GUESS_RTOL (1 + |h|) and
@@ -182,12 +194,8 @@ def _kkt_guess(A, b, G, h, W, k, xw, Q, R, CT, M, f, y, v, grad, mu, gnorm, mu_t
         tot += xw[c]
     if not math.isfinite(tot):
         return False
-    for i in range(m):
-        s = 0.0
-        for c in range(xw.shape[0]):
-            s += G[i, c] * xw[c]
-        if s - h[i] > GUESS_RTOL * (1.0 + abs(h[i])):
-            return False
+    if not _meets_to(G, h, xw, GUESS_RTOL):
+        return False
     _multipliers(A, b, xw, k, Q, R, grad, mu)
     for j in range(k):
         if not mu[j] * gnorm[W[j]] >= -mu_tol:
@@ -329,13 +337,7 @@ def min_norm_start(G, h, x, max_iter):
         return False
     for c in range(n):
         x[c] = z[c]
-    for i in range(m):
-        s = 0.0
-        for c in range(n):
-            s += G[i, c] * x[c]
-        if s - h[i] > FEAS_RTOL * (1.0 + abs(h[i])):
-            return False
-    return True
+    return _meets_to(G, h, x, FEAS_RTOL)
 
 
 @njit
@@ -385,14 +387,8 @@ def level1(J, v, reg, G, h, x_start, use_start, max_iter, x, W, k_guess):
     tot = 0.0
     for c in range(n):
         tot += x[c]
-    if not math.isfinite(tot):
+    if not math.isfinite(tot) or not _meets_to(G, h, x, FEAS_RTOL):
         return INACCURATE, it, k
-    for i in range(m):
-        s = 0.0
-        for c in range(n):
-            s += G[i, c] * x[c]
-        if s - h[i] > FEAS_RTOL * (1.0 + abs(h[i])):
-            return INACCURATE, it, k
     return SOLVED, it, k
 
 
