@@ -80,9 +80,9 @@ class KernelTask(Task):
 
     code = -1
 
+    @abstractmethod
     def _params(self, state: ControlState) -> tuple:
         """(P, R_ref, q_ref, v_ff, ff) for `kernel.task_rows`."""
-        raise NotImplementedError
 
     def kernel_rows(self, state: ControlState) -> tuple[Vec, Vec, Vec]:
         """(J, e, v) of the task at the state, unweighted."""
