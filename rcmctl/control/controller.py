@@ -841,7 +841,7 @@ class LaparoscopeController:
                 sv._x1 = x1_new  # type: ignore[union-attr]
             if code != 1:  # solved in the kernel: `HqpSolver.solve_stacked`'s outputs
                 o = f.o_xi
-                xi = F[o : o + n] if code in (0, 4) else F[o : o + n].copy()
+                xi = F[o : o + n]
                 o = f.o_res
                 residuals = tuple(F[o : o + L].tolist())
                 status = _SOLVED[L]
