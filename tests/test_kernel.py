@@ -225,7 +225,9 @@ def test_reference_objects_of_the_tick_equal_the_constructor():
 
 def _closed_loop(ctrl, problem, ticks, faults=True):
     """Commands, active rows and stops of a closed loop driven into the joint, velocity
-    and insertion limits, with a jump, a non-finite input and an RCM excursion."""
+    and insertion limits, with a jump, a non-finite input and an RCM excursion, each on a
+    tick with new targets and on one without (the common tick shapes its references
+    before the admission and undoes them on a rejected input)."""
     q = problem.q0_configuration(ctrl.robot)
     lam = ctrl.kinematics.lambda_at(q, ctrl.p_trocar).lam
     out = []
@@ -234,19 +236,19 @@ def _closed_loop(ctrl, problem, ticks, faults=True):
             pix = (320 + 150 * np.sin(0.3 * i), 240 + 100 * np.cos(0.2 * i))
             ctrl.track(Target(pixel=pix, depth_error=0.02 * np.sin(0.01 * i)), q, lam)
         qi, li = q, lam
-        if faults and i in (100, 101):
+        if faults and i in (100, 101, 262):
             qi = q.copy()
             qi[2] += 0.3
-        if faults and i == 150:
+        if faults and i in (150, 312):
             qi = q.copy()
             qi[1] = np.nan
-        if faults and i == 199:
+        if faults and i in (199, 361):
             lam_ok = lam
-        if faults and i == 200:
+        if faults and i in (200, 362):
             li = lam + 0.05
-        if faults and i == 205:
+        if faults and i in (205, 367):
             li = lam = lam_ok
-        if faults and i in (105, 155, 205):
+        if faults and i in (105, 155, 205, 265, 315, 367):
             ctrl.safety.clear_latch()
         cmd = ctrl.step(qi, li)
         d = cmd.diagnostics
@@ -262,8 +264,9 @@ def _closed_loop(ctrl, problem, ticks, faults=True):
 @pytest.mark.parametrize("hierarchy", ["pinv", "hqp"])
 @pytest.mark.parametrize("name", ["panda", "xarm7"])
 def test_fast_tick_is_lockstep_with_the_checked_path(name, hierarchy, monkeypatch):
-    """The common tick (`_fast_step`: two kernel calls for pinv; for hqp the admission and
-    the rows in one kernel call each, then the cascade) gives what the checked path
+    """The common tick (`_fast_step`: the references, then one kernel call for pinv, two
+    where collision rows are in play; for hqp the admission and the rows in one kernel
+    call each, then the cascade) gives what the checked path
     (`SafetyMonitor.check_input`, the limit objects, `_solve`) gives on the same closed
     loop: the same commands bit for bit, active rows, stops and reasons, diagnostics."""
     from rcmctl.control.controller import ControllerConfig
@@ -280,7 +283,7 @@ def test_fast_tick_is_lockstep_with_the_checked_path(name, hierarchy, monkeypatc
     b = _closed_loop(checked, problem, 600)
     assert checked._fast is None
     assert sum(bool(x[1]) for x in a) > 30  # limit rows were active on many ticks
-    assert sum(x[2] for x in a) >= 3  # the jump, the non-finite input, the RCM stop
+    assert sum(x[2] for x in a) >= 6  # the jumps, the non-finite inputs, the RCM stops
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x[0], y[0])
         assert x[1:] == y[1:]

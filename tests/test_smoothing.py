@@ -298,3 +298,69 @@ def test_the_step_taken_at_the_new_targets_equals_the_tick_s_own_step():
             for f in ("R_ref", "q_ref", "omega_ff", "v_ff"):
                 assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), (event, k, f)
             assert (a.lambda_ref, a.lambda_dot_ff) == (b.lambda_ref, b.lambda_dot_ff)
+
+
+def test_an_undone_advance_is_a_tick_not_taken():
+    """The controller's common tick shapes its references before the input's admission
+    and undoes that on a rejected input (`ReferenceGenerator.undo_advance`): a generator
+    that advances and undoes equals, bit for bit, one that skipped the tick, whether the
+    undone step was the one `set_targets` took on the spare Ruckig or one that sampled the
+    live Ruckig's profile, and when the next step's targets change (new frames, an
+    assigned r_target) or not."""
+    import pinocchio as pin
+
+    from rcmctl.control.axial import AxialRegulator
+    from rcmctl.control.references import ReferenceGenerator
+    from rcmctl.control.state import ControlState
+    from rcmctl.problem import Problem
+
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    q0 = problem.q0_configuration(kin.robot)
+    lam0 = kin.lambda_at(q0, np.asarray(problem.p_trocar)).lam
+    kw = dict(joint_speed=0.25, lambda_speed=0.02, angular_speed=0.5, max_acceleration=2.0)
+    state = ControlState(kin, q0, lam0)
+    R0 = state.kinematics.R_cam_world
+    for live_too in (False, True):
+        undo, plain = (
+            ReferenceGenerator(kin.robot, 1e-3, AxialRegulator(0.0, 1.0), max_jerk=40.0, **kw)
+            for _ in range(2)
+        )
+        for g in (undo, plain):
+            g.anchor(state, q0 + 0.05)
+        undone = 0
+        for k in range(400):
+            if k % 33 == 0:
+                for g in (undo, plain):
+                    w = np.array([0.0, 0.3, 0.002 * k])
+                    g.set_targets(1e-3 * k, np.asarray(pin.exp3(w)) @ R0, 0.002 * np.sin(k))
+            if live_too and k % 100 == 51:  # an undone live step, then other targets
+                for g in (undo, plain):
+                    g.r_target = g.r_target + 0.01
+            rejected = k % 66 == 0 or (live_too and k % 50 in (17, 18, 0))
+            if rejected:  # a rejected input: advanced, then undone; the other skips it
+                spare = undo._next is not None
+                before = undo.smoother.state
+                undo.advance("track")
+                undo.undo_advance()
+                after = undo.smoother.state
+                for f in ("position", "velocity", "acceleration"):
+                    assert getattr(after, f).tobytes() == getattr(before, f).tobytes()
+                assert (undo._next is not None) == spare
+                undone += 1
+                continue
+            (a, fa), (b, fb) = undo.advance("track"), plain.advance("track")
+            assert fa == fb and a.mode == b.mode and a.axis_only == b.axis_only
+            for f in ("R_ref", "q_ref", "omega_ff", "v_ff"):
+                assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), (k, f)
+            assert (a.lambda_ref, a.lambda_dot_ff) == (b.lambda_ref, b.lambda_dot_ff), k
+        assert undone >= (12 if live_too else 6)
+    # nothing to undo: a no-op (a second undo, or before any advance)
+    g = ReferenceGenerator(kin.robot, 1e-3, AxialRegulator(0.0, 1.0), max_jerk=40.0, **kw)
+    g.undo_advance()
+    g.anchor(state, q0)
+    g.advance("track")
+    g.undo_advance()
+    s0 = g.smoother.state
+    g.undo_advance()
+    assert g.smoother.state.position.tobytes() == s0.position.tobytes()

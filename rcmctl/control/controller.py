@@ -624,13 +624,16 @@ class LaparoscopeController:
         command; an RCM error above `rcm_stop` holds the measured state.
 
         The common tick (pinv or hqp without extra tasks or limits, no stop latched, no
-        anchor pending) runs as two kernel calls on data packed once (`_fast_step`:
-        `kernel.admit_tick`, then `kernel.pinv_fast`, or `active_set.fast_tick`: the rows,
-        the cascade and q_next), plus, when the broad phase's cached bound does not put
-        every collision pair beyond d_influence, the collision narrow phase
+        anchor pending) runs on data packed once (`_fast_step`). Its references come
+        first (`ReferenceGenerator.advance`; undone, bit for bit, when the input is not
+        admitted); then a pinv tick is one kernel call (`kernel.pinv_admit_fast`: the
+        admission, the rows, the solve and q_next), an hqp tick two (`kernel.admit_tick`,
+        then `active_set.fast_tick`: the rows, the cascade and q_next). When the broad
+        phase's cached bound does not put every collision pair beyond d_influence, the
+        admission returns first, the collision narrow phase runs
         (`CollisionChecker.candidates`, Coal for the pairs left, `CollisionLimit.fill`
-        into the limit rows); any other
-        tick, and any tick whose input the admission does not pass as is, takes the
+        into the limit rows) and the solve is a second call (`kernel.pinv_fast`). Any
+        other tick, and any tick whose input the admission does not pass as is, takes the
         checked path (`SafetyMonitor.check_input`, the limits' objects, `_solve`), which
         decides what the tick does. Both compute the same numbers with the same kernel
         functions.
@@ -751,32 +754,66 @@ class LaparoscopeController:
             f.q[:] = s._q_last
         coll = self.collision
         ls = self._limit_set
-        live = False  # collision rows of this tick in the buffers
         if coll is None:
-            code, rcm_error = kernel.admit_tick(
-                q, lam, s._ticks_since, F, f.I, f.JT, f.FR, False, f.dq, f.no_levers, f.dq, f.dq
-            )  # fmt: skip
+            use_coll, q_broad, levers, skip, near = False, f.dq, f.no_levers, f.dq, f.dq
         else:
             ch = coll.checker
             if ch._q_broad is None or not f.coll_ok:
                 return None
-            code, rcm_error = kernel.admit_tick(
-                q, lam, s._ticks_since, F, f.I, f.JT, f.FR, True, ch._q_broad, ch._levers,
-                ch._skip_margin, ch._near_margin,
+            use_coll, q_broad, levers = True, ch._q_broad, ch._levers
+            skip, near = ch._skip_margin, ch._near_margin
+        # the references first, so that a free tick is one kernel call; undone
+        # (`ReferenceGenerator.undo_advance`) if the tick is not admitted
+        gen = self.reference_generator
+        t_ref = time.perf_counter()
+        refs, fallback = gen.advance(self.mode)
+        t_ref = time.perf_counter() - t_ref
+        prog, L, orient = self._program(refs)
+        if self.mode == "track":  # the orientation diagnostic's goal
+            R_goal, axis_only = gen.R_des, refs.axis_only
+        else:
+            R_goal, axis_only = gen.R_hold, True
+        v_ff = refs.v_ff
+        if v_ff is None:
+            v_ff, post_ff = f.zeros_nv, 0.0
+        else:
+            post_ff = 1.0
+        if orient is self._axis or refs.omega_ff is None:
+            omega_ff, ori_ff = _ZERO3, 0.0
+        else:
+            omega_ff, ori_ff = refs.omega_ff, 1.0
+        max_w = orient.max_speed or 0.0
+        q_next = np.empty(f.nq)
+        solved = False  # the pinv tick done in the admission's call
+        if f.pinv and (coll is None or ls._last_parts[f.coll_index] is f.coll_idle):
+            code, rcm_error, nact, flags, orient_err = kernel.pinv_admit_fast(
+                q, lam, s._ticks_since, use_coll, q_broad, levers, skip, near, prog,
+                refs.R_ref, refs.q_ref, v_ff, omega_ff, R_goal, axis_only, max_w,
+                refs.lambda_ref, refs.lambda_dot_ff, ori_ff, post_ff, F, f.I, f.JT, f.FR,
+                self._J, ls._G, ls._h, q_next,
             )  # fmt: skip
-            if code == kernel.A_NEAR:  # admitted; the broad phase does not decide alone
-                n = ch.candidates(f.JT, f.kb, q, 2 * coll.max_pairs)  # (stored as `rows`)
-                if n:
-                    if f.limit_mode == "all":  # rows scaled to by their h's sign: checked
-                        return None
-                    G, h = f.coll_rows
-                    labels = coll.fill(f.kb, f.JT, n, G, h)  # Coal's narrow phase
-                    live = labels is not coll._pad_labels
-                    if live:
-                        ls.part_written(f.coll_index, labels, None)
-                f.q[:] = q  # the admitted q (`admit_tick` copies it on A_OK only)
-                code = kernel.A_OK
+            solved = code == kernel.A_OK
+        else:
+            code, rcm_error = kernel.admit_tick(
+                q, lam, s._ticks_since, F, f.I, f.JT, f.FR, use_coll, q_broad, levers, skip,
+                near,
+            )  # fmt: skip
+        live = False  # collision rows of this tick in the buffers
+        if code == kernel.A_NEAR:  # admitted; the broad phase does not decide alone
+            n = ch.candidates(f.JT, f.kb, q, 2 * coll.max_pairs)  # (stored as `rows`)
+            if n:
+                if f.limit_mode == "all":  # rows scaled to by their h's sign: checked
+                    gen.undo_advance()
+                    return None
+                G, h = f.coll_rows
+                labels = coll.fill(f.kb, f.JT, n, G, h)  # Coal's narrow phase
+                live = labels is not coll._pad_labels
+                if live:
+                    ls.part_written(f.coll_index, labels, None)
+            f.q[:] = q  # the admitted q (`admit_tick` copies it on A_OK only)
+            code = kernel.A_OK
         if code:
+            gen.undo_advance()
             return None
         if coll is not None and not live:
             coll.clear()
@@ -788,38 +825,23 @@ class LaparoscopeController:
                 ls.part_written(f.coll_index, idle.labels, idle)
         # admitted: the monitor's record of the input (`check_input`'s, for rules 1-4)
         s._q_last, s._lam_last, s._ticks_since, s.rcm_error = f.q, lam, 1, rcm_error
-        gen = self.reference_generator
-        t_ref = time.perf_counter()
-        refs, fallback = gen.advance(self.mode)
-        t_ref = time.perf_counter() - t_ref
         self._refs = refs
-        prog, L, orient = self._program(refs)
-        if self.mode == "track":  # the orientation diagnostic's goal
-            R_goal, axis_only = gen.R_des, refs.axis_only
-        else:
-            R_goal, axis_only = gen.R_hold, True
-        omega_ff = None if orient is self._axis else refs.omega_ff
-        v_ff = refs.v_ff
-        q_next = np.empty(f.nq)
-        v_ff = f.zeros_nv if v_ff is None else v_ff
-        ori_ff, post_ff = 0.0 if omega_ff is None else 1.0, 0.0 if refs.v_ff is None else 1.0
-        omega_ff = _ZERO3 if omega_ff is None else omega_ff
         if f.pinv:
-            nact, flags, orient_err = kernel.pinv_fast(
-                prog, lam, refs.R_ref, refs.q_ref, v_ff, omega_ff, R_goal, axis_only,
-                orient.max_speed or 0.0, refs.lambda_ref, refs.lambda_dot_ff, ori_ff, post_ff,
-                F, f.I, f.JT, self._J, ls._G, ls._h, q_next,
-            )  # fmt: skip
-            o = f.o_xi
-            xi = F[o : o + f.nv + 1]
-            o = f.o_res
-            residuals = tuple(F[o : o + L].tolist())
+            if not solved:
+                nact, flags, orient_err = kernel.pinv_fast(
+                    prog, lam, refs.R_ref, refs.q_ref, v_ff, omega_ff, R_goal, axis_only,
+                    max_w, refs.lambda_ref, refs.lambda_dot_ff, ori_ff, post_ff, F, f.I, f.JT,
+                    self._J, ls._G, ls._h, q_next,
+                )  # fmt: skip
+            residuals = tuple(f.res[L].tolist())
             status = (_FAILED if flags & kernel.F_FAILED else _SOLVED)[L]
             if nact:
                 labels = ls._labels
                 active = tuple([labels[i] for i in f.active[:nact].tolist()])
             else:
                 active = ()
+            v = f.xi_v.copy()
+            lam_dot = float(F[f.o_lam_dot])
         else:  # hqp: rows, the cascade and q_next in one kernel call
             sv = self.solver
             n = f.nv + 1
@@ -830,9 +852,9 @@ class LaparoscopeController:
                 W1 = sv._W1 = np.zeros(n + 1, dtype=np.int64)  # type: ignore[union-attr]
             x1_new = np.empty(n)
             m, code, nact, orient_err = active_set.fast_tick(
-                prog, lam, refs.R_ref, refs.q_ref, v_ff, omega_ff, R_goal, axis_only,
-                orient.max_speed or 0.0, refs.lambda_ref, refs.lambda_dot_ff, ori_ff,
-                post_ff, F, f.I, f.JT, self._J, ls._G, ls._h,
+                prog, lam, refs.R_ref, refs.q_ref, v_ff, omega_ff, R_goal, axis_only, max_w,
+                refs.lambda_ref, refs.lambda_dot_ff, ori_ff, post_ff, F, f.I, f.JT, self._J,
+                ls._G, ls._h,
                 sv.regularization, GRAM_RANK_RTOL, ROW_RTOL2, 1e-12, _ACTIVE_TOL,  # type: ignore[union-attr]
                 sv.active_set, x1 if use_start else x1_new, use_start,  # type: ignore[union-attr]
                 sv.ACTIVE_SET_MAX_ITER, x1_new, W1, q_next,  # type: ignore[union-attr]
@@ -840,10 +862,8 @@ class LaparoscopeController:
             if code == 4 or code == 5:
                 sv._x1 = x1_new  # type: ignore[union-attr]
             if code != 1:  # solved in the kernel: `HqpSolver.solve_stacked`'s outputs
-                o = f.o_xi
-                xi = F[o : o + n]
-                o = f.o_res
-                residuals = tuple(F[o : o + L].tolist())
+                xi = f.xi
+                residuals = tuple(f.res[L].tolist())
                 status = _SOLVED[L]
                 if nact:
                     labels = ls._labels
@@ -863,9 +883,8 @@ class LaparoscopeController:
                     if stop is not None:
                         return self._stop(stop, t0)
                 orient_err = kernel.finish(f.JT, f.q, xi, self.dt, q_next, f.kb, R_goal, axis_only)
-        nv = f.nv
-        v = xi[:nv].copy()
-        lam_dot = float(xi[nv])
+            v = xi[: f.nv].copy()
+            lam_dot = float(xi[f.nv])
         lam_next = lam + lam_dot * self.dt
         s._q_cmd, s._lam_cmd = q_next.copy(), lam_next  # `SafetyMonitor.commanded`
         diag = Diagnostics._new(
@@ -1069,8 +1088,11 @@ class _FastTick:
         self.kb = F[okb : okb + km.kb_size]
         self.v = F[ov : ov + rows]
         self.lev = I[olev : olev + 5]
-        self.o_xi = int(I[kernel.I_XI])
-        self.o_res = int(I[kernel.I_RES])
+        o_xi, o_res = int(I[kernel.I_XI]), int(I[kernel.I_RES])
+        self.xi = F[o_xi : o_xi + nv + 1]  # the solve's output xi = [qdot; lam_dot]
+        self.xi_v = F[o_xi : o_xi + nv]
+        self.o_lam_dot = o_xi + nv
+        self.res = [F[o_res : o_res + k] for k in range(kernel.MAX_LEVELS + 1)]  # per L
         self.active = I[int(I[kernel.I_ACT]) :]
         self.dq = np.zeros(nv)  # placeholders of the collision arguments without obstacles
         self.no_levers = np.zeros((0, nv))

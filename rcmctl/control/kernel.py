@@ -1068,6 +1068,28 @@ def pinv_fast(
 
 
 @njit
+def pinv_admit_fast(
+    q, lam, n_ticks, use_coll, q_broad, levers, skip_margin, near_margin,
+    prog, R_ref, q_ref, v_ff, omega_ff, R_goal, axis_only, max_w, lam_ref, lam_ff, ori_ff,
+    post_ff, F, I, JT, FR, J, G, h, q_next,
+):  # fmt: skip
+    """`admit_tick`, then, on A_OK, `pinv_fast`, in one call: the controller's common pinv
+    tick when its references are known before the admission and no collision rows of an
+    earlier tick are in G, h. Returns (code, RCM error, active rows, flags, orientation
+    error); on a code other than A_OK only `admit_tick`'s writes happened."""
+    code, err = admit_tick(
+        q, lam, n_ticks, F, I, JT, FR, use_coll, q_broad, levers, skip_margin, near_margin
+    )
+    if code != A_OK:
+        return code, err, 0, 0, 0.0
+    nact, flags, orient_err = pinv_fast(
+        prog, lam, R_ref, q_ref, v_ff, omega_ff, R_goal, axis_only, max_w, lam_ref, lam_ff,
+        ori_ff, post_ff, F, I, JT, J, G, h, q_next,
+    )  # fmt: skip
+    return code, err, nact, flags, orient_err
+
+
+@njit
 def build_fast(
     prog, lam, R_ref, q_ref, v_ff, omega_ff, max_w, lam_ref, lam_ff, ori_ff, post_ff,
     F, I, JT, J, h,

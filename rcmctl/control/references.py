@@ -130,6 +130,8 @@ class RuckigSmoother:
         # whether Ruckig's input holds the state (_position, _velocity, _acceleration):
         # after a successful update it does (pass_to_input); reset and fallback write it
         self._in_sync = False
+        # whether the live Ruckig's input holds the state of an undone step (`_restore`)
+        self._ahead = False
         self.initialized = False
 
     def _ruckig(self) -> tuple:
@@ -165,6 +167,7 @@ class RuckigSmoother:
         self._otg.reset()
         self._finished = False
         self._in_sync = False
+        self._ahead = False
         self.initialized = True
 
     @property
@@ -247,7 +250,9 @@ class RuckigSmoother:
             otg.reset()
         else:
             otg, inp, out = self._otg, self._inp, self._out
-        if spare or not self._in_sync:  # after a reset or a fallback: the state from Python
+        # after a reset or a fallback, or an undone step if the targets changed: the state
+        # from Python
+        if spare or not self._in_sync or (self._ahead and not self._samples(p_t, v_t)):
             inp.current_position = self._position.tolist()
             inp.current_velocity = self._velocity.tolist()
             inp.current_acceleration = self._acceleration.tolist()
@@ -278,6 +283,35 @@ class RuckigSmoother:
         finished = ok and name == "Finished" and not v_t.any()
         return p, v, a, not ok, name, p_t, v_t, finished, ok, spare, True
 
+    def _mark(self) -> tuple:
+        """The smoother's state before a step, for `_restore`."""
+        return (
+            self._otg, self._inp, self._out, self._out.time, self._position, self._velocity,
+            self._acceleration, self._last_target, self._last_target_vel, self._finished,
+            self._in_sync, self._ahead,
+        )  # fmt: skip
+
+    def _restore(self, mark: tuple, live_moved: bool) -> None:
+        """Back to the state `_mark` returned, before a `_take`n step, bit for bit.
+
+        A step on the spare Ruckig was swapped in: the swap is undone (the live one was
+        not touched). A step the live Ruckig took (`live_moved`) sampled its profile one
+        period further: its clock goes back (the output's time, restored exactly), its
+        profile stays, and its input keeps the undone step's state (`_ahead`): a next step
+        on the same targets samples the same point again without a new profile, one on
+        other targets first gives it the state from Python (`_step_on`)."""
+        otg, inp, out, time = mark[0], mark[1], mark[2], mark[3]
+        if otg is not self._otg:
+            self._spare = (self._otg, self._inp, self._out)
+            self._otg, self._inp, self._out = otg, inp, out
+        (
+            self._position, self._velocity, self._acceleration, self._last_target,
+            self._last_target_vel, self._finished, self._in_sync, self._ahead,
+        ) = mark[4:]  # fmt: skip
+        if live_moved:
+            out.time = time
+            self._ahead = True
+
     def _take(self, step: tuple) -> None:
         """Make a `_step_on` result the smoother's state (a step on the spare Ruckig makes
         it the live one)."""
@@ -293,6 +327,7 @@ class RuckigSmoother:
         self._position, self._velocity, self._acceleration = p, v, a
         self._finished = finished
         self._in_sync = in_sync and (spare or not fallback)
+        self._ahead = False
 
 
 @dataclass(frozen=True)
@@ -392,6 +427,8 @@ class ReferenceGenerator:
         # camera rate: Ruckig recomputes its profile there, not in the tick), and the
         # smoother's state before it (to undo it if something changes before that tick)
         self._next: tuple | None = None
+        # the last `advance`'s step and the smoother's state before it (`undo_advance`)
+        self._taken: tuple | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -410,6 +447,7 @@ class ReferenceGenerator:
         self._last_stamp: float | None = None
         self._targets = None
         self._next = None
+        self._taken = None
 
     def _undo_next(self) -> None:
         """Drop the step computed ahead (`set_targets`) before its tick: it ran on the
@@ -549,15 +587,20 @@ class ReferenceGenerator:
         """One tick of shaping: (the references of `mode`, whether Ruckig fell back)."""
         nv = self.robot.nv
         if self.smoothing:
+            sm = self.smoother
+            mark = sm._mark()  # the state before this step, for `undo_advance`
             if self._next is not None:  # computed when the targets changed (`set_targets`)
                 step, self._next = self._next, None
-                self.smoother._take(step)
-                p, v, _, fallback, _ = step[:5]
             else:
+                if not sm.initialized:
+                    raise InvalidValue("RuckigSmoother.step before reset(position)")
                 # targets built from validated inputs where they changed (or after r_target
                 # was assigned: here)
                 targets = self._targets or self._build_targets()
-                p, v, _, fallback, _ = self.smoother._advance(*targets)
+                step = sm._step_on(False, *targets)
+            self._taken = (step, mark)
+            sm._take(step)
+            p, v, _, fallback, _ = step[:5]
             x, x_dot = p[: nv + 1], v[: nv + 1]
             r, r_dot = p[nv + 1 :], v[nv + 1 :]
         else:
@@ -581,3 +624,18 @@ class ReferenceGenerator:
             lam_ref, lam_ff = self.lambda_hold, 0.0
         refs = References._new(mode, R_ref, axis_only, lam_ref, q_ref, omega_ff, lam_ff, x_dot[:nv])
         return refs, fallback
+
+    def undo_advance(self) -> None:
+        """Put the shaping back to before the last `advance` (the controller's common tick
+        shapes its references before the input's admission, and undoes that when the tick
+        is not admitted), bit for bit (`RuckigSmoother._restore`): a step taken on the
+        spare Ruckig (`set_targets`) is pending again, and the next `advance` takes it; a
+        step that sampled the live Ruckig's profile is sampled again."""
+        if not self.smoothing or self._taken is None:
+            return
+        step, mark = self._taken
+        self._taken = None
+        spare, changed = step[9], step[10]
+        self.smoother._restore(mark, live_moved=changed and not spare)
+        if spare:
+            self._next = step
