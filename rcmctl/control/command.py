@@ -62,10 +62,15 @@ class Command:
     ) -> Command:
         """`Command(...)` without the frozen `__init__`'s per-field cost (see the module)."""
         out = object.__new__(cls)
-        d = out.__dict__
-        d["q_next"] = q_next
-        d["qdot"] = qdot
-        d["lam_next"] = lam_next
-        d["lam_dot"] = lam_dot
-        d["diagnostics"] = diagnostics
+        object.__setattr__(
+            out,
+            "__dict__",
+            {
+                "q_next": q_next,
+                "qdot": qdot,
+                "lam_next": lam_next,
+                "lam_dot": lam_dot,
+                "diagnostics": diagnostics,
+            },
+        )
         return out

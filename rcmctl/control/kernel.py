@@ -703,19 +703,25 @@ def damped_pinv(A, damping, thr, rtol, Ap, VVt, need_V):
     L = np.zeros((m, m))
     if thr * thr > rtol * rtol * max(1.0, tr) and _cholesky(M, L, thr * thr):
         _cholesky(M, L, 0.0)
-        # X = M^-1 A (m, n), column by column; A^# = X^T, V V^T = A^T X
+        # X = M^-1 A (m, n): L Y = A, then L^T X = Y, row by row with the n columns
+        # side by side (independent recurrences: each entry's sum in the same order as
+        # column by column, so the same numbers, without one column's chain of
+        # divisions waiting on the next); A^# = X^T, V V^T = A^T X
         X = np.empty((m, n))
-        for k in range(n):
-            for i in range(m):
+        for i in range(m):
+            d = L[i, i]
+            for k in range(n):
                 s = A[i, k]
                 for j in range(i):
                     s -= L[i, j] * X[j, k]
-                X[i, k] = s / L[i, i]
-            for i in range(m - 1, -1, -1):
+                X[i, k] = s / d
+        for i in range(m - 1, -1, -1):
+            d = L[i, i]
+            for k in range(n):
                 s = X[i, k]
                 for j in range(i + 1, m):
                     s -= L[j, i] * X[j, k]
-                X[i, k] = s / L[i, i]
+                X[i, k] = s / d
         for k in range(n):
             for i in range(m):
                 Ap[k, i] = X[i, k]

@@ -442,6 +442,7 @@ class ReferenceGenerator:
         self.q_anchor = self.robot.neutral()
         self._x_target = np.zeros(nv + 1)  # [x; lambda] targets
         self._x_target_vel = np.zeros(nv + 1)
+        self._lambda_target = 0.0  # = float(self._x_target[-1]), for the tick's diagnostics
         self.r_target = np.zeros(3)
         self._r_target_vel = np.zeros(3)
         self._last_stamp: float | None = None
@@ -487,7 +488,7 @@ class ReferenceGenerator:
     @property
     def lambda_target(self) -> float:
         """lambda_target, the insertion target lambda_ref is shaped toward."""
-        return float(self._x_target[-1])
+        return self._lambda_target
 
     def anchor(self, state: ControlState, q_posture: Vec) -> None:
         """Anchor the references at `state` (mode entry), the posture target at q_posture.
@@ -508,6 +509,7 @@ class ReferenceGenerator:
         self._r_target_vel = np.zeros(3)
         self._x_target = np.zeros(nv + 1)
         self._x_target[-1] = state.lam
+        self._lambda_target = float(state.lam)
         self._x_target_vel = np.zeros(nv + 1)
         self.axial.reset(state.lam)
         self._x_target[:nv] = pin.difference(self.robot.model, self.q_anchor, q_posture)
@@ -545,6 +547,7 @@ class ReferenceGenerator:
             lam_prev = self.axial.lambda_target
             lam_t = self.axial.update(depth_error)
             self._x_target[-1] = lam_t
+            self._lambda_target = float(lam_t)
             self._x_target_vel[-1] = 0.0 if dt_cam is None else (lam_t - lam_prev) / dt_cam
         self._build_targets()
         self._step_ahead()
