@@ -386,6 +386,49 @@ def test_fast_tick_with_collision_rows_equals_the_checked_path(hierarchy, monkey
         assert x[1:] == y[1:]
 
 
+def test_an_exception_in_the_narrow_phase_leaves_the_tick_not_taken(monkeypatch):
+    """The common tick shapes its references before the admission: when the collision
+    narrow phase raises (here Coal's call, once), the references are undone, so the
+    controller goes on bit for bit as one that skipped that tick."""
+    from rcmctl.control.controller import ControllerConfig
+
+    cfg = ControllerConfig(velocity_scale=0.1)
+    problem = _near_obstacle_problem(-0.01, cfg)
+    raising, plain = (
+        LaparoscopeController.from_problem(problem, hierarchy="pinv", config=cfg) for _ in range(2)
+    )
+    fill = raising.collision.fill
+    calls = {"n": 0}
+
+    def failing_once(*args):
+        calls["n"] += 1
+        if calls["n"] == 20:
+            raise RuntimeError("Coal failed")
+        return fill(*args)
+
+    monkeypatch.setattr(raising.collision, "fill", failing_once)
+    q = problem.q0_configuration(raising.robot)
+    lam = raising.kinematics.lambda_at(q, raising.p_trocar).lam
+    raised = compared = 0
+    for i in range(150):
+        if i % 25 == 0:
+            for ctrl in (raising, plain):
+                ctrl.track(Target(pixel=(320.0 + 2 * i, 240.0), depth_error=0.01), q, lam)
+        try:
+            a = raising.step(q, lam)
+        except RuntimeError:
+            raised += 1
+            continue  # not taken: the plain controller skips it
+        b = plain.step(q, lam)
+        np.testing.assert_array_equal(a.q_next, b.q_next)
+        assert (a.lam_next, a.diagnostics.min_distance) == (b.lam_next, b.diagnostics.min_distance)
+        assert raising.references.q_ref.tobytes() == plain.references.q_ref.tobytes()
+        compared += calls["n"] > 20
+        q, lam = a.q_next, a.lam_next
+    assert raised == 1 and compared > 50
+    assert raising._fast is not None and raising._fast.ticks > 100  # on the common tick
+
+
 _LOOP = """
 import json, math, sys
 import numpy as np

@@ -355,6 +355,53 @@ def test_an_undone_advance_is_a_tick_not_taken():
                 assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), (k, f)
             assert (a.lambda_ref, a.lambda_dot_ff) == (b.lambda_ref, b.lambda_dot_ff), k
         assert undone >= (12 if live_too else 6)
+    # a new profile for changed targets (an assigned r_target), that tick undone, then the
+    # targets of before again: the undone profile is gone, the one of before samples on
+    undo, plain = (
+        ReferenceGenerator(kin.robot, 1e-3, AxialRegulator(0.0, 1.0), max_jerk=40.0, **kw)
+        for _ in range(2)
+    )
+    for g in (undo, plain):
+        g.anchor(state, q0 + 0.05)
+        g.set_targets(0.0, np.asarray(pin.exp3(np.array([0.0, 0.3, 0.0]))) @ R0, 0.001)
+    for k in range(120):
+        old = undo.r_target
+        if k % 20 == 10:
+            for g in (undo, plain):
+                g.r_target = old + 0.01
+            undo.advance("track")
+            undo.undo_advance()
+            for g in (undo, plain):
+                g.r_target = old.copy()
+        (a, _), (b, _) = undo.advance("track"), plain.advance("track")
+        for f in ("R_ref", "q_ref", "omega_ff", "v_ff"):
+            assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), (k, f)
+        assert (a.lambda_ref, a.lambda_dot_ff) == (b.lambda_ref, b.lambda_dot_ff), k
+    # an undo after the targets changed, or after an anchor, would undo into a state that
+    # no longer exists: the generator forgets the last advance then (a no-op undo)
+    for change in ("targets", "anchor", "r_target", "reanchor"):
+        undo, plain = (
+            ReferenceGenerator(kin.robot, 1e-3, AxialRegulator(0.0, 1.0), max_jerk=40.0, **kw)
+            for _ in range(2)
+        )
+        for g in (undo, plain):
+            g.anchor(state, q0 + 0.05)
+            g.set_targets(0.0, np.asarray(pin.exp3(np.array([0.0, 0.3, 0.0]))) @ R0, 0.001)
+            for _ in range(30):
+                g.advance("track")
+            if change == "targets":
+                g.set_targets(0.1, np.asarray(pin.exp3(np.array([0.0, 0.2, 0.1]))) @ R0, 0.0)
+            elif change == "anchor":
+                g.anchor(state, q0)
+            elif change == "r_target":
+                g.r_target = g.r_target + 0.02
+            else:
+                g.reanchor_orientation()
+        undo.undo_advance()
+        for k in range(40):
+            (a, _), (b, _) = undo.advance("track"), plain.advance("track")
+            for f in ("R_ref", "q_ref", "omega_ff", "v_ff"):
+                assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), (change, k, f)
     # nothing to undo: a no-op (a second undo, or before any advance)
     g = ReferenceGenerator(kin.robot, 1e-3, AxialRegulator(0.0, 1.0), max_jerk=40.0, **kw)
     g.undo_advance()

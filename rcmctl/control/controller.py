@@ -768,53 +768,57 @@ class LaparoscopeController:
         t_ref = time.perf_counter()
         refs, fallback = gen.advance(self.mode)
         t_ref = time.perf_counter() - t_ref
-        prog, L, orient = self._program(refs)
-        if self.mode == "track":  # the orientation diagnostic's goal
-            R_goal, axis_only = gen.R_des, refs.axis_only
-        else:
-            R_goal, axis_only = gen.R_hold, True
-        v_ff = refs.v_ff
-        if v_ff is None:
-            v_ff, post_ff = f.zeros_nv, 0.0
-        else:
-            post_ff = 1.0
-        if orient is self._axis or refs.omega_ff is None:
-            omega_ff, ori_ff = _ZERO3, 0.0
-        else:
-            omega_ff, ori_ff = refs.omega_ff, 1.0
-        max_w = orient.max_speed or 0.0
-        q_next = np.empty(f.nq)
-        solved = False  # the pinv tick done in the admission's call
-        if f.pinv and (coll is None or ls._last_parts[f.coll_index] is f.coll_idle):
-            code, rcm_error, nact, flags, orient_err = kernel.pinv_admit_fast(
-                q, lam, s._ticks_since, use_coll, q_broad, levers, skip, near, prog,
-                refs.R_ref, refs.q_ref, v_ff, omega_ff, R_goal, axis_only, max_w,
-                refs.lambda_ref, refs.lambda_dot_ff, ori_ff, post_ff, F, f.I, f.JT, f.FR,
-                self._J, ls._G, ls._h, q_next,
-            )  # fmt: skip
-            solved = code == kernel.A_OK
-        else:
-            code, rcm_error = kernel.admit_tick(
-                q, lam, s._ticks_since, F, f.I, f.JT, f.FR, use_coll, q_broad, levers, skip,
-                near,
-            )  # fmt: skip
-        live = False  # collision rows of this tick in the buffers
-        if code == kernel.A_NEAR:  # admitted; the broad phase does not decide alone
-            n = ch.candidates(f.JT, f.kb, q, 2 * coll.max_pairs)  # (stored as `rows`)
-            if n:
-                if f.limit_mode == "all":  # rows scaled to by their h's sign: checked
-                    gen.undo_advance()
-                    return None
-                G, h = f.coll_rows
-                labels = coll.fill(f.kb, f.JT, n, G, h)  # Coal's narrow phase
-                live = labels is not coll._pad_labels
-                if live:
-                    ls.part_written(f.coll_index, labels, None)
-            f.q[:] = q  # the admitted q (`admit_tick` copies it on A_OK only)
-            code = kernel.A_OK
-        if code:
+        try:  # (an exception before the admission's outcome undoes the references too)
+            prog, L, orient = self._program(refs)
+            if self.mode == "track":  # the orientation diagnostic's goal
+                R_goal, axis_only = gen.R_des, refs.axis_only
+            else:
+                R_goal, axis_only = gen.R_hold, True
+            v_ff = refs.v_ff
+            if v_ff is None:
+                v_ff, post_ff = f.zeros_nv, 0.0
+            else:
+                post_ff = 1.0
+            if orient is self._axis or refs.omega_ff is None:
+                omega_ff, ori_ff = _ZERO3, 0.0
+            else:
+                omega_ff, ori_ff = refs.omega_ff, 1.0
+            max_w = orient.max_speed or 0.0
+            q_next = np.empty(f.nq)
+            solved = False  # the pinv tick done in the admission's call
+            if f.pinv and (coll is None or ls._last_parts[f.coll_index] is f.coll_idle):
+                code, rcm_error, nact, flags, orient_err = kernel.pinv_admit_fast(
+                    q, lam, s._ticks_since, use_coll, q_broad, levers, skip, near, prog,
+                    refs.R_ref, refs.q_ref, v_ff, omega_ff, R_goal, axis_only, max_w,
+                    refs.lambda_ref, refs.lambda_dot_ff, ori_ff, post_ff, F, f.I, f.JT, f.FR,
+                    self._J, ls._G, ls._h, q_next,
+                )  # fmt: skip
+                solved = code == kernel.A_OK
+            else:
+                code, rcm_error = kernel.admit_tick(
+                    q, lam, s._ticks_since, F, f.I, f.JT, f.FR, use_coll, q_broad, levers, skip,
+                    near,
+                )  # fmt: skip
+            live = False  # collision rows of this tick in the buffers
+            if code == kernel.A_NEAR:  # admitted; the broad phase does not decide alone
+                n = ch.candidates(f.JT, f.kb, q, 2 * coll.max_pairs)  # (stored as `rows`)
+                if n:
+                    if f.limit_mode == "all":  # rows scaled to by their h's sign: checked
+                        gen.undo_advance()
+                        return None
+                    G, h = f.coll_rows
+                    labels = coll.fill(f.kb, f.JT, n, G, h)  # Coal's narrow phase
+                    live = labels is not coll._pad_labels
+                    if live:
+                        ls.part_written(f.coll_index, labels, None)
+                f.q[:] = q  # the admitted q (`admit_tick` copies it on A_OK only)
+                code = kernel.A_OK
+            if code:
+                gen.undo_advance()
+                return None
+        except BaseException:
             gen.undo_advance()
-            return None
+            raise
         if coll is not None and not live:
             coll.clear()
             idle = f.coll_idle

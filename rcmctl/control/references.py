@@ -452,8 +452,10 @@ class ReferenceGenerator:
 
     def _undo_next(self) -> None:
         """Drop the step computed ahead (`set_targets`) before its tick: it ran on the
-        smoother's spare Ruckig, so nothing else changed."""
+        smoother's spare Ruckig, so nothing else changed. The last `advance` can no longer
+        be undone (`undo_advance`): what it started from changes now."""
         self._next = None
+        self._taken = None
 
     def _step_ahead(self) -> None:
         """Compute the next tick's smoother step now, on the new targets (`set_targets`),
@@ -500,6 +502,7 @@ class ReferenceGenerator:
         nv = self.robot.nv
         self.pending = False
         self._next = None  # (the smoother restarts below)
+        self._taken = None
         self.q_anchor = state.q.copy()
         self.lambda_hold = state.lam
         self.R_hold = state.kinematics.R_cam_world.copy()
@@ -592,7 +595,8 @@ class ReferenceGenerator:
         if self.smoothing:
             sm = self.smoother
             mark = sm._mark()  # the state before this step, for `undo_advance`
-            if self._next is not None:  # computed when the targets changed (`set_targets`)
+            from_next = self._next is not None
+            if from_next:  # computed when the targets changed (`set_targets`)
                 step, self._next = self._next, None
             else:
                 if not sm.initialized:
@@ -600,8 +604,16 @@ class ReferenceGenerator:
                 # targets built from validated inputs where they changed (or after r_target
                 # was assigned: here)
                 targets = self._targets or self._build_targets()
-                step = sm._step_on(False, *targets)
-            self._taken = (step, mark)
+                # the live Ruckig only samples its profile (undone exactly by its clock); a
+                # new profile is computed on the spare (bit for bit what the live one
+                # would compute), and undone by swapping back
+                sampling = (
+                    sm._in_sync
+                    and targets[0] is sm._last_target
+                    and targets[1] is sm._last_target_vel
+                ) or sm._samples(*targets)
+                step = sm._step_on(not sampling, *targets)
+            self._taken = (step, mark, from_next)
             sm._take(step)
             p, v, _, fallback, _ = step[:5]
             x, x_dot = p[: nv + 1], v[: nv + 1]
@@ -636,9 +648,9 @@ class ReferenceGenerator:
         step that sampled the live Ruckig's profile is sampled again."""
         if not self.smoothing or self._taken is None:
             return
-        step, mark = self._taken
+        step, mark, from_next = self._taken
         self._taken = None
         spare, changed = step[9], step[10]
         self.smoother._restore(mark, live_moved=changed and not spare)
-        if spare:
+        if from_next:
             self._next = step
