@@ -300,6 +300,13 @@ def test_the_step_taken_at_the_new_targets_equals_the_tick_s_own_step():
             assert (a.lambda_ref, a.lambda_dot_ff) == (b.lambda_ref, b.lambda_dot_ff)
 
 
+def _assert_same_references(a, b, key) -> None:
+    """Two `References` equal bit for bit."""
+    for f in ("R_ref", "q_ref", "omega_ff", "v_ff"):
+        assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), (key, f)
+    assert (a.lambda_ref, a.lambda_dot_ff) == (b.lambda_ref, b.lambda_dot_ff), key
+
+
 def test_an_undone_advance_is_a_tick_not_taken():
     """The controller's common tick shapes its references before the input's admission
     and undoes that on a rejected input (`ReferenceGenerator.undo_advance`): a generator
@@ -321,6 +328,18 @@ def test_an_undone_advance_is_a_tick_not_taken():
     kw = dict(joint_speed=0.25, lambda_speed=0.02, angular_speed=0.5, max_acceleration=2.0)
     state = ControlState(kin, q0, lam0)
     R0 = state.kinematics.R_cam_world
+
+    def started():
+        """Two generators anchored at q0 and given the same first targets."""
+        gens = [
+            ReferenceGenerator(kin.robot, 1e-3, AxialRegulator(0.0, 1.0), max_jerk=40.0, **kw)
+            for _ in range(2)
+        ]
+        for g in gens:
+            g.anchor(state, q0 + 0.05)
+            g.set_targets(0.0, np.asarray(pin.exp3(np.array([0.0, 0.3, 0.0]))) @ R0, 0.001)
+        return gens
+
     for live_too in (False, True):
         undo, plain = (
             ReferenceGenerator(kin.robot, 1e-3, AxialRegulator(0.0, 1.0), max_jerk=40.0, **kw)
@@ -351,19 +370,11 @@ def test_an_undone_advance_is_a_tick_not_taken():
                 continue
             (a, fa), (b, fb) = undo.advance("track"), plain.advance("track")
             assert fa == fb and a.mode == b.mode and a.axis_only == b.axis_only
-            for f in ("R_ref", "q_ref", "omega_ff", "v_ff"):
-                assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), (k, f)
-            assert (a.lambda_ref, a.lambda_dot_ff) == (b.lambda_ref, b.lambda_dot_ff), k
+            _assert_same_references(a, b, k)
         assert undone >= (12 if live_too else 6)
     # a new profile for changed targets (an assigned r_target), that tick undone, then the
     # targets of before again: the undone profile is gone, the one of before samples on
-    undo, plain = (
-        ReferenceGenerator(kin.robot, 1e-3, AxialRegulator(0.0, 1.0), max_jerk=40.0, **kw)
-        for _ in range(2)
-    )
-    for g in (undo, plain):
-        g.anchor(state, q0 + 0.05)
-        g.set_targets(0.0, np.asarray(pin.exp3(np.array([0.0, 0.3, 0.0]))) @ R0, 0.001)
+    undo, plain = started()
     for k in range(120):
         old = undo.r_target
         if k % 20 == 10:
@@ -373,20 +384,12 @@ def test_an_undone_advance_is_a_tick_not_taken():
             undo.undo_advance()
             for g in (undo, plain):
                 g.r_target = old.copy()
-        (a, _), (b, _) = undo.advance("track"), plain.advance("track")
-        for f in ("R_ref", "q_ref", "omega_ff", "v_ff"):
-            assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), (k, f)
-        assert (a.lambda_ref, a.lambda_dot_ff) == (b.lambda_ref, b.lambda_dot_ff), k
+        _assert_same_references(undo.advance("track")[0], plain.advance("track")[0], k)
     # an undo after the targets changed, or after an anchor, would undo into a state that
     # no longer exists: the generator forgets the last advance then (a no-op undo)
     for change in ("targets", "anchor", "r_target", "reanchor"):
-        undo, plain = (
-            ReferenceGenerator(kin.robot, 1e-3, AxialRegulator(0.0, 1.0), max_jerk=40.0, **kw)
-            for _ in range(2)
-        )
+        undo, plain = started()
         for g in (undo, plain):
-            g.anchor(state, q0 + 0.05)
-            g.set_targets(0.0, np.asarray(pin.exp3(np.array([0.0, 0.3, 0.0]))) @ R0, 0.001)
             for _ in range(30):
                 g.advance("track")
             if change == "targets":
@@ -399,9 +402,9 @@ def test_an_undone_advance_is_a_tick_not_taken():
                 g.reanchor_orientation()
         undo.undo_advance()
         for k in range(40):
-            (a, _), (b, _) = undo.advance("track"), plain.advance("track")
-            for f in ("R_ref", "q_ref", "omega_ff", "v_ff"):
-                assert getattr(a, f).tobytes() == getattr(b, f).tobytes(), (change, k, f)
+            _assert_same_references(
+                undo.advance("track")[0], plain.advance("track")[0], (change, k)
+            )
     # nothing to undo: a no-op (a second undo, or before any advance)
     g = ReferenceGenerator(kin.robot, 1e-3, AxialRegulator(0.0, 1.0), max_jerk=40.0, **kw)
     g.undo_advance()
