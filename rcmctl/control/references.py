@@ -130,8 +130,6 @@ class RuckigSmoother:
         # whether Ruckig's input holds the state (_position, _velocity, _acceleration):
         # after a successful update it does (pass_to_input); reset and fallback write it
         self._in_sync = False
-        # whether the live Ruckig's input holds the state of an undone step (`_restore`)
-        self._ahead = False
         self.initialized = False
 
     def _ruckig(self) -> tuple:
@@ -167,7 +165,6 @@ class RuckigSmoother:
         self._otg.reset()
         self._finished = False
         self._in_sync = False
-        self._ahead = False
         self.initialized = True
 
     @property
@@ -223,13 +220,26 @@ class RuckigSmoother:
         self._take(step)
         return step[:5]
 
+    def _next_step(self, p_t: Vec, v_t: Vec) -> tuple:
+        """`_advance`'s step on these targets, not yet taken (`_take`): on the live
+        Ruckig when it only samples its profile, else on the spare (a new profile, bit for
+        bit what the live one would compute). A smoother stepped only through this (the
+        `ReferenceGenerator`'s) has a live Ruckig that only ever samples, so `_restore`
+        undoes any taken step exactly."""
+        if not self.initialized:
+            raise InvalidValue("RuckigSmoother.step before reset(position)")
+        return self._step_on(not self._samples(p_t, v_t), p_t, v_t)
+
     def _samples(self, p_t: Vec, v_t: Vec) -> bool:
         """Whether a step on these targets only samples the live Ruckig's profile (the
-        state in sync, the same targets as the last step): no profile to recompute."""
-        return (
-            self._in_sync
-            and np.array_equal(p_t, self._last_target)
-            and np.array_equal(v_t, self._last_target_vel)
+        state in sync, the same targets as the last step): no profile to recompute. The
+        controller's tick passes the very arrays of the last step (compared by identity)."""
+        return self._in_sync and (
+            (p_t is self._last_target and v_t is self._last_target_vel)
+            or (
+                np.array_equal(p_t, self._last_target)
+                and np.array_equal(v_t, self._last_target_vel)
+            )
         )
 
     def _step_on(self, spare: bool, p_t: Vec, v_t: Vec) -> tuple:
@@ -250,9 +260,7 @@ class RuckigSmoother:
             otg.reset()
         else:
             otg, inp, out = self._otg, self._inp, self._out
-        # after a reset or a fallback, or an undone step if the targets changed: the state
-        # from Python
-        if spare or not self._in_sync or (self._ahead and not self._samples(p_t, v_t)):
+        if spare or not self._in_sync:  # after a reset or a fallback: the state from Python
             inp.current_position = self._position.tolist()
             inp.current_velocity = self._velocity.tolist()
             inp.current_acceleration = self._acceleration.tolist()
@@ -288,29 +296,29 @@ class RuckigSmoother:
         return (
             self._otg, self._inp, self._out, self._out.time, self._position, self._velocity,
             self._acceleration, self._last_target, self._last_target_vel, self._finished,
-            self._in_sync, self._ahead,
+            self._in_sync,
         )  # fmt: skip
 
     def _restore(self, mark: tuple, live_moved: bool) -> None:
         """Back to the state `_mark` returned, before a `_take`n step, bit for bit.
 
         A step on the spare Ruckig was swapped in: the swap is undone (the live one was
-        not touched). A step the live Ruckig took (`live_moved`) sampled its profile one
-        period further: its clock goes back (the output's time, restored exactly), its
-        profile stays, and its input keeps the undone step's state (`_ahead`): a next step
-        on the same targets samples the same point again without a new profile, one on
-        other targets first gives it the state from Python (`_step_on`)."""
+        not touched). A step the live Ruckig took (`live_moved`) only sampled its profile
+        one period further (`_next_step`): its clock goes back (the output's time,
+        restored exactly) and the profile stays, so a next step on the same targets
+        samples the same point again; one on other targets is computed on the spare from
+        the state in Python, when it comes through `_next_step` (`_advance` would
+        recompute the live profile from the undone step's state)."""
         otg, inp, out, time = mark[0], mark[1], mark[2], mark[3]
         if otg is not self._otg:
             self._spare = (self._otg, self._inp, self._out)
             self._otg, self._inp, self._out = otg, inp, out
         (
             self._position, self._velocity, self._acceleration, self._last_target,
-            self._last_target_vel, self._finished, self._in_sync, self._ahead,
+            self._last_target_vel, self._finished, self._in_sync,
         ) = mark[4:]  # fmt: skip
         if live_moved:
             out.time = time
-            self._ahead = True
 
     def _take(self, step: tuple) -> None:
         """Make a `_step_on` result the smoother's state (a step on the spare Ruckig makes
@@ -327,7 +335,6 @@ class RuckigSmoother:
         self._position, self._velocity, self._acceleration = p, v, a
         self._finished = finished
         self._in_sync = in_sync and (spare or not fallback)
-        self._ahead = False
 
 
 @dataclass(frozen=True)
@@ -599,20 +606,9 @@ class ReferenceGenerator:
             if from_next:  # computed when the targets changed (`set_targets`)
                 step, self._next = self._next, None
             else:
-                if not sm.initialized:
-                    raise InvalidValue("RuckigSmoother.step before reset(position)")
                 # targets built from validated inputs where they changed (or after r_target
-                # was assigned: here)
-                targets = self._targets or self._build_targets()
-                # the live Ruckig only samples its profile (undone exactly by its clock); a
-                # new profile is computed on the spare (bit for bit what the live one
-                # would compute), and undone by swapping back
-                sampling = (
-                    sm._in_sync
-                    and targets[0] is sm._last_target
-                    and targets[1] is sm._last_target_vel
-                ) or sm._samples(*targets)
-                step = sm._step_on(not sampling, *targets)
+                # was assigned: here); a new profile on the spare Ruckig (`_next_step`)
+                step = sm._next_step(*(self._targets or self._build_targets()))
             self._taken = (step, mark, from_next)
             sm._take(step)
             p, v, _, fallback, _ = step[:5]
