@@ -308,18 +308,30 @@ def _near_obstacle_problem(margin: float, cfg):
 
 
 def _counting_candidates(monkeypatch, ctrl) -> dict[bool, int]:
-    """{True: calls of the checker's `candidates` that found no pair for Coal, False: the
-    others}."""
+    """{True: fast ticks whose collision candidates (`kernel.collision_candidates_packed`,
+    inside the pinv tick's kernel call or through `CollisionChecker.candidates`) found no
+    pair for Coal, False: those that handed pairs to Coal}. The candidates ran when they
+    wrote the checker's motion buffer (set to NaN before each tick); Coal ran when
+    `CollisionLimit.fill` was called."""
     checker = ctrl.collision.checker
     decided = {True: 0, False: 0}
-    candidates = checker.candidates
+    fast_step, fill = ctrl._fast_step, ctrl.collision.fill
+    coal = [False]
+
+    def filling(*args):
+        coal[0] = True
+        return fill(*args)
 
     def counting(*args):
-        n = candidates(*args)
-        decided[n == 0] += 1
-        return n
+        checker._motion[:] = np.nan
+        coal[0] = False
+        cmd = fast_step(*args)
+        if not np.isnan(checker._motion).all():
+            decided[not coal[0]] += 1
+        return cmd
 
-    monkeypatch.setattr(checker, "candidates", counting)
+    monkeypatch.setattr(ctrl.collision, "fill", filling)
+    monkeypatch.setattr(ctrl, "_fast_step", counting)
     return decided
 
 

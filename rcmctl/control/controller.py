@@ -755,13 +755,12 @@ class LaparoscopeController:
         coll = self.collision
         ls = self._limit_set
         if coll is None:
-            use_coll, q_broad, levers, skip, near = False, f.dq, f.no_levers, f.dq, f.dq
+            use_coll, max_cand, (Fc, Ic, near) = False, 0, f.no_coll
         else:
             ch = coll.checker
             if ch._q_broad is None or not f.coll_ok:
                 return None
-            use_coll, q_broad, levers = True, ch._q_broad, ch._levers
-            skip, near = ch._skip_margin, ch._near_margin
+            use_coll, max_cand, (Fc, Ic, near) = True, 2 * coll.max_pairs, ch._packed
         # the references first, so that a free tick is one kernel call; undone
         # (`ReferenceGenerator.undo_advance`) if the tick is not admitted
         gen = self.reference_generator
@@ -788,20 +787,21 @@ class LaparoscopeController:
             solved = False  # the pinv tick done in the admission's call
             if f.pinv and (coll is None or ls._last_parts[f.coll_index] is f.coll_idle):
                 code, rcm_error, nact, flags, orient_err = kernel.pinv_admit_fast(
-                    q, lam, s._ticks_since, use_coll, q_broad, levers, skip, near, prog,
+                    q, lam, s._ticks_since, use_coll, max_cand, Fc, Ic, near, prog,
                     refs.R_ref, refs.q_ref, v_ff, omega_ff, R_goal, axis_only, max_w,
                     refs.lambda_ref, refs.lambda_dot_ff, ori_ff, post_ff, F, f.I, f.JT, f.FR,
                     self._J, ls._G, ls._h, q_next,
                 )  # fmt: skip
                 solved = code == kernel.A_OK
+                n = nact  # on A_NEAR: the candidates left for Coal (`ch.candidates`' count)
             else:
                 code, rcm_error = kernel.admit_tick(
-                    q, lam, s._ticks_since, F, f.I, f.JT, f.FR, use_coll, q_broad, levers, skip,
-                    near,
-                )  # fmt: skip
+                    q, lam, s._ticks_since, F, f.I, f.JT, f.FR, use_coll, Fc, Ic
+                )
+                if code == kernel.A_NEAR:
+                    n = ch.candidates(f.JT, f.kb, q, max_cand)  # (stored as `rows`)
             live = False  # collision rows of this tick in the buffers
             if code == kernel.A_NEAR:  # admitted; the broad phase does not decide alone
-                n = ch.candidates(f.JT, f.kb, q, 2 * coll.max_pairs)  # (stored as `rows`)
                 if n:
                     if f.limit_mode == "all":  # rows scaled to by their h's sign: checked
                         gen.undo_advance()
@@ -1098,8 +1098,8 @@ class _FastTick:
         self.o_lam_dot = o_xi + nv
         self.res = [F[o_res : o_res + k] for k in range(kernel.MAX_LEVELS + 1)]  # per L
         self.active = I[int(I[kernel.I_ACT]) :]
-        self.dq = np.zeros(nv)  # placeholders of the collision arguments without obstacles
-        self.no_levers = np.zeros((0, nv))
+        # the packed checker's placeholders without obstacles (`CollisionChecker._packed`)
+        self.no_coll = (np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros((0, 0), dtype=bool))
         self.coll_ok = coll is None or bool(
             coll.checker._cache_ok and coll.checker.geoms and coll.checker.obstacles
         )

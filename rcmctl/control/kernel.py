@@ -1002,14 +1002,14 @@ def pack_fast(
 
 
 @njit
-def admit_tick(q, lam, n_ticks, F, I, JT, FR, use_coll, q_broad, levers, skip_margin, near_margin):
+def admit_tick(q, lam, n_ticks, F, I, JT, FR, use_coll, Fc, Ic):
     """The safety rules 1, 2 and 4 and the collision broad phase's idle test of a tick's
     input in one call, changing nothing the checked path reads: a non-finite q or lam
     (A_NONFINITE), a jump from the last measurement F[I_Q] (`jump`: A_JUMP), an RCM error
-    above rcm_stop (A_RCM), or, with use_coll, a broad phase that no longer holds or a
-    geometry near enough for the narrow phase (`broad_motion`: A_NEAR). On A_OK, F's
-    kinematics buffer holds `fk` at q and F[I_Q] a copy of q. Returns (code, the RCM
-    error or 0)."""
+    above rcm_stop (A_RCM), or, with use_coll, a broad phase of the packed checker (Fc,
+    Ic: `pack_collision`) that no longer holds or a geometry near enough for the narrow
+    phase (`broad_motion`: A_NEAR). On A_OK, F's kinematics buffer holds `fk` at q and
+    F[I_Q] a copy of q. Returns (code, the RCM error or 0)."""
     nv = JT.shape[0]
     kb = F[I[I_KB] : I[I_KB] + J_START + 9 * nv + 15 * (nv + 1)]  # `kin_size`
     if not math.isfinite(lam) or not fk(q, JT, FR, kb):
@@ -1024,6 +1024,7 @@ def admit_tick(q, lam, n_ticks, F, I, JT, FR, use_coll, q_broad, levers, skip_ma
     if err > F[F_RCM_STOP]:
         return A_RCM, err
     if use_coll:
+        q_broad, levers, skip_margin, near_margin, _, _ = broad_views(Fc, Ic)
         motion = F[I[I_MOTION] : I[I_MOTION] + levers.shape[0]]
         reuse, near = broad_motion(JT, q_broad, q, levers, skip_margin, near_margin, dq, motion)
         if not reuse or near:
@@ -1075,17 +1076,29 @@ def pinv_fast(
 
 @njit
 def pinv_admit_fast(
-    q, lam, n_ticks, use_coll, q_broad, levers, skip_margin, near_margin,
+    q, lam, n_ticks, use_coll, max_candidates, Fc, Ic, near,
     prog, R_ref, q_ref, v_ff, omega_ff, R_goal, axis_only, max_w, lam_ref, lam_ff, ori_ff,
     post_ff, F, I, JT, FR, J, G, h, q_next,
 ):  # fmt: skip
     """`admit_tick`, then, on A_OK, `pinv_fast`, in one call: the controller's common pinv
     tick when its references are known before the admission and no collision rows of an
-    earlier tick are in G, h. Returns (code, RCM error, active rows, flags, orientation
-    error); on a code other than A_OK only `admit_tick`'s writes happened."""
-    code, err = admit_tick(
-        q, lam, n_ticks, F, I, JT, FR, use_coll, q_broad, levers, skip_margin, near_margin
-    )
+    earlier tick are in G, h. On A_NEAR the collision candidates come next
+    (`collision_candidates_packed` on the packed checker Fc, Ic, near, with its stored
+    broad phase); when no pair is left for Coal the tick is admitted (q into F[I_Q]) and
+    solved in the same call. Returns (code, RCM error, active rows, flags, orientation
+    error), or (A_NEAR, RCM error, the candidates for Coal, 0, 0.0); on a code other than
+    A_OK or A_NEAR only `admit_tick`'s writes happened."""
+    code, err = admit_tick(q, lam, n_ticks, F, I, JT, FR, use_coll, Fc, Ic)
+    if code == A_NEAR:
+        nv = JT.shape[0]
+        kb = F[I[I_KB] : I[I_KB] + J_START + 9 * nv + 15 * (nv + 1)]
+        n = collision_candidates_packed(kb, JT, q, max_candidates, True, Fc, Ic, near)
+        if n > 0:
+            return A_NEAR, err, n, 0, 0.0
+        oq = I[I_Q]
+        for i in range(q.shape[0]):  # admitted (`admit_tick` copies q on A_OK only)
+            F[oq + i] = q[i]
+        code = A_OK
     if code != A_OK:
         return code, err, 0, 0, 0.0
     nact, flags, orient_err = pinv_fast(
@@ -1671,6 +1684,128 @@ def collision_candidates(
                 n += 1
     geom_poses(kb, nv, geom_joint, placement, cand[:n, 0], poses)
     return n
+
+
+# ---------------------------------------------------------------------------------------
+# the collision checker's arrays packed into two buffers (`CollisionChecker`): every array
+# is a view of a float block Fc or an int block Ic, so a kernel takes the checker as two
+# arguments (`collision_candidates_packed`, `admit_tick`, `pinv_admit_fast`)
+# ---------------------------------------------------------------------------------------
+# float blocks of Fc, in order (the checker's attribute and shape in `CollisionChecker`)
+(
+    CF_CENTER,  # (ng, 3) bounding-sphere centres in their joint frames
+    CF_RADII,  # (ng,)
+    CF_BOX_R,  # (nb, 3, 3)
+    CF_BOX_P,  # (nb, 3)
+    CF_BOX_HALF,  # (nb, 3)
+    CF_RND_R,  # (nr, 3, 3)
+    CF_RND_P,  # (nr, 3)
+    CF_RND_RAD,  # (nr,)
+    CF_VERTS,  # (nvert, 3)
+    CF_PLACEMENT,  # (ng, 12)
+    CF_OBS_R,  # (no, 3, 3)
+    CF_OBS_P,  # (no, 3)
+    CF_OBS_SUP,  # (no, 4)
+    CF_AXIS,  # (ng, no, 4) mutable: each pair's last witness direction and distance
+    CF_LEVERS,  # (ng, nv)
+    CF_SKIP,  # (ng,) mutable: the broad phase's margins
+    CF_NEARM,  # (ng,) mutable
+    CF_DQ,  # (nv,) scratch
+    CF_MOTION,  # (ng,) mutable
+    CF_POSES,  # (ng no, 12) output: the candidates' geometry poses
+    CF_QBROAD,  # (nq,) mutable: the configuration of the stored broad phase
+    CF_SCALARS,  # (2,): d_influence, broad_margin
+) = range(22)
+N_CF = 22
+# int blocks of Ic, after its header
+CI_GEOM_JOINT, CI_BOX_IDX, CI_RND_IDX, CI_VSTART, CI_BOX_OF, CI_CAND = range(6)  # cand (ng no, 2)
+N_CI = 6
+# Ic's header: the dimensions, then the N_CF + 1 float offsets, then the N_CI + 1 int offsets
+CD_NG, CD_NO, CD_NB, CD_NR, CD_NVERT, CD_NV, CD_NQ = range(7)
+C_FOFF = 7
+C_IOFF = C_FOFF + N_CF + 1
+C_HEAD = C_IOFF + N_CI + 1
+
+
+def pack_collision(
+    dims: tuple[int, ...], floats: list[Vec], ints: list[NDArray[np.int64]]
+) -> tuple[Vec, NDArray[np.int64], list[Vec], list[NDArray[np.int64]]]:
+    """(Fc, Ic, float views, int views): the checker's float arrays (in the CF_ order) and
+    int arrays (CI_ order) copied into one float and one int block, with views of the
+    same shapes for the checker to keep (every write through a view is a write into the
+    block the kernels read)."""
+    if len(dims) != C_FOFF or len(floats) != N_CF or len(ints) != N_CI:
+        raise ValueError("pack_collision: wrong number of dimensions or blocks")
+    for k, a in enumerate(floats + ints):  # copied as they are: no silent conversion
+        want = np.float64 if k < N_CF else np.int64
+        if a.dtype != want:
+            raise ValueError(f"pack_collision: block {k} is {a.dtype}, expected {np.dtype(want)}")
+    foff = np.cumsum([0] + [a.size for a in floats])
+    Ic = np.zeros(C_HEAD + sum(a.size for a in ints), dtype=np.int64)
+    Fc = np.zeros(int(foff[-1]))
+    Ic[:C_FOFF] = dims
+    Ic[C_FOFF:C_IOFF] = foff
+    Ic[C_IOFF:C_HEAD] = C_HEAD + np.cumsum([0] + [a.size for a in ints])
+    fviews, iviews = [], []
+    for k, a in enumerate(floats):
+        v = Fc[foff[k] : foff[k + 1]].reshape(a.shape)
+        v[...] = a
+        fviews.append(v)
+    for k, a in enumerate(ints):
+        v = Ic[Ic[C_IOFF + k] : Ic[C_IOFF + k + 1]].reshape(a.shape)
+        v[...] = a
+        iviews.append(v)
+    return Fc, Ic, fviews, iviews
+
+
+@njit
+def _cfb(Fc, Ic, k):
+    """Fc's float block k (flat)."""
+    return Fc[Ic[C_FOFF + k] : Ic[C_FOFF + k + 1]]
+
+
+@njit
+def _cib(Ic, k):
+    """Ic's int block k (flat)."""
+    return Ic[Ic[C_IOFF + k] : Ic[C_IOFF + k + 1]]
+
+
+@njit
+def broad_views(Fc, Ic):
+    """The broad phase's reuse-test arrays of a packed checker: (q_broad, levers,
+    skip_margin, near_margin, motion, dq)."""
+    ng, nv = Ic[CD_NG], Ic[CD_NV]
+    return (
+        _cfb(Fc, Ic, CF_QBROAD),
+        _cfb(Fc, Ic, CF_LEVERS).reshape((ng, nv)),
+        _cfb(Fc, Ic, CF_SKIP),
+        _cfb(Fc, Ic, CF_NEARM),
+        _cfb(Fc, Ic, CF_MOTION),
+        _cfb(Fc, Ic, CF_DQ),
+    )
+
+
+@njit
+def collision_candidates_packed(kb, JT, q, max_candidates, reusable, Fc, Ic, near):
+    """`collision_candidates` on a packed checker (`pack_collision`; near its (ng, no)
+    bool mask): the same pairs into its cand and poses blocks. Returns their count."""
+    ng, no, nb, nr = Ic[CD_NG], Ic[CD_NO], Ic[CD_NB], Ic[CD_NR]
+    q_broad, levers, skip_margin, near_margin, motion, dq = broad_views(Fc, Ic)
+    sc = _cfb(Fc, Ic, CF_SCALARS)
+    return collision_candidates(
+        kb, JT, q, sc[0], sc[1], max_candidates, _cib(Ic, CI_GEOM_JOINT),
+        _cfb(Fc, Ic, CF_CENTER).reshape((ng, 3)), _cfb(Fc, Ic, CF_RADII),
+        _cib(Ic, CI_BOX_IDX), _cfb(Fc, Ic, CF_BOX_R).reshape((nb, 3, 3)),
+        _cfb(Fc, Ic, CF_BOX_P).reshape((nb, 3)), _cfb(Fc, Ic, CF_BOX_HALF).reshape((nb, 3)),
+        _cib(Ic, CI_RND_IDX), _cfb(Fc, Ic, CF_RND_R).reshape((nr, 3, 3)),
+        _cfb(Fc, Ic, CF_RND_P).reshape((nr, 3)), _cfb(Fc, Ic, CF_RND_RAD),
+        _cfb(Fc, Ic, CF_VERTS).reshape((Ic[CD_NVERT], 3)), _cib(Ic, CI_VSTART),
+        _cib(Ic, CI_BOX_OF), _cfb(Fc, Ic, CF_PLACEMENT).reshape((ng, 12)),
+        _cfb(Fc, Ic, CF_OBS_R).reshape((no, 3, 3)), _cfb(Fc, Ic, CF_OBS_P).reshape((no, 3)),
+        _cfb(Fc, Ic, CF_OBS_SUP).reshape((no, 4)), _cfb(Fc, Ic, CF_AXIS).reshape((ng, no, 4)),
+        reusable, q_broad, levers, near, skip_margin, near_margin, dq, motion,
+        _cib(Ic, CI_CAND).reshape((ng * no, 2)), _cfb(Fc, Ic, CF_POSES).reshape((ng * no, 12)),
+    )  # fmt: skip
 
 
 @njit

@@ -183,8 +183,8 @@ class CollisionChecker:
         if not (np.isfinite(broad_margin) and broad_margin >= 0):
             raise InvalidValue(f"broad_margin must be >= 0 [m], got {broad_margin}")
         self.robot = robot
-        self.d_influence = float(d_influence)
-        self.broad_margin = float(broad_margin)
+        self._d_influence = float(d_influence)
+        self._broad_margin = float(broad_margin)
         gm = robot.collision_model
         names = [g.name for g in gm.geometryObjects]
         for e in exclude:
@@ -293,23 +293,71 @@ class CollisionChecker:
                 self._obs_sup[k, 1] = o.size[0]
                 self._obs_sup[k, 2] = 0.5 * o.size[1] if len(o.size) > 1 else 0.0
         self._axis = np.full((ng, no, 4), np.nan)  # (and the pair's last Coal distance)
-        # `kernel.collision_candidates`' constant arguments, and its outputs (every pair)
-        self._cand_static = (
-            self._geom_joint, self._center_joint, self._geom_radii, self._box_idx,
-            self._box_R, self._box_p, self._box_half, self._rnd_idx, self._rnd_R, self._rnd_p,
-            self._rnd_r, self._verts, self._vstart, self._box_of, self._placement,
-            self._obs_Rs, self._obs_ps, self._obs_sup, self._axis,
-        )  # fmt: skip
         n_pairs = ng * len(self.obstacles)
         self._cand = np.zeros((n_pairs, 2), dtype=np.int64)
         self._poses = np.zeros((n_pairs, 12))
+        self._q_broad_buf = np.zeros(robot.nq)
+        self._pack(robot)
         self._pose_R = self._poses[:, :9].reshape(n_pairs, 3, 3)  # views
         self._pose_p = self._poses[:, 9:]
         self._tf = coal.Transform3s()
-        self._q_broad_buf = np.zeros(robot.nq)
         self._shapes = [g.shape for g in self.geoms]
         self._request = coal.DistanceRequest()
         self._result = coal.DistanceResult()
+
+    # the kernel's arrays, in `kernel.pack_collision`'s block order
+    _FLOAT_BLOCKS = (
+        "_center_joint", "_geom_radii", "_box_R", "_box_p", "_box_half", "_rnd_R", "_rnd_p",
+        "_rnd_r", "_verts", "_placement", "_obs_Rs", "_obs_ps", "_obs_sup", "_axis", "_levers",
+        "_skip_margin", "_near_margin", "_dq", "_motion", "_poses", "_q_broad_buf",
+    )  # fmt: skip
+    _INT_BLOCKS = ("_geom_joint", "_box_idx", "_rnd_idx", "_vstart", "_box_of", "_cand")
+
+    def _pack(self, robot: Robot) -> None:
+        """Every array the kernels read becomes a view of one float and one int block
+        (`kernel.pack_collision`), so that a kernel takes the checker as two arguments
+        (`_packed`: Fc, Ic, and the near mask); d_influence and broad_margin are kept in
+        Fc (see their properties)."""
+        floats = [getattr(self, a) for a in self._FLOAT_BLOCKS]
+        floats.append(np.array([self._d_influence, self._broad_margin]))
+        ints = [getattr(self, a) for a in self._INT_BLOCKS]
+        dims = (
+            len(self.geoms), len(self.obstacles), self._box_idx.size, self._rnd_idx.size,
+            self._verts.shape[0], robot.nv, robot.nq,
+        )  # fmt: skip
+        Fc, Ic, fviews, iviews = kernel.pack_collision(dims, floats, ints)
+        for a, v in zip(self._FLOAT_BLOCKS, fviews[:-1], strict=True):
+            setattr(self, a, v)
+        for a, v in zip(self._INT_BLOCKS, iviews, strict=True):
+            setattr(self, a, v)
+        self._scalars = fviews[-1]
+        self._packed = (Fc, Ic, self._near)
+
+    @property
+    def d_influence(self) -> float:
+        """[m] pairs farther than this are not reported."""
+        return self._d_influence
+
+    @d_influence.setter
+    def d_influence(self, value: float) -> None:
+        if not (np.isfinite(value) and value > 0):
+            raise InvalidValue(f"d_influence must be > 0 [m], got {value}")
+        self._d_influence = float(value)
+        if hasattr(self, "_scalars"):
+            self._scalars[0] = self._d_influence
+
+    @property
+    def broad_margin(self) -> float:
+        """[m] the broad phase keeps pairs within d_influence + broad_margin."""
+        return self._broad_margin
+
+    @broad_margin.setter
+    def broad_margin(self, value: float) -> None:
+        if not (np.isfinite(value) and value >= 0):
+            raise InvalidValue(f"broad_margin must be >= 0 [m], got {value}")
+        self._broad_margin = float(value)
+        if hasattr(self, "_scalars"):
+            self._scalars[1] = self._broad_margin
 
     @property
     def pairs(self) -> list[str]:
@@ -331,7 +379,7 @@ class CollisionChecker:
     def candidates(self, JT: Vec, kb: Vec, q: Vec, max_candidates: int | None) -> int:
         """How many pairs `distances(state, max_candidates=max_candidates)` hands to Coal
         at the state of configuration q (kb its `ControlState.kb`, JT its model's joint
-        table), decided in one kernel call (`kernel.collision_candidates`), which also
+        table), decided in one kernel call (`kernel.collision_candidates_packed`), which also
         stores the broad phase as `distances` does. The pairs and their geometries' world
         poses are left in the checker's buffers for `_coal`.
 
@@ -351,12 +399,10 @@ class CollisionChecker:
         """
         if not self.geoms or not self.obstacles:
             return 0
-        n = kernel.collision_candidates(
-            kb, JT, q, self.d_influence, self.broad_margin,
-            -1 if max_candidates is None else int(max_candidates), *self._cand_static,
-            self._q_broad is not None and self._cache_ok, self._q_broad_buf, self._levers,
-            self._near, self._skip_margin, self._near_margin, self._dq, self._motion,
-            self._cand, self._poses,
+        Fc, Ic, near = self._packed
+        n = kernel.collision_candidates_packed(
+            kb, JT, q, -1 if max_candidates is None else int(max_candidates),
+            self._q_broad is not None and self._cache_ok, Fc, Ic, near,
         )  # fmt: skip
         self._q_broad = self._q_broad_buf  # (written in place by the kernel)
         return int(n)
