@@ -308,8 +308,8 @@ def _near_obstacle_problem(margin: float, cfg):
 
 
 def _counting_candidates(monkeypatch, ctrl) -> dict[bool, int]:
-    """{True: fast ticks whose collision candidates (`kernel.collision_candidates_packed`,
-    inside the pinv tick's kernel call or through `CollisionChecker.candidates`) found no
+    """{True: fast ticks whose collision candidates (`kernel.collision_candidates`,
+    inside `kernel.pinv_near_fast` or through `CollisionChecker.candidates`) found no
     pair for Coal, False: those that handed pairs to Coal}. The candidates ran when they
     wrote the checker's motion buffer (set to NaN before each tick); Coal ran when
     `CollisionLimit.fill` was called."""

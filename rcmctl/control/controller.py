@@ -630,9 +630,11 @@ class LaparoscopeController:
         admission, the rows, the solve and q_next), an hqp tick two (`kernel.admit_tick`,
         then `active_set.fast_tick`: the rows, the cascade and q_next). When the broad
         phase's cached bound does not put every collision pair beyond d_influence, the
-        admission returns first, the collision narrow phase runs
-        (`CollisionChecker.candidates`, Coal for the pairs left, `CollisionLimit.fill`
-        into the limit rows) and the solve is a second call (`kernel.pinv_fast`). Any
+        admission returns first and the collision candidates come next (pinv: in a
+        second call, `kernel.pinv_near_fast`, which also solves the tick when no pair is
+        left for Coal; hqp: `CollisionChecker.candidates`); with pairs left, Coal's
+        narrow phase runs (`CollisionLimit.fill` into the limit rows) and the pinv solve
+        is a last call (`kernel.pinv_fast`). Any
         other tick, and any tick whose input the admission does not pass as is, takes the
         checked path (`SafetyMonitor.check_input`, the limits' objects, `_solve`), which
         decides what the tick does. Both compute the same numbers with the same kernel
@@ -784,16 +786,24 @@ class LaparoscopeController:
                 omega_ff, ori_ff = refs.omega_ff, 1.0
             max_w = orient.max_speed or 0.0
             q_next = np.empty(f.nq)
-            solved = False  # the pinv tick done in the admission's call
+            solved = False  # the pinv tick done in one of the kernel calls below
             if f.pinv and (coll is None or ls._last_parts[f.coll_index] is f.coll_idle):
                 code, rcm_error, nact, flags, orient_err = kernel.pinv_admit_fast(
-                    q, lam, s._ticks_since, use_coll, max_cand, Fc, Ic, near, prog,
-                    refs.R_ref, refs.q_ref, v_ff, omega_ff, R_goal, axis_only, max_w,
-                    refs.lambda_ref, refs.lambda_dot_ff, ori_ff, post_ff, F, f.I, f.JT, f.FR,
-                    self._J, ls._G, ls._h, q_next,
+                    q, lam, s._ticks_since, use_coll, Fc, Ic, prog, refs.R_ref, refs.q_ref,
+                    v_ff, omega_ff, R_goal, axis_only, max_w, refs.lambda_ref,
+                    refs.lambda_dot_ff, ori_ff, post_ff, F, f.I, f.JT, f.FR, self._J, ls._G,
+                    ls._h, q_next,
                 )  # fmt: skip
+                if code == kernel.A_NEAR:  # the candidates, and the solve if none is left
+                    n, nact, flags, orient_err = kernel.pinv_near_fast(
+                        q, lam, max_cand, Fc, Ic, near, prog, refs.R_ref, refs.q_ref, v_ff,
+                        omega_ff, R_goal, axis_only, max_w, refs.lambda_ref,
+                        refs.lambda_dot_ff, ori_ff, post_ff, F, f.I, f.JT, self._J, ls._G,
+                        ls._h, q_next,
+                    )  # fmt: skip
+                    if not n:
+                        code = kernel.A_OK
                 solved = code == kernel.A_OK
-                n = nact  # on A_NEAR: the candidates left for Coal (`ch.candidates`' count)
             else:
                 code, rcm_error = kernel.admit_tick(
                     q, lam, s._ticks_since, F, f.I, f.JT, f.FR, use_coll, Fc, Ic

@@ -299,27 +299,6 @@ def jump(JT, q_last, q, step_max, n_ticks, dq):
 
 
 @njit
-def broad_motion(JT, q_broad, q, levers, skip_margin, near_margin, dq, motion):
-    """The collision broad phase's reuse test (`CollisionChecker._broad_phase`): motion_g
-    = sum_i levers[g, i] |(q (-) q_broad)_i| into motion; returns (every geometry moved
-    less than its skipped pairs' margin: the broad phase still holds, some geometry moved
-    at least its kept pairs' margin: the narrow phase has work)."""
-    difference(JT, q_broad, q, dq)
-    reuse = True
-    near = False
-    for g in range(levers.shape[0]):
-        s = 0.0
-        for i in range(dq.shape[0]):
-            s += levers[g, i] * abs(dq[i])
-        motion[g] = s
-        if not (s < skip_margin[g]):
-            reuse = False
-        if s >= near_margin[g]:
-            near = True
-    return reuse, near
-
-
-@njit
 def admit(JT, q_last, q, step_max, n_ticks, dq, kb, lam, p_trocar):
     """`jump` and `rcm_error_norm` of a tick's input in one call: (worst joint or -1,
     joints beyond their bound, RCM error)."""
@@ -1024,9 +1003,8 @@ def admit_tick(q, lam, n_ticks, F, I, JT, FR, use_coll, Fc, Ic):
     if err > F[F_RCM_STOP]:
         return A_RCM, err
     if use_coll:
-        q_broad, levers, skip_margin, near_margin, _, _ = broad_views(Fc, Ic)
-        motion = F[I[I_MOTION] : I[I_MOTION] + levers.shape[0]]
-        reuse, near = broad_motion(JT, q_broad, q, levers, skip_margin, near_margin, dq, motion)
+        motion = F[I[I_MOTION] : I[I_MOTION] + Ic[CD_NG]]
+        reuse, near = broad_motion(JT, Fc, Ic, q, dq, motion)
         if not reuse or near:
             return A_NEAR, err
     for i in range(q.shape[0]):
@@ -1076,29 +1054,16 @@ def pinv_fast(
 
 @njit
 def pinv_admit_fast(
-    q, lam, n_ticks, use_coll, max_candidates, Fc, Ic, near,
+    q, lam, n_ticks, use_coll, Fc, Ic,
     prog, R_ref, q_ref, v_ff, omega_ff, R_goal, axis_only, max_w, lam_ref, lam_ff, ori_ff,
     post_ff, F, I, JT, FR, J, G, h, q_next,
 ):  # fmt: skip
     """`admit_tick`, then, on A_OK, `pinv_fast`, in one call: the controller's common pinv
     tick when its references are known before the admission and no collision rows of an
-    earlier tick are in G, h. On A_NEAR the collision candidates come next
-    (`collision_candidates_packed` on the packed checker Fc, Ic, near, with its stored
-    broad phase); when no pair is left for Coal the tick is admitted (q into F[I_Q]) and
-    solved in the same call. Returns (code, RCM error, active rows, flags, orientation
-    error), or (A_NEAR, RCM error, the candidates for Coal, 0, 0.0); on a code other than
-    A_OK or A_NEAR only `admit_tick`'s writes happened."""
+    earlier tick are in G, h. Returns (code, RCM error, active rows, flags, orientation
+    error); on a code other than A_OK only `admit_tick`'s writes happened (on A_NEAR,
+    `pinv_near_fast` goes on)."""
     code, err = admit_tick(q, lam, n_ticks, F, I, JT, FR, use_coll, Fc, Ic)
-    if code == A_NEAR:
-        nv = JT.shape[0]
-        kb = F[I[I_KB] : I[I_KB] + J_START + 9 * nv + 15 * (nv + 1)]
-        n = collision_candidates_packed(kb, JT, q, max_candidates, True, Fc, Ic, near)
-        if n > 0:
-            return A_NEAR, err, n, 0, 0.0
-        oq = I[I_Q]
-        for i in range(q.shape[0]):  # admitted (`admit_tick` copies q on A_OK only)
-            F[oq + i] = q[i]
-        code = A_OK
     if code != A_OK:
         return code, err, 0, 0, 0.0
     nact, flags, orient_err = pinv_fast(
@@ -1106,6 +1071,33 @@ def pinv_admit_fast(
         ori_ff, post_ff, F, I, JT, J, G, h, q_next,
     )  # fmt: skip
     return code, err, nact, flags, orient_err
+
+
+@njit
+def pinv_near_fast(
+    q, lam, max_candidates, Fc, Ic, near,
+    prog, R_ref, q_ref, v_ff, omega_ff, R_goal, axis_only, max_w, lam_ref, lam_ff, ori_ff,
+    post_ff, F, I, JT, J, G, h, q_next,
+):  # fmt: skip
+    """The pinv tick after `pinv_admit_fast` returned A_NEAR (admitted; the broad phase
+    does not decide alone), in one call: the collision candidates (`collision_candidates`
+    on the packed checker Fc, Ic, near, with its stored broad phase); when no pair is left
+    for Coal, the tick is admitted (q into F[I_Q]) and solved (`pinv_fast`). Returns (the
+    candidates for Coal, active rows, flags, orientation error); with candidates, only
+    `collision_candidates`' writes happened."""
+    nv = JT.shape[0]
+    kb = F[I[I_KB] : I[I_KB] + J_START + 9 * nv + 15 * (nv + 1)]
+    n = collision_candidates(kb, JT, q, max_candidates, True, Fc, Ic, near)
+    if n > 0:
+        return n, 0, 0, 0.0
+    oq = I[I_Q]
+    for i in range(q.shape[0]):  # admitted (`admit_tick` copies q on A_OK only)
+        F[oq + i] = q[i]
+    nact, flags, orient_err = pinv_fast(
+        prog, lam, R_ref, q_ref, v_ff, omega_ff, R_goal, axis_only, max_w, lam_ref, lam_ff,
+        ori_ff, post_ff, F, I, JT, J, G, h, q_next,
+    )  # fmt: skip
+    return 0, nact, flags, orient_err
 
 
 @njit
@@ -1579,117 +1571,10 @@ def broad_update(lb, d_influence, broad_margin, near, skip_margin, near_margin):
         near_margin[g] = keep
 
 
-@njit
-def collision_candidates(
-    kb, JT, q, d_influence, broad_margin, max_candidates, geom_joint, center_joint, radii,
-    box_idx, box_R, box_p, box_half, rnd_idx, rnd_R, rnd_p, rnd_r, verts, vstart, box_of,
-    placement, obs_R, obs_p, obs_sup, axis, reusable, q_broad, levers, near, skip_margin,
-    near_margin, dq, motion, cand, poses,
-):  # fmt: skip
-    """The pairs `CollisionChecker.distances(state, max_candidates=max_candidates)` hands
-    to Coal (q the state's configuration, kb its `fk` buffer; max_candidates < 0: None):
-
-    1. the broad phase: with `reusable` (a stored broad phase and finite levers) its reuse
-       test (`broad_motion`), else, or when the test fails, recomputed
-       (`sphere_lower_bounds`, `broad_update`) and stored in place (q_broad, near,
-       skip_margin, near_margin; motion zeroed);
-    2. the geometries that moved at least their kept pairs' margin;
-    3. when no cap is given or more pairs than the cap are kept, the sphere prefilter
-       (pairs whose current bounding sphere is within d_influence);
-    4. each pair's lower bound (`pair_bound`: a box's face planes, the separation along
-       the pair's last witness direction `axis`) dropping pairs beyond d_influence;
-    5. beyond the cap, the pairs with the cap's smallest lower bounds (the larger of the
-       sphere's and the pair's; ties kept).
-
-    cand[:count] gets the pairs (geometry, obstacle) in row-major order, poses[:count]
-    each pair's geometry world pose (`geom_poses`). Returns count."""
-    nv = JT.shape[0]
-    ng, no = near.shape[0], near.shape[1]
-    reuse = False
-    if reusable:
-        reuse, _ = broad_motion(JT, q_broad, q, levers, skip_margin, near_margin, dq, motion)
-    if not reuse:
-        lb = np.empty((ng, no))
-        sphere_lower_bounds(
-            kb, nv, geom_joint, center_joint, radii, np.arange(ng), box_idx, box_R, box_p,
-            box_half, rnd_idx, rnd_R, rnd_p, rnd_r, lb,
-        )  # fmt: skip
-        broad_update(lb, d_influence, broad_margin, near, skip_margin, near_margin)
-        for i in range(q.shape[0]):
-            q_broad[i] = q[i]
-        for g in range(ng):
-            motion[g] = 0.0
-    nrows = 0
-    count = 0
-    for g in range(ng):
-        if motion[g] >= near_margin[g]:
-            nrows += 1
-            for k in range(no):
-                if near[g, k]:
-                    count += 1
-    if nrows == 0:
-        return 0
-    rows = np.empty(nrows, dtype=np.int64)
-    t = 0
-    for g in range(ng):
-        if motion[g] >= near_margin[g]:
-            rows[t] = g
-            t += 1
-    sel = near[rows]
-    key = np.empty((nrows, no))  # the pairs' lower bounds (the cap ranks by them)
-    if max_candidates < 0 or count > max_candidates:  # the sphere prefilter
-        sphere_lower_bounds(
-            kb, nv, geom_joint, center_joint, radii, rows, box_idx, box_R, box_p, box_half,
-            rnd_idx, rnd_R, rnd_p, rnd_r, key,
-        )  # fmt: skip
-        for t in range(nrows):
-            for k in range(no):
-                sel[t, k] = key[t, k] <= d_influence
-    else:
-        key[:] = -np.inf
-    now = 0
-    for t in range(nrows):
-        for k in range(no):
-            if not sel[t, k]:
-                continue
-            bound = pair_bound(
-                kb, nv, geom_joint, verts, vstart, rows[t], k, box_of, box_R, box_p,
-                box_half, obs_R, obs_p, obs_sup, axis, d_influence,
-            )  # fmt: skip
-            if bound > d_influence:  # Coal's distance (GJK's, >= the true one) is farther
-                sel[t, k] = False
-                continue
-            if bound > key[t, k]:
-                key[t, k] = bound
-            now += 1
-    if max_candidates >= 0 and now > max_candidates:  # the cap: the smallest bounds
-        vals = np.empty(now)
-        i = 0
-        for t in range(nrows):
-            for k in range(no):
-                if sel[t, k]:
-                    vals[i] = key[t, k]
-                    i += 1
-        cut = np.sort(vals)[max_candidates - 1]
-        for t in range(nrows):
-            for k in range(no):
-                if sel[t, k] and not (key[t, k] <= cut):
-                    sel[t, k] = False
-    n = 0
-    for t in range(nrows):
-        for k in range(no):
-            if sel[t, k]:
-                cand[n, 0] = rows[t]
-                cand[n, 1] = k
-                n += 1
-    geom_poses(kb, nv, geom_joint, placement, cand[:n, 0], poses)
-    return n
-
-
 # ---------------------------------------------------------------------------------------
 # the collision checker's arrays packed into two buffers (`CollisionChecker`): every array
 # is a view of a float block Fc or an int block Ic, so a kernel takes the checker as two
-# arguments (`collision_candidates_packed`, `admit_tick`, `pinv_admit_fast`)
+# arguments (`collision_candidates`, `admit_tick`, `pinv_admit_fast`)
 # ---------------------------------------------------------------------------------------
 # float blocks of Fc, in order (the checker's attribute and shape in `CollisionChecker`)
 (
@@ -1771,41 +1656,165 @@ def _cib(Ic, k):
 
 
 @njit
-def broad_views(Fc, Ic):
-    """The broad phase's reuse-test arrays of a packed checker: (q_broad, levers,
-    skip_margin, near_margin, motion, dq)."""
+def broad_motion(JT, Fc, Ic, q, dq, motion):
+    """The collision broad phase's reuse test of a packed checker (`pack_collision`; read
+    from its blocks in place, no views but q_broad's: the admission of every tick runs
+    it; `CollisionChecker.idle`): motion_g = sum_i levers[g, i] |(q (-) q_broad)_i| into
+    motion (dq: q (-) q_broad); returns (every geometry moved less than its skipped
+    pairs' margin: the broad phase still holds, some geometry moved at least its kept
+    pairs' margin: the narrow phase has work)."""
     ng, nv = Ic[CD_NG], Ic[CD_NV]
-    return (
-        _cfb(Fc, Ic, CF_QBROAD),
-        _cfb(Fc, Ic, CF_LEVERS).reshape((ng, nv)),
-        _cfb(Fc, Ic, CF_SKIP),
-        _cfb(Fc, Ic, CF_NEARM),
-        _cfb(Fc, Ic, CF_MOTION),
-        _cfb(Fc, Ic, CF_DQ),
-    )
+    ob = Ic[C_FOFF + CF_QBROAD]
+    difference(JT, Fc[ob : ob + Ic[CD_NQ]], q, dq)
+    ol, osk, onm = Ic[C_FOFF + CF_LEVERS], Ic[C_FOFF + CF_SKIP], Ic[C_FOFF + CF_NEARM]
+    reuse = True
+    near = False
+    for g in range(ng):
+        s = 0.0
+        for i in range(nv):
+            s += Fc[ol + g * nv + i] * abs(dq[i])
+        motion[g] = s
+        if not (s < Fc[osk + g]):
+            reuse = False
+        if s >= Fc[onm + g]:
+            near = True
+    return reuse, near
 
 
 @njit
-def collision_candidates_packed(kb, JT, q, max_candidates, reusable, Fc, Ic, near):
-    """`collision_candidates` on a packed checker (`pack_collision`; near its (ng, no)
-    bool mask): the same pairs into its cand and poses blocks. Returns their count."""
-    ng, no, nb, nr = Ic[CD_NG], Ic[CD_NO], Ic[CD_NB], Ic[CD_NR]
-    q_broad, levers, skip_margin, near_margin, motion, dq = broad_views(Fc, Ic)
-    sc = _cfb(Fc, Ic, CF_SCALARS)
-    return collision_candidates(
-        kb, JT, q, sc[0], sc[1], max_candidates, _cib(Ic, CI_GEOM_JOINT),
-        _cfb(Fc, Ic, CF_CENTER).reshape((ng, 3)), _cfb(Fc, Ic, CF_RADII),
-        _cib(Ic, CI_BOX_IDX), _cfb(Fc, Ic, CF_BOX_R).reshape((nb, 3, 3)),
+def _sphere_views(Fc, Ic):
+    """`sphere_lower_bounds`' arrays of a packed checker: (geom_joint, center_joint, radii,
+    box_idx, box_R, box_p, box_half, rnd_idx, rnd_R, rnd_p, rnd_r)."""
+    ng, nb, nr = Ic[CD_NG], Ic[CD_NB], Ic[CD_NR]
+    return (
+        _cib(Ic, CI_GEOM_JOINT), _cfb(Fc, Ic, CF_CENTER).reshape((ng, 3)),
+        _cfb(Fc, Ic, CF_RADII), _cib(Ic, CI_BOX_IDX), _cfb(Fc, Ic, CF_BOX_R).reshape((nb, 3, 3)),
         _cfb(Fc, Ic, CF_BOX_P).reshape((nb, 3)), _cfb(Fc, Ic, CF_BOX_HALF).reshape((nb, 3)),
         _cib(Ic, CI_RND_IDX), _cfb(Fc, Ic, CF_RND_R).reshape((nr, 3, 3)),
         _cfb(Fc, Ic, CF_RND_P).reshape((nr, 3)), _cfb(Fc, Ic, CF_RND_RAD),
-        _cfb(Fc, Ic, CF_VERTS).reshape((Ic[CD_NVERT], 3)), _cib(Ic, CI_VSTART),
-        _cib(Ic, CI_BOX_OF), _cfb(Fc, Ic, CF_PLACEMENT).reshape((ng, 12)),
-        _cfb(Fc, Ic, CF_OBS_R).reshape((no, 3, 3)), _cfb(Fc, Ic, CF_OBS_P).reshape((no, 3)),
-        _cfb(Fc, Ic, CF_OBS_SUP).reshape((no, 4)), _cfb(Fc, Ic, CF_AXIS).reshape((ng, no, 4)),
-        reusable, q_broad, levers, near, skip_margin, near_margin, dq, motion,
-        _cib(Ic, CI_CAND).reshape((ng * no, 2)), _cfb(Fc, Ic, CF_POSES).reshape((ng * no, 12)),
     )  # fmt: skip
+
+
+@njit
+def collision_candidates(kb, JT, q, max_candidates, reusable, Fc, Ic, near):
+    """The pairs `CollisionChecker.distances(state, max_candidates=max_candidates)` hands
+    to Coal (q the state's configuration, kb its `fk` buffer; max_candidates < 0: None),
+    on the packed checker (Fc, Ic: `pack_collision`; near its (ng, no) bool mask; each
+    phase takes views of the blocks it reads):
+
+    1. the broad phase: with `reusable` (a stored broad phase and finite levers) its reuse
+       test (`broad_motion`), else, or when the test fails, recomputed
+       (`sphere_lower_bounds`, `broad_update`) and stored in place (q_broad, near,
+       skip_margin, near_margin; motion zeroed);
+    2. the geometries that moved at least their kept pairs' margin;
+    3. when no cap is given or more pairs than the cap are kept, the sphere prefilter
+       (pairs whose current bounding sphere is within d_influence);
+    4. each pair's lower bound (`pair_bound`: a box's face planes, the separation along
+       the pair's last witness direction `axis`) dropping pairs beyond d_influence;
+    5. beyond the cap, the pairs with the cap's smallest lower bounds (the larger of the
+       sphere's and the pair's; ties kept).
+
+    cand[:count] gets the pairs (geometry, obstacle) in row-major order, poses[:count]
+    each pair's geometry world pose (`geom_poses`). Returns count."""
+    nv = JT.shape[0]
+    ng, no = near.shape[0], near.shape[1]
+    q_broad, motion, dq = _cfb(Fc, Ic, CF_QBROAD), _cfb(Fc, Ic, CF_MOTION), _cfb(Fc, Ic, CF_DQ)
+    skip_margin, near_margin = _cfb(Fc, Ic, CF_SKIP), _cfb(Fc, Ic, CF_NEARM)
+    sc = _cfb(Fc, Ic, CF_SCALARS)
+    d_influence, broad_margin = sc[0], sc[1]
+    reuse = False
+    if reusable:
+        reuse, _ = broad_motion(JT, Fc, Ic, q, dq, motion)
+    if not reuse:
+        lb = np.empty((ng, no))
+        geom_joint, center_joint, radii, box_idx, box_R, box_p, box_half, rnd_idx, rnd_R, \
+            rnd_p, rnd_r = _sphere_views(Fc, Ic)  # fmt: skip
+        sphere_lower_bounds(
+            kb, nv, geom_joint, center_joint, radii, np.arange(ng), box_idx, box_R, box_p,
+            box_half, rnd_idx, rnd_R, rnd_p, rnd_r, lb,
+        )  # fmt: skip
+        broad_update(lb, d_influence, broad_margin, near, skip_margin, near_margin)
+        for i in range(q.shape[0]):
+            q_broad[i] = q[i]
+        for g in range(ng):
+            motion[g] = 0.0
+    nrows = 0
+    count = 0
+    for g in range(ng):
+        if motion[g] >= near_margin[g]:
+            nrows += 1
+            for k in range(no):
+                if near[g, k]:
+                    count += 1
+    if nrows == 0:
+        return 0
+    rows = np.empty(nrows, dtype=np.int64)
+    t = 0
+    for g in range(ng):
+        if motion[g] >= near_margin[g]:
+            rows[t] = g
+            t += 1
+    sel = near[rows]
+    key = np.empty((nrows, no))  # the pairs' lower bounds (the cap ranks by them)
+    geom_joint, center_joint, radii, box_idx, box_R, box_p, box_half, rnd_idx, rnd_R, rnd_p, \
+        rnd_r = _sphere_views(Fc, Ic)  # fmt: skip
+    if max_candidates < 0 or count > max_candidates:  # the sphere prefilter
+        sphere_lower_bounds(
+            kb, nv, geom_joint, center_joint, radii, rows, box_idx, box_R, box_p, box_half,
+            rnd_idx, rnd_R, rnd_p, rnd_r, key,
+        )  # fmt: skip
+        for t in range(nrows):
+            for k in range(no):
+                sel[t, k] = key[t, k] <= d_influence
+    else:
+        key[:] = -np.inf
+    verts = _cfb(Fc, Ic, CF_VERTS).reshape((Ic[CD_NVERT], 3))
+    vstart, box_of = _cib(Ic, CI_VSTART), _cib(Ic, CI_BOX_OF)
+    obs_R = _cfb(Fc, Ic, CF_OBS_R).reshape((no, 3, 3))
+    obs_p = _cfb(Fc, Ic, CF_OBS_P).reshape((no, 3))
+    obs_sup = _cfb(Fc, Ic, CF_OBS_SUP).reshape((no, 4))
+    axis = _cfb(Fc, Ic, CF_AXIS).reshape((ng, no, 4))
+    now = 0
+    for t in range(nrows):
+        for k in range(no):
+            if not sel[t, k]:
+                continue
+            bound = pair_bound(
+                kb, nv, geom_joint, verts, vstart, rows[t], k, box_of, box_R, box_p,
+                box_half, obs_R, obs_p, obs_sup, axis, d_influence,
+            )  # fmt: skip
+            if bound > d_influence:  # Coal's distance (GJK's, >= the true one) is farther
+                sel[t, k] = False
+                continue
+            if bound > key[t, k]:
+                key[t, k] = bound
+            now += 1
+    if max_candidates >= 0 and now > max_candidates:  # the cap: the smallest bounds
+        vals = np.empty(now)
+        i = 0
+        for t in range(nrows):
+            for k in range(no):
+                if sel[t, k]:
+                    vals[i] = key[t, k]
+                    i += 1
+        cut = np.sort(vals)[max_candidates - 1]
+        for t in range(nrows):
+            for k in range(no):
+                if sel[t, k] and not (key[t, k] <= cut):
+                    sel[t, k] = False
+    cand = _cib(Ic, CI_CAND).reshape((ng * no, 2))
+    n = 0
+    for t in range(nrows):
+        for k in range(no):
+            if sel[t, k]:
+                cand[n, 0] = rows[t]
+                cand[n, 1] = k
+                n += 1
+    placement = _cfb(Fc, Ic, CF_PLACEMENT).reshape((ng, 12))
+    geom_poses(
+        kb, nv, geom_joint, placement, cand[:n, 0], _cfb(Fc, Ic, CF_POSES).reshape((ng * no, 12))
+    )
+    return n
 
 
 @njit
@@ -1895,18 +1904,17 @@ OB_BOX, OB_SPHERE, OB_CAPSULE, OB_CYLINDER = 0.0, 1.0, 2.0, 3.0
 @njit
 def _axis_bound(kb, o, verts, i0, i1, k, n0, n1, n2, obs_R, obs_p, obs_sup):
     """The separation along the unit axis n (obstacle -> robot) between the vertices
-    verts[i0:i1] (joint frame; world pose at kb[o:o + 12]) and obstacle k: min_v n.v - the
-    obstacle's support (`pair_bound`)."""
+    verts[i0:i1] (joint frame; world pose R, p at kb[o:o + 12]) and obstacle k: min_v n.v -
+    the obstacle's support (`pair_bound`), with n.(R v + p) = (R^T n).v + n.p."""
+    m0 = n0 * kb[o] + n1 * kb[o + 3] + n2 * kb[o + 6]  # R^T n
+    m1 = n0 * kb[o + 1] + n1 * kb[o + 4] + n2 * kb[o + 7]
+    m2 = n0 * kb[o + 2] + n1 * kb[o + 5] + n2 * kb[o + 8]
     amin = np.inf
     for i in range(i0, i1):
-        w0 = kb[o + 9] + kb[o] * verts[i, 0] + kb[o + 1] * verts[i, 1] + kb[o + 2] * verts[i, 2]
-        w1 = kb[o + 10] + kb[o + 3] * verts[i, 0] + kb[o + 4] * verts[i, 1]
-        w1 += kb[o + 5] * verts[i, 2]
-        w2 = kb[o + 11] + kb[o + 6] * verts[i, 0] + kb[o + 7] * verts[i, 1]
-        w2 += kb[o + 8] * verts[i, 2]
-        x = n0 * w0 + n1 * w1 + n2 * w2
+        x = m0 * verts[i, 0] + m1 * verts[i, 1] + m2 * verts[i, 2]
         if x < amin:
             amin = x
+    amin += n0 * kb[o + 9] + n1 * kb[o + 10] + n2 * kb[o + 11]
     sup = n0 * obs_p[k, 0] + n1 * obs_p[k, 1] + n2 * obs_p[k, 2]
     kind = obs_sup[k, 0]
     if kind == OB_BOX:
@@ -1928,24 +1936,40 @@ def _axis_bound(kb, o, verts, i0, i1, k, n0, n1, n2, obs_R, obs_p, obs_sup):
 @njit
 def _face_bound(kb, o, verts, i0, i1, b, box_R, box_p, box_half):
     """The largest over box b's six face planes of the smallest signed distance of the
-    vertices verts[i0:i1] to the plane (`pair_bound`)."""
-    lo0 = lo1 = lo2 = lo3 = lo4 = lo5 = np.inf
+    vertices verts[i0:i1] to the plane (`pair_bound`): each vertex in the box frame,
+    M v + t with M = B^T R, t = B^T p - c (R, p: the joint's world pose; B, c: the box's
+    rotation and its centre in the box frame, `box_p`), its extent per box axis."""
+    M = np.empty((3, 3))
+    t = np.empty(3)
+    for j in range(3):
+        for col in range(3):
+            M[j, col] = (
+                box_R[b, 0, j] * kb[o + col]
+                + box_R[b, 1, j] * kb[o + 3 + col]
+                + box_R[b, 2, j] * kb[o + 6 + col]
+            )
+        t[j] = (
+            box_R[b, 0, j] * kb[o + 9] + box_R[b, 1, j] * kb[o + 10] + box_R[b, 2, j] * kb[o + 11]
+            - box_p[b, j]
+        )  # fmt: skip
+    lo0 = lo1 = lo2 = np.inf
+    hi0 = hi1 = hi2 = -np.inf
     for i in range(i0, i1):
-        w0 = kb[o + 9] + kb[o] * verts[i, 0] + kb[o + 1] * verts[i, 1] + kb[o + 2] * verts[i, 2]
-        w1 = kb[o + 10] + kb[o + 3] * verts[i, 0] + kb[o + 4] * verts[i, 1]
-        w1 += kb[o + 5] * verts[i, 2]
-        w2 = kb[o + 11] + kb[o + 6] * verts[i, 0] + kb[o + 7] * verts[i, 1]
-        w2 += kb[o + 8] * verts[i, 2]
-        loc = w0 * box_R[b, 0, 0] + w1 * box_R[b, 1, 0] + w2 * box_R[b, 2, 0] - box_p[b, 0]
-        lo0 = min(lo0, loc - box_half[b, 0])
-        lo1 = min(lo1, -loc - box_half[b, 0])
-        loc = w0 * box_R[b, 0, 1] + w1 * box_R[b, 1, 1] + w2 * box_R[b, 2, 1] - box_p[b, 1]
-        lo2 = min(lo2, loc - box_half[b, 1])
-        lo3 = min(lo3, -loc - box_half[b, 1])
-        loc = w0 * box_R[b, 0, 2] + w1 * box_R[b, 1, 2] + w2 * box_R[b, 2, 2] - box_p[b, 2]
-        lo4 = min(lo4, loc - box_half[b, 2])
-        lo5 = min(lo5, -loc - box_half[b, 2])
-    return max(lo0, lo1, lo2, lo3, lo4, lo5)
+        v0, v1, v2 = verts[i, 0], verts[i, 1], verts[i, 2]
+        loc = M[0, 0] * v0 + M[0, 1] * v1 + M[0, 2] * v2
+        lo0 = min(lo0, loc)
+        hi0 = max(hi0, loc)
+        loc = M[1, 0] * v0 + M[1, 1] * v1 + M[1, 2] * v2
+        lo1 = min(lo1, loc)
+        hi1 = max(hi1, loc)
+        loc = M[2, 0] * v0 + M[2, 1] * v1 + M[2, 2] * v2
+        lo2 = min(lo2, loc)
+        hi2 = max(hi2, loc)
+    return max(
+        lo0 + t[0] - box_half[b, 0], -(hi0 + t[0]) - box_half[b, 0],
+        lo1 + t[1] - box_half[b, 1], -(hi1 + t[1]) - box_half[b, 1],
+        lo2 + t[2] - box_half[b, 2], -(hi2 + t[2]) - box_half[b, 2],
+    )  # fmt: skip
 
 
 @njit

@@ -370,16 +370,14 @@ class CollisionChecker:
         pairs' margin): `distances` would return [] (one kernel call)."""
         if self._q_broad is None or not self._cache_ok or not self.geoms or not self.obstacles:
             return False
-        reuse, near = kernel.broad_motion(
-            state.model.JT, self._q_broad, state.q, self._levers, self._skip_margin,
-            self._near_margin, self._dq, self._motion,
-        )  # fmt: skip
+        Fc, Ic, _ = self._packed
+        reuse, near = kernel.broad_motion(state.model.JT, Fc, Ic, state.q, self._dq, self._motion)
         return reuse and not near
 
     def candidates(self, JT: Vec, kb: Vec, q: Vec, max_candidates: int | None) -> int:
         """How many pairs `distances(state, max_candidates=max_candidates)` hands to Coal
         at the state of configuration q (kb its `ControlState.kb`, JT its model's joint
-        table), decided in one kernel call (`kernel.collision_candidates_packed`), which also
+        table), decided in one kernel call (`kernel.collision_candidates`), which also
         stores the broad phase as `distances` does. The pairs and their geometries' world
         poses are left in the checker's buffers for `_coal`.
 
@@ -400,7 +398,7 @@ class CollisionChecker:
         if not self.geoms or not self.obstacles:
             return 0
         Fc, Ic, near = self._packed
-        n = kernel.collision_candidates_packed(
+        n = kernel.collision_candidates(
             kb, JT, q, -1 if max_candidates is None else int(max_candidates),
             self._q_broad is not None and self._cache_ok, Fc, Ic, near,
         )  # fmt: skip
