@@ -1754,11 +1754,20 @@ def collision_candidates(kb, JT, q, max_candidates, reusable, Fc, Ic, near):
         if motion[g] >= near_margin[g]:
             rows[t] = g
             t += 1
-    sel = near[rows]
+    sel = np.empty((nrows, no), dtype=np.bool_)  # near[rows]
+    for t in range(nrows):
+        for k in range(no):
+            sel[t, k] = near[rows[t], k]
     key = np.empty((nrows, no))  # the pairs' lower bounds (the cap ranks by them)
-    geom_joint, center_joint, radii, box_idx, box_R, box_p, box_half, rnd_idx, rnd_R, rnd_p, \
-        rnd_r = _sphere_views(Fc, Ic)  # fmt: skip
+    nb = Ic[CD_NB]
+    geom_joint = _cib(Ic, CI_GEOM_JOINT)
+    box_R = _cfb(Fc, Ic, CF_BOX_R).reshape((nb, 3, 3))
+    box_p = _cfb(Fc, Ic, CF_BOX_P).reshape((nb, 3))
+    box_half = _cfb(Fc, Ic, CF_BOX_HALF).reshape((nb, 3))
     if max_candidates < 0 or count > max_candidates:  # the sphere prefilter
+        _, center_joint, radii, box_idx, _, _, _, rnd_idx, rnd_R, rnd_p, rnd_r = _sphere_views(
+            Fc, Ic
+        )
         sphere_lower_bounds(
             kb, nv, geom_joint, center_joint, radii, rows, box_idx, box_R, box_p, box_half,
             rnd_idx, rnd_R, rnd_p, rnd_r, key,
