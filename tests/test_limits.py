@@ -131,6 +131,35 @@ def test_cached_broad_phase_never_skips_a_pair_within_influence(panda):
     assert within > 50  # and pairs within influence were there to be lost
 
 
+@pytest.mark.parametrize("attr", ["d_influence", "broad_margin"])
+def test_checker_settings_changed_after_construction_reach_the_kernel(panda, attr):
+    """The kernels read d_influence and broad_margin from the checker's packed block: a
+    value set after construction (the broad phase already stored for the old one) gives
+    the pairs of a checker built with it, and a bad value is refused, naming it."""
+    problem, kin = panda
+    ball = Obstacle("ball", "sphere", (0.05,), (0.45, 0.15, 0.45))
+    obstacles = (*problem.obstacles, ball)
+    kw = {"d_influence": 0.05, "broad_margin": 0.02}
+    changed = {"d_influence": 0.3, "broad_margin": 0.0}
+    checker = CollisionChecker(kin.robot, obstacles, **kw)
+    fresh = CollisionChecker(kin.robot, obstacles, **{**kw, attr: changed[attr]})
+    rng = np.random.default_rng(3)
+    q = problem.q0_configuration(kin.robot)
+    checker.distances(ControlState(kin, q, 0.7))  # the broad phase stored for the old value
+    setattr(checker, attr, changed[attr])
+    assert getattr(checker, attr) == changed[attr]
+    seen = 0
+    for _ in range(50):
+        q = kin.robot.integrate(q, 0.3 * rng.normal(size=kin.nv), 0.01)
+        state = ControlState(kin, q, 0.7)
+        a = [(d.pair, d.distance) for d in checker.distances(state)]
+        assert a == [(d.pair, d.distance) for d in fresh.distances(state)]
+        seen += len(a)
+    assert seen > 0
+    with pytest.raises(InvalidValue, match=attr):
+        setattr(checker, attr, -1.0)
+
+
 def test_collision_limit_row_is_the_velocity_damper(panda):
     _, kin = panda
     q = problem_q0(panda)

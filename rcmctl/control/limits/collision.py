@@ -343,8 +343,9 @@ class CollisionChecker:
         if not (np.isfinite(value) and value > 0):
             raise InvalidValue(f"d_influence must be > 0 [m], got {value}")
         self._d_influence = float(value)
-        if hasattr(self, "_scalars"):
-            self._scalars[0] = self._d_influence
+        if hasattr(self, "_scalars"):  # the kernels read it there; the stored broad
+            self._scalars[0] = self._d_influence  # phase was kept for the old value
+            self._q_broad = None
 
     @property
     def broad_margin(self) -> float:
@@ -356,8 +357,9 @@ class CollisionChecker:
         if not (np.isfinite(value) and value >= 0):
             raise InvalidValue(f"broad_margin must be >= 0 [m], got {value}")
         self._broad_margin = float(value)
-        if hasattr(self, "_scalars"):
-            self._scalars[1] = self._broad_margin
+        if hasattr(self, "_scalars"):  # the kernels read it there; the stored broad
+            self._scalars[1] = self._broad_margin  # phase was kept for the old value
+            self._q_broad = None
 
     @property
     def pairs(self) -> list[str]:
