@@ -254,7 +254,6 @@ class CollisionChecker:
         self._rnd_R = np.array([self._obs_R[k] for k in self._round_idx]).reshape(-1, 3, 3)
         self._rnd_p = np.array([self._obs_p[k] for k in self._round_idx]).reshape(-1, 3)
         self._rnd_r = np.array([self._round_r[k] for k in self._round_idx], dtype=float)
-        self._all_rows = np.arange(ng, dtype=np.int64)
         # the geometries' vertices in their parent joint's frame (`kernel.pair_bound`)
         verts, starts = [], [0]
         for g in self.geoms:
@@ -276,7 +275,6 @@ class CollisionChecker:
         self._near_margin = np.full(len(self.geoms), -1.0)  # per geometry, kept pairs
         self._dq = np.empty(robot.nv)
         self._motion = np.empty(len(self.geoms))
-        self._q_scratch = np.empty(robot.nq)
         # every obstacle's pose and support (`kernel.pair_bound`), and each pair's last
         # witness direction (NaN: none yet), the separating axis of its next lower bound
         no = len(self.obstacles)
