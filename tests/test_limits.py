@@ -330,15 +330,13 @@ def test_narrow_phase_is_skipped_only_when_no_pair_can_be_within_influence(panda
 
 
 @pytest.mark.parametrize("max_candidates", [None, 2, 16])
-def test_candidates_hand_coal_every_pair_within_influence(panda, monkeypatch, max_candidates):
+def test_candidates_hand_coal_every_pair_within_influence(panda, max_candidates):
     """`CollisionChecker.candidates` (broad phase, reuse test, sphere prefilter, box face
     planes in one kernel call) on a random walk near a box, a tilted box, a sphere, a
     capsule and a cylinder: `distances` calls Coal exactly for the candidates and returns
     pairs within d_influence only (Coal from scratch on every pair); below the cap every
     pair within d_influence is a candidate and is returned (the cap ranks the pairs that
     the bounds leave); no candidate at all means no pair within d_influence."""
-    import coal
-
     problem, kin = panda
     s = 0.15  # [m] away from q0's arm: about half the ticks have no pair for Coal
     obstacles = (
@@ -353,14 +351,16 @@ def test_candidates_hand_coal_every_pair_within_influence(panda, monkeypatch, ma
     checker = CollisionChecker(kin.robot, obstacles, d_influence=d_inf, broad_margin=0.05)
     truth = CollisionChecker(kin.robot, obstacles, d_influence=d_inf, broad_margin=0.05)
     calls = 0
-    distance = coal.distance
 
-    def counting(*args):
-        nonlocal calls
-        calls += 1
-        return distance(*args)
+    def counting(fn):  # one pair's Coal distance (`CollisionChecker._coal` calls these)
+        def call(*args):
+            nonlocal calls
+            calls += 1
+            return fn(*args)
 
-    monkeypatch.setattr(coal, "distance", counting)
+        return call
+
+    checker._distance_fns = [[counting(fn) for fn in row] for row in checker._distance_fns]
     rng = np.random.default_rng(11)
     q = problem.q0_configuration(kin.robot)
     outcomes = {True: 0, False: 0}

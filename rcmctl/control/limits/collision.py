@@ -300,6 +300,11 @@ class CollisionChecker:
         self._pose_p = self._poses[:, 9:]
         self._tf = coal.Transform3s()
         self._shapes = [g.shape for g in self.geoms]
+        # one Coal distance functor per pair: the shape pair's function looked up once,
+        # not at every call (`coal.distance` does; the same GJK, the same numbers)
+        self._distance_fns = [
+            [coal.ComputeDistance(shape, obs) for obs in self._obs_shapes] for shape in self._shapes
+        ]
         self._request = coal.DistanceRequest()
         self._result = coal.DistanceResult()
 
@@ -410,14 +415,17 @@ class CollisionChecker:
         robot's and the obstacle's witness points, Coal's normal (read in contact only;
         a pair beyond d_influence gets no row, its points give its next bound's axis). One
         transform, updated in place when the geometry changes (pairs come grouped by
-        geometry)."""
+        geometry); each pair's `coal.ComputeDistance`; the witness points collected and
+        written into W at once."""
         W = np.empty((n, 10))
         R, p = self._pose_R, self._pose_p
-        shapes, obs, obs_tf = self._shapes, self._obs_shapes, self._obs_tf
+        fns, obs_tf = self._distance_fns, self._obs_tf
         req, res = self._request, self._result
         tf = self._tf
-        distance, clear = coal.distance, res.clear
-        dist = []
+        clear, point1, point2 = res.clear, res.getNearestPoint1, res.getNearestPoint2
+        dist: list[float] = []
+        p1: list[Vec] = []
+        p2: list[Vec] = []
         g_prev = -1
         for t, (g, k) in enumerate(self._cand[:n].tolist()):
             if g != g_prev:
@@ -425,13 +433,16 @@ class CollisionChecker:
                 tf.setTranslation(p[t])
                 g_prev = g
             clear()
-            d = distance(shapes[g], tf, obs[k], obs_tf[k], req, res)
+            d = fns[g][k](tf, obs_tf[k], req, res)
             dist.append(d)
-            W[t, 1:4] = res.getNearestPoint1()
-            W[t, 4:7] = res.getNearestPoint2()
+            p1.append(point1())  # (copies: the next pair's call does not change them)
+            p2.append(point2())
             if not d > 1e-9:  # `kernel.pair_row` takes Coal's normal in contact
                 W[t, 7:10] = res.normal
         W[:, 0] = dist
+        if n:
+            W[:, 1:4] = p1
+            W[:, 4:7] = p2
         return W
 
     def _pairs(self, kb: Vec, JT: Vec, n: int, d_influence: float) -> Pairs:
