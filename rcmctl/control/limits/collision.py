@@ -26,6 +26,7 @@ buffers (`CollisionLimit.fill`).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -158,6 +159,19 @@ def _levers(robot: Robot, geoms: Sequence[_Geom]) -> Vec:
     return levers
 
 
+def _setting(name: str, value: object) -> float:
+    """A `CollisionChecker` setting [m] as a float: d_influence > 0, broad_margin >= 0;
+    anything else is an InvalidValue naming it."""
+    try:
+        out = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise InvalidValue(f"{name} must be a number [m], got {value!r}") from None
+    bound = "> 0" if name == "d_influence" else ">= 0"
+    if not (math.isfinite(out) and (out > 0 if name == "d_influence" else out >= 0)):
+        raise InvalidValue(f"{name} must be {bound} [m], got {value!r}")
+    return out
+
+
 class CollisionChecker:
     """Distances between the robot's moving collision geometry and a set of obstacles.
 
@@ -178,13 +192,9 @@ class CollisionChecker:
         exclude: Sequence[str] = (),
         broad_margin: float = 0.02,
     ):
-        if not (np.isfinite(d_influence) and d_influence > 0):
-            raise InvalidValue(f"d_influence must be > 0 [m], got {d_influence}")
-        if not (np.isfinite(broad_margin) and broad_margin >= 0):
-            raise InvalidValue(f"broad_margin must be >= 0 [m], got {broad_margin}")
+        d_influence = _setting("d_influence", d_influence)
+        broad_margin = _setting("broad_margin", broad_margin)
         self.robot = robot
-        self._d_influence = float(d_influence)
-        self._broad_margin = float(broad_margin)
         gm = robot.collision_model
         names = [g.name for g in gm.geometryObjects]
         for e in exclude:
@@ -295,7 +305,7 @@ class CollisionChecker:
         self._cand = np.zeros((n_pairs, 2), dtype=np.int64)
         self._poses = np.zeros((n_pairs, 12))
         self._q_broad_buf = np.zeros(robot.nq)
-        self._pack(robot)
+        self._pack(robot, d_influence, broad_margin)
         self._pose_R = self._poses[:, :9].reshape(n_pairs, 3, 3)  # views
         self._pose_p = self._poses[:, 9:]
         self._tf = coal.Transform3s()
@@ -316,13 +326,13 @@ class CollisionChecker:
     )  # fmt: skip
     _INT_BLOCKS = ("_geom_joint", "_box_idx", "_rnd_idx", "_vstart", "_box_of", "_cand")
 
-    def _pack(self, robot: Robot) -> None:
+    def _pack(self, robot: Robot, d_influence: float, broad_margin: float) -> None:
         """Every array the kernels read becomes a view of one float and one int block
         (`kernel.pack_collision`), so that a kernel takes the checker as two arguments
         (`_packed`: Fc, Ic, and the near mask); d_influence and broad_margin are kept in
         Fc (see their properties)."""
         floats = [getattr(self, a) for a in self._FLOAT_BLOCKS]
-        floats.append(np.array([self._d_influence, self._broad_margin]))
+        floats.append(np.array([d_influence, broad_margin]))
         ints = [getattr(self, a) for a in self._INT_BLOCKS]
         dims = (
             len(self.geoms), len(self.obstacles), self._box_idx.size, self._rnd_idx.size,
@@ -336,33 +346,29 @@ class CollisionChecker:
         self._scalars = fviews[-1]
         self._packed = (Fc, Ic, self._near)
 
+    def _set_scalar(self, k: int, value: float) -> None:
+        """Setting k of the float block (0: d_influence, 1: broad_margin), where the
+        kernels read it; the stored broad phase, kept for the old value, is dropped."""
+        self._scalars[k] = value
+        self._q_broad = None
+
     @property
     def d_influence(self) -> float:
         """[m] pairs farther than this are not reported."""
-        return self._d_influence
+        return float(self._scalars[0])
 
     @d_influence.setter
     def d_influence(self, value: float) -> None:
-        if not (np.isfinite(value) and value > 0):
-            raise InvalidValue(f"d_influence must be > 0 [m], got {value}")
-        self._d_influence = float(value)
-        if hasattr(self, "_scalars"):  # the kernels read it there; the stored broad
-            self._scalars[0] = self._d_influence  # phase was kept for the old value
-            self._q_broad = None
+        self._set_scalar(0, _setting("d_influence", value))
 
     @property
     def broad_margin(self) -> float:
         """[m] the broad phase keeps pairs within d_influence + broad_margin."""
-        return self._broad_margin
+        return float(self._scalars[1])
 
     @broad_margin.setter
     def broad_margin(self, value: float) -> None:
-        if not (np.isfinite(value) and value >= 0):
-            raise InvalidValue(f"broad_margin must be >= 0 [m], got {value}")
-        self._broad_margin = float(value)
-        if hasattr(self, "_scalars"):  # the kernels read it there; the stored broad
-            self._scalars[1] = self._broad_margin  # phase was kept for the old value
-            self._q_broad = None
+        self._set_scalar(1, _setting("broad_margin", value))
 
     @property
     def pairs(self) -> list[str]:
