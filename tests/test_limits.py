@@ -234,8 +234,12 @@ def test_bad_limit_settings_raise():
         JointPositionLimit(kin.robot, dt=1e-3, margin=5.0)
     with pytest.raises(InvalidValue, match="lambda_min < lambda_max"):
         InsertionLimit(0.9, 0.3, 7, 1e-3)
-    with pytest.raises(InvalidValue, match="d_influence"):
-        CollisionChecker(kin.robot, [], d_influence=-1.0)
+    for bad in (-1.0, 0.0, float("nan"), float("inf"), "0.05", None):
+        with pytest.raises(InvalidValue, match="d_influence"):
+            CollisionChecker(kin.robot, [], d_influence=bad)  # type: ignore[arg-type]
+    for bad in (-0.01, float("nan"), "x"):
+        with pytest.raises(InvalidValue, match="broad_margin"):
+            CollisionChecker(kin.robot, [], broad_margin=bad)  # type: ignore[arg-type]
     with pytest.raises(InvalidValue, match="exclude"):
         CollisionChecker(kin.robot, [], exclude=["nope"])
 

@@ -162,6 +162,8 @@ def _levers(robot: Robot, geoms: Sequence[_Geom]) -> Vec:
 def _setting(name: str, value: object) -> float:
     """A `CollisionChecker` setting [m] as a float: d_influence > 0, broad_margin >= 0;
     anything else is an InvalidValue naming it."""
+    if isinstance(value, (str, bytes)):  # float() would parse "0.05"
+        raise InvalidValue(f"{name} must be a number [m], got {value!r}")
     try:
         out = float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError):
