@@ -72,9 +72,16 @@ PREC3 = EPS ** (1.0 / 4.0)  # precision<3>()
 F_FAILED = 1
 
 
+@njit
 def kin_size(nv: int) -> int:
     """Length of the kinematics buffer of a robot with nv (1-DoF) joints."""
     return J_START + 9 * nv + 15 * (nv + 1)
+
+
+@njit
+def _fast_kb(F, I, nv):
+    """The kinematics buffer of the packed blocks (`pack_fast`): F's view of `kin_size`."""
+    return F[I[I_KB] : I[I_KB] + kin_size(nv)]
 
 
 def pack_robot(model, frame_base: int, frame_camera: int) -> tuple[Vec, Vec]:
@@ -990,7 +997,7 @@ def admit_tick(q, lam, n_ticks, F, I, JT, FR, use_coll, Fc, Ic):
     phase (`broad_motion`: A_NEAR). On A_OK, F's kinematics buffer holds `fk` at q and
     F[I_Q] a copy of q. Returns (code, the RCM error or 0)."""
     nv = JT.shape[0]
-    kb = F[I[I_KB] : I[I_KB] + J_START + 9 * nv + 15 * (nv + 1)]  # `kin_size`
+    kb = _fast_kb(F, I, nv)
     if not math.isfinite(lam) or not fk(q, JT, FR, kb):
         return A_NONFINITE, 0.0
     oq = I[I_Q]
@@ -1042,7 +1049,7 @@ def pinv_fast(
     oxi, ores, osc = I[I_XI], I[I_RES], I[I_SC]
     oq, olev = I[I_Q], I[I_LEV]
     return pinv_tick(
-        prog, F[I[I_KB] : I[I_KB] + J_START + 9 * nv + 15 * n], JT, F[oq : oq + I[I_NQ]], lam, P,
+        prog, _fast_kb(F, I, nv), JT, F[oq : oq + I[I_NQ]], lam, P,
         R_ref, q_ref, v_ff, omega_ff, J, F[I[I_V] : I[I_V] + R], I[olev : olev + 5],
         F[ob : ob + mj], F[osg : osg + mj], I[I[I_QROWS] : I[I_QROWS] + mj], F[F_KJ],
         F[ovm : ovm + n], F[F_LMIN], F[F_LMAX], F[F_KI], G, h,
@@ -1086,7 +1093,7 @@ def pinv_near_fast(
     candidates for Coal, active rows, flags, orientation error); with candidates, only
     `collision_candidates`' writes happened."""
     nv = JT.shape[0]
-    kb = F[I[I_KB] : I[I_KB] + J_START + 9 * nv + 15 * (nv + 1)]
+    kb = _fast_kb(F, I, nv)
     n = collision_candidates(kb, JT, q, max_candidates, True, Fc, Ic, near)
     if n > 0:
         return n, 0, 0, 0.0
@@ -1115,7 +1122,7 @@ def build_fast(
     ob, osg, ovm = I[I_BOUND], I[I_SIGN], I[I_VMAX]
     oq, olev = I[I_Q], I[I_LEV]
     return build_tick(
-        prog, F[I[I_KB] : I[I_KB] + J_START + 9 * nv + 15 * n], JT, F[oq : oq + I[I_NQ]], lam, P,
+        prog, _fast_kb(F, I, nv), JT, F[oq : oq + I[I_NQ]], lam, P,
         R_ref, q_ref, v_ff, omega_ff, J, F[I[I_V] : I[I_V] + I[I_ROWS]], I[olev : olev + 5],
         F[ob : ob + mj], F[osg : osg + mj], I[I[I_QROWS] : I[I_QROWS] + mj], F[F_KJ],
         F[ovm : ovm + n], F[F_LMIN], F[F_LMAX], F[F_KI], h,

@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import coal
 import numpy as np
@@ -320,30 +320,42 @@ class CollisionChecker:
         self._request = coal.DistanceRequest()
         self._result = coal.DistanceResult()
 
-    # the kernel's arrays, in `kernel.pack_collision`'s block order
-    _FLOAT_BLOCKS = (
-        "_center_joint", "_geom_radii", "_box_R", "_box_p", "_box_half", "_rnd_R", "_rnd_p",
-        "_rnd_r", "_verts", "_placement", "_obs_Rs", "_obs_ps", "_obs_sup", "_axis", "_levers",
-        "_skip_margin", "_near_margin", "_dq", "_motion", "_poses", "_q_broad_buf",
-    )  # fmt: skip
-    _INT_BLOCKS = ("_geom_joint", "_box_idx", "_rnd_idx", "_vstart", "_box_of", "_cand")
+    # the attribute behind each of the kernel's blocks (`kernel.pack_collision`; the
+    # float block CF_SCALARS holds d_influence and broad_margin)
+    _FLOAT_BLOCKS: ClassVar[dict[int, str]] = {
+        kernel.CF_CENTER: "_center_joint", kernel.CF_RADII: "_geom_radii",
+        kernel.CF_BOX_R: "_box_R", kernel.CF_BOX_P: "_box_p", kernel.CF_BOX_HALF: "_box_half",
+        kernel.CF_RND_R: "_rnd_R", kernel.CF_RND_P: "_rnd_p", kernel.CF_RND_RAD: "_rnd_r",
+        kernel.CF_VERTS: "_verts", kernel.CF_PLACEMENT: "_placement", kernel.CF_OBS_R: "_obs_Rs",
+        kernel.CF_OBS_P: "_obs_ps", kernel.CF_OBS_SUP: "_obs_sup", kernel.CF_AXIS: "_axis",
+        kernel.CF_LEVERS: "_levers", kernel.CF_SKIP: "_skip_margin",
+        kernel.CF_NEARM: "_near_margin", kernel.CF_DQ: "_dq", kernel.CF_MOTION: "_motion",
+        kernel.CF_POSES: "_poses", kernel.CF_QBROAD: "_q_broad_buf",
+    }  # fmt: skip
+    _INT_BLOCKS: ClassVar[dict[int, str]] = {
+        kernel.CI_GEOM_JOINT: "_geom_joint", kernel.CI_BOX_IDX: "_box_idx",
+        kernel.CI_RND_IDX: "_rnd_idx", kernel.CI_VSTART: "_vstart", kernel.CI_BOX_OF: "_box_of",
+        kernel.CI_CAND: "_cand",
+    }  # fmt: skip
 
     def _pack(self, robot: Robot, d_influence: float, broad_margin: float) -> None:
         """Every array the kernels read becomes a view of one float and one int block
         (`kernel.pack_collision`), so that a kernel takes the checker as two arguments
         (`_packed`: Fc, Ic, and the near mask); d_influence and broad_margin are kept in
         Fc (see their properties)."""
-        floats = [getattr(self, a) for a in self._FLOAT_BLOCKS]
+        fnames = [self._FLOAT_BLOCKS[k] for k in range(kernel.CF_SCALARS)]  # in block order
+        inames = [self._INT_BLOCKS[k] for k in range(kernel.N_CI)]
+        floats = [getattr(self, a) for a in fnames]
         floats.append(np.array([d_influence, broad_margin]))
-        ints = [getattr(self, a) for a in self._INT_BLOCKS]
+        ints = [getattr(self, a) for a in inames]
         dims = (
             len(self.geoms), len(self.obstacles), self._box_idx.size, self._rnd_idx.size,
             self._verts.shape[0], robot.nv, robot.nq,
         )  # fmt: skip
         Fc, Ic, fviews, iviews = kernel.pack_collision(dims, floats, ints)
-        for a, v in zip(self._FLOAT_BLOCKS, fviews[:-1], strict=True):
+        for a, v in zip(fnames, fviews[:-1], strict=True):
             setattr(self, a, v)
-        for a, v in zip(self._INT_BLOCKS, iviews, strict=True):
+        for a, v in zip(inames, iviews, strict=True):
             setattr(self, a, v)
         self._scalars = fviews[-1]
         self._packed = (Fc, Ic, self._near)
