@@ -252,6 +252,16 @@ def _extra_task(entry: object) -> ExtraTask:
     return ExtraTask(task, int(level), modes)
 
 
+def _check_config(cfg: ControllerConfig) -> None:
+    """The settings the components cannot check alone, as `InvalidValue` naming the field
+    (the components validate their own settings' ranges)."""
+    if not cfg.joint_margin >= 0:  # a negative margin moves the bounds past the URDF's
+        raise InvalidValue(
+            f"ControllerConfig.joint_margin must be >= 0 [rad] (kept inside the URDF "
+            f"position limits), got {cfg.joint_margin!r}"
+        )
+
+
 def check_gains(dt: float, gains: Sequence[tuple[str, float]]) -> None:
     """Reject a dt at which a first-order task gain K [1/s] would remove more than its
     whole error in one tick: K dt > 1 overshoots (the discrete error e_{k+1} = (1 - K dt) e_k
@@ -336,6 +346,7 @@ class LaparoscopeController:
         if not isinstance(self.config, ControllerConfig):
             raise InvalidValue(f"config must be a ControllerConfig, got {type(config).__name__}")
         cfg = self.config
+        _check_config(cfg)
         rcm_gain = _validate.in_range(
             "ControllerConfig.rcm_gain_per_tick", cfg.rcm_gain_per_tick, 0.0, 1.0
         )

@@ -29,6 +29,11 @@ class JointPositionLimit(Limit):
         self.dt = _validate.in_range("dt", dt, 0.0, 1.0)
         self.gain = _validate.in_range("joint position gain", gain, 0.0, 1.0)
         self.margin = _validate.scalar("joint_margin", margin)
+        if self.margin < 0:  # a negative margin would move the bounds outward, past the URDF's
+            raise InvalidValue(
+                f"joint_margin must be >= 0 [rad] (kept inside the URDF position limits), "
+                f"got {self.margin}"
+            )
         finite = np.flatnonzero(~robot.continuous)
         span = robot.upper[finite] - robot.lower[finite]
         if np.any(2 * self.margin >= span):

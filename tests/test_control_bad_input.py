@@ -1,0 +1,78 @@
+"""Bad input to the controller: typed errors for arguments and user code of the wrong
+type or shape, latched stops naming the source for non-finite data at run time, and
+nothing non-finite (or silently zero) leaving the control path (docs/embedding.md,
+"Safety monitor: inputs that raise and inputs that stop").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rcmctl import ControllerConfig, LaparoscopeController, Problem, Target
+from rcmctl.control import ControlState, Limit, LimitKind, LimitRows, Task
+from rcmctl.errors import InvalidShape, InvalidValue
+
+N = 8  # panda: nv + 1
+
+
+@pytest.fixture(scope="module")
+def panda():
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    q0 = problem.q0_configuration(kin.robot)
+    lam0 = kin.lambda_at(q0, problem.p_trocar).lam
+    return problem, kin, q0, lam0
+
+
+def _make(panda, hierarchy="hqp", **kw):
+    problem, kin, _, _ = panda
+    return LaparoscopeController.from_problem(problem, hierarchy=hierarchy, kinematics=kin, **kw)
+
+
+def _explicit(panda, config, hierarchy="hqp", **kw):
+    """A controller built with `config` as given (from_problem overrides d_safe and
+    joint_margin with the problem's)."""
+    problem, kin, _, _ = panda
+    return LaparoscopeController(
+        kin,
+        problem.p_trocar,
+        hierarchy=hierarchy,
+        intrinsics=problem.intrinsics(),
+        config=config,
+        obstacles=problem.obstacles,
+        lambda_range=(problem.lambda_min, problem.lambda_max),
+        **kw,
+    )
+
+
+def _run(ctrl, q, lam, ticks):
+    cmds = []
+    for _ in range(ticks):
+        cmd = ctrl.step(q, lam)
+        cmds.append(cmd)
+        q, lam = cmd.q_next, cmd.lam_next
+    return q, lam, cmds
+
+
+def _finite(cmd) -> bool:
+    return bool(
+        np.all(np.isfinite(cmd.q_next))
+        and np.all(np.isfinite(cmd.qdot))
+        and np.isfinite(cmd.lam_next)
+        and np.isfinite(cmd.lam_dot)
+    )
+
+
+# -- construction -------------------------------------------------------------------------
+@pytest.mark.parametrize("margin", [-1.0, -1e-9])
+def test_a_negative_joint_margin_is_rejected(panda, margin):
+    """A negative margin would move the joint position limits outward, past the URDF's
+    (hqp then commands joint 7 to 3.70 rad, upper limit 2.90)."""
+    with pytest.raises(InvalidValue, match=r"joint_margin.*>= 0"):
+        _explicit(panda, ControllerConfig(joint_margin=margin))
+    _explicit(panda, ControllerConfig(joint_margin=0.0))  # the bound itself is fine
+    from rcmctl.control.limits import JointPositionLimit
+
+    with pytest.raises(InvalidValue, match=r"joint_margin must be >= 0"):
+        JointPositionLimit(panda[1].robot, 1e-3, margin)
