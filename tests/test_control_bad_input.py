@@ -76,3 +76,19 @@ def test_a_negative_joint_margin_is_rejected(panda, margin):
 
     with pytest.raises(InvalidValue, match=r"joint_margin must be >= 0"):
         JointPositionLimit(panda[1].robot, 1e-3, margin)
+
+
+@pytest.mark.parametrize("d_safe", [0.3, 0.05])
+def test_a_d_safe_at_or_beyond_d_influence_is_rejected(panda, d_safe):
+    """Pairs farther than d_influence are no rows: with d_safe >= d_influence the collision
+    distance would never be enforced (the arm went to 0.091 m < d_safe = 0.3 m with no
+    active row)."""
+    with pytest.raises(InvalidValue, match=r"d_safe.*d_influence"):
+        _explicit(panda, ControllerConfig(d_safe=d_safe))
+    ctrl = _explicit(panda, ControllerConfig(d_safe=d_safe, d_influence=d_safe + 0.03))
+    assert ctrl.collision.d_safe == d_safe
+    from rcmctl.control.limits import CollisionChecker, CollisionLimit
+
+    checker = CollisionChecker(panda[1].robot, panda[0].obstacles, d_influence=0.05)
+    with pytest.raises(InvalidValue, match=r"d_safe.*d_influence"):
+        CollisionLimit(checker, d_safe, 1e-3)

@@ -382,6 +382,13 @@ class LaparoscopeController:
         ]
         self.collision: CollisionLimit | None = None
         if self.obstacles:
+            if not cfg.d_safe < cfg.d_influence:  # pairs beyond d_influence are no rows
+                raise InvalidValue(
+                    f"ControllerConfig.d_safe = {cfg.d_safe!r} m must be < "
+                    f"ControllerConfig.d_influence = {cfg.d_influence!r} m: collision pairs "
+                    f"farther than d_influence are not rows, so the distance d_safe would "
+                    f"never be enforced (raise d_influence above d_safe)"
+                )
             checker = CollisionChecker(robot, self.obstacles, cfg.d_influence)
             self.collision = CollisionLimit(
                 checker, cfg.d_safe, self.dt, cfg.collision_gain, cfg.max_collision_pairs

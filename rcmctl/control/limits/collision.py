@@ -553,6 +553,12 @@ class CollisionLimit(Limit):
     ):
         self.checker = checker
         self.d_safe = _validate.in_range("d_safe", d_safe, 0.0, np.inf)
+        if not self.d_safe < checker.d_influence:  # pairs beyond d_influence are no rows
+            raise InvalidValue(
+                f"d_safe = {self.d_safe:g} m must be < the checker's d_influence = "
+                f"{checker.d_influence:g} m: pairs farther than d_influence are not rows, so "
+                f"the distance d_safe would never be enforced"
+            )
         self.dt = _validate.in_range("dt", dt, 0.0, 1.0)
         self.gain = _validate.in_range("collision gain", gain, 0.0, 1.0)
         if int(max_pairs) != max_pairs or max_pairs < 1:
