@@ -92,3 +92,90 @@ def test_a_d_safe_at_or_beyond_d_influence_is_rejected(panda, d_safe):
     checker = CollisionChecker(panda[1].robot, panda[0].obstacles, d_influence=0.05)
     with pytest.raises(InvalidValue, match=r"d_safe.*d_influence"):
         CollisionLimit(checker, d_safe, 1e-3)
+
+
+class _Ok(Task):
+    name = "ok_task"
+
+    def error(self, state):
+        return np.zeros(1)
+
+    def jacobian(self, state):
+        return np.eye(1, N, 0)
+
+
+class _OkLimit(Limit):
+    name = "ok_limit"
+    kind = LimitKind.VELOCITY
+
+    def rows(self, state):
+        return LimitRows(np.eye(1, N, 0), np.ones(1), ("ok_limit:0",))
+
+
+def test_none_extras_mean_none(panda):
+    """extra_tasks=None / extra_limits=None are the defaults' "none" (they raised
+    TypeError 'not iterable')."""
+    default = _make(panda)
+    ctrl = _make(panda, extra_tasks=None, extra_limits=None)
+    assert ctrl.extra_tasks == () and len(ctrl.limits) == len(default.limits)
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"extra_tasks": 5}, "extra_tasks"),
+        ({"extra_limits": 5}, "extra_limits"),
+        ({"extra_limits": _OkLimit()}, "extra_limits"),  # one limit, not a sequence of them
+        ({"config": {"d_safe": 0.02}}, "config must be a ControllerConfig"),
+        ({"extra_tasks": [(_Ok(1.0), 0, None)]}, r"ok_task.*modes"),
+        ({"extra_tasks": [(_Ok(1.0), 0, 5)]}, r"ok_task.*modes"),
+        ({"extra_tasks": [(_Ok(1.0), 0, ("hold", 5))]}, r"ok_task.*modes"),
+    ],
+)
+def test_malformed_extras_are_invalid_values_naming_the_argument(panda, kw, match):
+    with pytest.raises(InvalidValue, match=match):
+        _make(panda, **kw)
+
+
+def test_a_task_that_skips_super_init_is_named(panda):
+    class NoSuper(_Ok):
+        name = "no_super"
+
+        def __init__(self):  # no super().__init__(gain): no gain, weight, feedforward
+            pass
+
+    with pytest.raises(InvalidValue, match=r"no_super.*super\(\).__init__"):
+        _make(panda, extra_tasks=[(NoSuper(), 0)])
+    bad_gain = _Ok(1.0)
+    bad_gain.gain = "5"  # set after the constructor validated it
+    with pytest.raises(InvalidValue, match=r"ok_task.*gain"):
+        _make(panda, extra_tasks=[(bad_gain, 0)])
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("k_orientation", "5"),  # TypeError: can't multiply sequence by non-int
+        ("velocity_scale", "0.5"),  # float() would parse it
+        ("d_safe", "0.02"),
+        ("k_posture", None),
+        ("max_angular_speed", True),
+        ("smoothing", "False"),  # a truthy string: smoothing would silently stay on
+        ("track_posture", None),
+        ("max_collision_pairs", 2.5),
+        ("max_collision_pairs", True),
+        ("pinv_limit_mode", None),
+        ("k_d", float("nan")),
+    ],
+)
+def test_config_fields_of_the_wrong_type_are_invalid_values_naming_the_field(
+    panda, field, value
+):
+    with pytest.raises(InvalidValue, match=rf"ControllerConfig\.{field}"):
+        _explicit(panda, ControllerConfig(**{field: value}))
+
+
+@pytest.mark.parametrize("dt", ["0.001", b"0.001"])
+def test_a_dt_that_is_no_number_is_rejected(panda, dt):
+    with pytest.raises(InvalidValue, match="dt"):
+        _make(panda, dt=dt)

@@ -28,8 +28,8 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, fields, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -224,6 +224,32 @@ class ExtraTask:
     modes: tuple[str, ...] = MODES
 
 
+def _extras(name: str, value: object, what: str) -> tuple:
+    """The entries of `extra_tasks` / `extra_limits` (None: none), or `InvalidValue`."""
+    if value is None:
+        return ()
+    if isinstance(value, (str, bytes, Limit, Task)) or not isinstance(value, Iterable):
+        raise InvalidValue(f"{name} must be a sequence of {what} (or None), got {value!r}")
+    return tuple(value)
+
+
+def _task_settings(task: Task) -> None:
+    """The attributes `Task.__init__` sets, present and valid (a subclass may skip
+    super().__init__, or assign them later), or `InvalidValue` naming the task."""
+    label = f"extra task {task.name!r} ({type(task).__name__})"
+    missing = [a for a in ("gain", "max_speed", "weight", "feedforward") if not hasattr(task, a)]
+    if missing:
+        raise InvalidValue(
+            f"{label} has no {', '.join(missing)}: its __init__ must call "
+            f"super().__init__(gain, max_speed=None, weight=1.0)"
+        )
+    for attr, value in (("gain", task.gain), ("weight", task.weight), ("max_speed", task.max_speed)):
+        if attr == "max_speed" and value is None:
+            continue
+        if not (_is_real(value) and math.isfinite(value) and value > 0):
+            raise InvalidValue(f"{label}: {attr} must be a number > 0, got {value!r}")
+
+
 def _extra_task(entry: object) -> ExtraTask:
     """An `ExtraTask` from `(task, level)` or `(task, level, modes)`, validated."""
     if isinstance(entry, ExtraTask):
@@ -241,10 +267,16 @@ def _extra_task(entry: object) -> ExtraTask:
         )
     if isinstance(level, bool) or not isinstance(level, (int, np.integer)) or level < 0:
         raise InvalidValue(f"extra task {task.name!r}: level must be an int >= 0, got {level!r}")
+    _task_settings(task)
     if isinstance(modes, str):
         modes = (modes,)
+    if not isinstance(modes, Iterable):
+        raise InvalidValue(
+            f"extra task {task.name!r}: modes must be a mode name or a sequence of them "
+            f"(some of {list(MODES)}), got {modes!r}"
+        )
     modes = tuple(modes)
-    bad = [m for m in modes if m not in MODES]
+    bad = [m for m in modes if not isinstance(m, str) or m not in MODES]
     if bad or not modes:
         raise InvalidValue(
             f"extra task {task.name!r}: modes {list(modes)} must be some of {list(MODES)}"
@@ -252,9 +284,34 @@ def _extra_task(entry: object) -> ExtraTask:
     return ExtraTask(task, int(level), modes)
 
 
+def _is_real(value: object) -> bool:
+    """A real number (int or float, numpy's included), not a bool, str or complex."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
+        value, (bool, np.bool_)
+    )
+
+
 def _check_config(cfg: ControllerConfig) -> None:
-    """The settings the components cannot check alone, as `InvalidValue` naming the field
-    (the components validate their own settings' ranges)."""
+    """Every field of the type of its default (a finite real number, an integer, a bool,
+    a str: float() would parse "5", and a str gain multiplied as a sequence) and the
+    settings the components cannot check alone, as `InvalidValue` naming the field (the
+    components validate their own settings' ranges)."""
+    for f in fields(cfg):
+        value, default = getattr(cfg, f.name), f.default
+        name = f"ControllerConfig.{f.name}"
+        if isinstance(default, bool):
+            if not isinstance(value, (bool, np.bool_)):
+                raise InvalidValue(f"{name} must be a bool, got {value!r}")
+        elif isinstance(default, int):
+            if not _is_real(value) or not isinstance(value, (int, np.integer)):
+                raise InvalidValue(f"{name} must be an integer, got {value!r}")
+        elif isinstance(default, float):
+            if not _is_real(value):
+                raise InvalidValue(f"{name} must be a number, got {value!r}")
+            if not math.isfinite(value):
+                raise InvalidValue(f"{name} must be finite, got {value!r}")
+        elif isinstance(default, str) and not isinstance(value, str):
+            raise InvalidValue(f"{name} must be a str, got {value!r}")
     if not cfg.joint_margin >= 0:  # a negative margin moves the bounds past the URDF's
         raise InvalidValue(
             f"ControllerConfig.joint_margin must be >= 0 [rad] (kept inside the URDF "
@@ -341,6 +398,8 @@ class LaparoscopeController:
         self.kinematics = kinematics
         self.robot = kinematics.robot
         self.p_trocar = _validate.vector("p_trocar", p_trocar, 3)
+        if not _is_real(dt) and not (isinstance(dt, np.ndarray) and dt.dtype.kind in "fiu"):
+            raise InvalidValue(f"dt [s] must be a number, got {dt!r}")  # float() parses "1e-3"
         self.dt = _validate.positive("dt [s]", dt)
         self.config = config if config is not None else ControllerConfig()
         if not isinstance(self.config, ControllerConfig):
@@ -394,11 +453,14 @@ class LaparoscopeController:
                 checker, cfg.d_safe, self.dt, cfg.collision_gain, cfg.max_collision_pairs
             )
             limits.append(self.collision)
-        limits.extend(extra_limits)
+        limits.extend(_extras("extra_limits", extra_limits, "Limit objects"))
         self._limit_set = LimitSet(limits)  # validates every limit's kind
         # immutable: a limit appended later could not join the stacked rows
         self.limits: tuple[Limit, ...] = self._limit_set.limits
-        self.extra_tasks: tuple[ExtraTask, ...] = tuple(_extra_task(e) for e in extra_tasks)
+        self.extra_tasks: tuple[ExtraTask, ...] = tuple(
+            _extra_task(e)
+            for e in _extras("extra_tasks", extra_tasks, "(task, level[, modes]) entries")
+        )
         check_gains(
             self.dt,
             [
@@ -487,6 +549,8 @@ class LaparoscopeController:
         """Controller for a `Problem`: its trocar, obstacles, insertion range, camera and
         limits; `extra_tasks` and `extra_limits` as in the constructor."""
         cfg = config if config is not None else ControllerConfig()
+        if not isinstance(cfg, ControllerConfig):  # (`replace` would raise a TypeError)
+            raise InvalidValue(f"config must be a ControllerConfig, got {type(config).__name__}")
         cfg = replace(
             cfg, d_safe=problem.limits["d_safe"], joint_margin=problem.limits["joint_margin"]
         )
