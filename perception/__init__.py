@@ -4,7 +4,8 @@ The public API, importable from `perception` (each name is imported from its mod
 first use, so `import perception` alone loads neither torch nor OpenCV):
 
 - tracking: `SurgLATTracker`, `AttentionOutput`, `SurgLAT`, `ClassicalTracker` (zero
-  weights: instrument tips by colour);
+  weights: instrument tips by colour), `TipRefinedTracker` (SurgLAT's centre placed on the
+  tip its heatmap ranks highest);
 - picture area: `PictureArea`, `PictureSource`, `detect_picture` (the endoscope picture
   inside black borders or a circular mask);
 - checkpoints: `load_model`, `save_model`, `read_checkpoint`, `Checkpoint`,
@@ -50,6 +51,7 @@ _EXPORTS = {
     "perception.errors": ("PerceptionError",),
     "perception.model": ("SurgLAT",),
     "perception.picture": ("PictureArea", "PictureSource", "detect_picture"),
+    "perception.refine": ("TipRefinedTracker",),
     "perception.tracker": ("AttentionOutput", "SurgLATTracker"),
 }
 _MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
@@ -76,6 +78,7 @@ __all__ = [
     "SurgLATConfig",
     "SurgLATTracker",
     "Target",
+    "TipRefinedTracker",
     "TrainConfig",
     "build_encoder",
     "detect_picture",

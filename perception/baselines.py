@@ -177,6 +177,22 @@ def find_tips(image: np.ndarray, inside: np.ndarray) -> list[tuple[np.ndarray, n
     return tips
 
 
+def work_picture(
+    frame: np.ndarray, area: PictureArea, color_order: Literal["bgr", "rgb"] = "bgr"
+) -> tuple[np.ndarray, np.ndarray]:
+    """The picture of `frame` as `find_tips` analyses it: (image (h, w, 3) uint8 BGR,
+    inside (h, w) bool), the area's crop resized so that its longer side is at most
+    WORK_SIDE; a work pixel (x, y) is frame pixel (x0 + x * W / w, y0 + y * H / h)."""
+    crop = area.crop(frame)
+    if color_order == "rgb":
+        crop = cv2.cvtColor(crop, cv2.COLOR_RGB2BGR)
+    scale = min(1.0, WORK_SIDE / max(area.width, area.height))
+    ww, wh = max(1, round(area.width * scale)), max(1, round(area.height * scale))
+    small = cv2.resize(crop, (ww, wh), interpolation=cv2.INTER_AREA)
+    inside = cv2.resize(area.mask().astype(np.uint8), (ww, wh), interpolation=cv2.INTER_NEAREST)
+    return small, inside.astype(bool)
+
+
 class ClassicalTracker:
     """Zero-weights attention tracker: instrument tips by colour, no training.
 
@@ -214,15 +230,10 @@ class ClassicalTracker:
             self.state = ClassicalState()
         st = self.state
         st.picture = area
-        crop = area.crop(frame)
-        if self.color_order == "rgb":
-            crop = cv2.cvtColor(crop, cv2.COLOR_RGB2BGR)
-        scale = min(1.0, WORK_SIDE / max(area.width, area.height))
-        ww, wh = max(1, round(area.width * scale)), max(1, round(area.height * scale))
-        small = cv2.resize(crop, (ww, wh), interpolation=cv2.INTER_AREA)
-        inside = cv2.resize(area.mask().astype(np.uint8), (ww, wh), interpolation=cv2.INTER_NEAREST)
-        tips = find_tips(small, inside.astype(bool))
+        small, inside = work_picture(frame, area, self.color_order)
+        tips = find_tips(small, inside)
         offset = np.array([area.x0, area.y0], np.float64)
+        wh, ww = inside.shape
         sx, sy = area.width / ww, area.height / wh  # work px -> picture px
         found = self._attend(tips, float(np.hypot(ww, wh)))
         short = min(area.width, area.height)

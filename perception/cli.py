@@ -133,6 +133,12 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
         help="picture area the checkpoints and the classical baseline run on: the full frame, "
         "or auto-detected inside black borders (default: %(default)s)",
     )
+    p.add_argument(
+        "--tips",
+        action="store_true",
+        help="also run each checkpoint with its centre refined onto instrument tips "
+        "(perception.refine.TipRefinedTracker; rows 'NAME + tips')",
+    )
     p.add_argument("--max-videos", type=int, default=0)
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--json", default="", help="also write the results to this JSON file")
@@ -303,6 +309,7 @@ def _evaluate(args: argparse.Namespace) -> None:
         args.max_videos or None,
         args.threads or None,
         picture=args.picture,
+        tips=args.tips,
     )
     print(format_table(results, args.data, args.split))
     if args.json:

@@ -34,6 +34,7 @@ from perception.metrics import (
     temporal_instability,
     trajectory_smoothness,
 )
+from perception.refine import TipRefinedTracker
 from perception.tracker import SurgLATTracker
 
 BASELINES = ("center", "mil", "classical")
@@ -54,8 +55,13 @@ def _mean_train_size(root: str | Path) -> tuple[float, float]:
 
 
 class _ModelRunner:
-    def __init__(self, path: str, picture: object = "full"):
-        self.tracker = SurgLATTracker(load_model(path), color_order="bgr", picture=picture)
+    def __init__(self, path: str, picture: object = "full", tips: bool = False):
+        model = load_model(path)
+        self.tracker: SurgLATTracker | TipRefinedTracker
+        if tips:
+            self.tracker = TipRefinedTracker(model, color_order="bgr", picture=picture)
+        else:
+            self.tracker = SurgLATTracker(model, color_order="bgr", picture=picture)
 
     def reset(self, frame: np.ndarray, init_box_px: np.ndarray) -> None:
         del frame, init_box_px  # SurgLAT needs no initial box
@@ -137,8 +143,11 @@ def evaluate_split(
     max_videos: int | None = None,
     threads: int | None = None,
     picture: object = "full",
+    tips: bool = False,
 ) -> dict[str, Any]:
-    """Run every model checkpoint and baseline on the split; returns metrics per method."""
+    """Run every model checkpoint and baseline on the split; returns metrics per method.
+    With `tips`, each checkpoint runs a second time as a `TipRefinedTracker` ("NAME +
+    tips")."""
     unknown = [b for b in baselines if b not in BASELINES]
     if unknown:
         raise InvalidConfig("baselines", unknown, f"a subset of {BASELINES}")
@@ -167,6 +176,8 @@ def evaluate_split(
         methods["Classical (instrument tips)"] = ClassicalBaseline(picture)
     for name, path in models.items():
         methods[name] = _ModelRunner(path, picture)
+        if tips:
+            methods[f"{name} + tips"] = _ModelRunner(path, picture, tips=True)
     shape = videos[0][0][0].shape
     results: dict[str, Any] = {
         "_meta": {"split": split, "videos": len(videos), "resolution": f"{shape[1]}x{shape[0]}"}

@@ -145,7 +145,7 @@ def pillarboxed(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return _write(tmp_path_factory.mktemp("pb") / "pb.mp4", [_pillarbox(f, 68) for f in v.frames])
 
 
-@pytest.mark.parametrize("model", ["surglat", "classical"])
+@pytest.mark.parametrize("model", ["surglat", "surglat-tips", "classical"])
 def test_the_picture_inside_black_borders_is_found_and_results_stay_in_it(
     pillarboxed: Path, tmp_path: Path, model: str, capsys
 ) -> None:

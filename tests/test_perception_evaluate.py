@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -95,6 +97,18 @@ def test_center_box_baseline():
     box, score = CenterBoxBaseline(0.5, 0.25).step(np.zeros((40, 100, 3), np.uint8))
     np.testing.assert_allclose(box, [25, 15, 75, 25])
     assert score == 1.0
+
+
+def test_tips_rows_run_each_checkpoint_refined_onto_tips(setup, tmp_path):
+    """`evaluate --tips`: a "NAME + tips" row per checkpoint, from a TipRefinedTracker (its
+    centres differ from the model's only where a tip was taken)."""
+    root, ckpt = setup
+    res = evaluate_split(root, "val", {"tiny": str(ckpt)}, [], threads=1, tips=True)
+    assert [k for k in res if k != "_meta"] == ["tiny", "tiny + tips"]
+    assert res["tiny + tips"]["frames"] == res["tiny"]["frames"]
+    assert main(["evaluate", "--data", str(root), "--checkpoint", f"mine={ckpt}", "--baselines",
+                 "", "--tips", "--json", str(tmp_path / "r.json")]) == 0  # fmt: skip
+    assert "mine + tips" in json.loads((tmp_path / "r.json").read_text())
 
 
 def test_unknown_baseline(setup):

@@ -1,8 +1,9 @@
 """`rcmctl perceive`: run the SurgLAT perception adapter on a video and write the targets.
 
 The video is read with OpenCV frame by frame, as a camera would deliver it; every frame
-goes through the streaming tracker (`--model surglat`, or the zero-weights `classical`
-one) and, with `--depth-weights`, the depth branch, and yields one target line: pixel
+goes through the streaming tracker (`--model surglat`; `surglat-tips`, its centre placed on
+the instrument tip its heatmap ranks highest; or the zero-weights `classical` one) and,
+with `--depth-weights`, the depth branch, and yields one target line: pixel
 (x, y), depth error D = d_op - d_set (or null without a depth model), validity, score,
 box, time stamp and the picture area the tracker ran on. x, y, D, valid and stamp are the
 fields `rcmctl.Target.from_perception` turns into a controller target, so the file can be
@@ -59,10 +60,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--video", required=True, type=Path, help="input video (any OpenCV format)")
     p.add_argument(
         "--model",
-        choices=("surglat", "classical"),
+        choices=("surglat", "surglat-tips", "classical"),
         default="surglat",
-        help="surglat: the SurgLAT tracker (--checkpoint); classical: zero-weights instrument "
-        "tips by colour, no training (default: %(default)s)",
+        help="surglat: the SurgLAT tracker (--checkpoint); surglat-tips: SurgLAT with its "
+        "centre placed on the instrument tip its heatmap ranks highest "
+        "(perception.refine); classical: zero-weights instrument tips by colour, no training "
+        "(default: %(default)s)",
     )
     p.add_argument(
         "--checkpoint",
@@ -203,6 +206,7 @@ def run(args: argparse.Namespace) -> int:
             MotionSetpoint,
         )
         from perception.errors import PerceptionError
+        from perception.refine import TipRefinedTracker
         from perception.runtime import keep_freed_memory
         from perception.tracker import SurgLATTracker
     except ImportError as exc:
@@ -231,6 +235,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         if args.model == "surglat":
             tracker = SurgLATTracker(model, color_order="bgr", picture=args.picture)
+        elif args.model == "surglat-tips":
+            tracker = TipRefinedTracker(model, color_order="bgr", picture=args.picture)
         pipeline = None
         if args.depth_weights is not None:
             pipeline = AttentionTargetPipeline(
