@@ -11,7 +11,7 @@ import pytest
 
 from rcmctl import ControllerConfig, LaparoscopeController, Problem, Target
 from rcmctl.control import ControlState, Limit, LimitKind, LimitRows, Task
-from rcmctl.errors import InvalidShape, InvalidValue
+from rcmctl.errors import InvalidShape, InvalidValue, NonFiniteInput
 
 N = 8  # panda: nv + 1
 
@@ -179,3 +179,101 @@ def test_config_fields_of_the_wrong_type_are_invalid_values_naming_the_field(
 def test_a_dt_that_is_no_number_is_rejected(panda, dt):
     with pytest.raises(InvalidValue, match="dt"):
         _make(panda, dt=dt)
+
+
+# -- user limits --------------------------------------------------------------------------
+class _Pull(Task):
+    """Asks joint 0 to move at 0.5 rad/s (a velocity cap on it must bind)."""
+
+    name = "pull"
+
+    def error(self, state):
+        return np.array([0.5])
+
+    def jacobian(self, state):
+        return np.eye(1, N, 0)
+
+
+class _Cap(Limit):
+    """|qdot_0| <= cap (velocity kind); `rows` returns what `make(self)` builds."""
+
+    name = "cap"
+    kind = LimitKind.VELOCITY
+
+    def __init__(self, make):
+        self.make = make
+        self.ticks = 0
+
+    def rows(self, state):
+        self.ticks += 1
+        return self.make(self)
+
+
+def _cap_rows(h=1e-3, G=None):
+    G = np.vstack([np.eye(1, N, 0), -np.eye(1, N, 0)]) if G is None else G
+    return LimitRows(G, np.array([h, h]), ("cap:up", "cap:lo"))
+
+
+NAN, INF = float("nan"), float("inf")
+BAD_LIMIT_VALUES = {
+    "nan h": lambda lim: _cap_rows(h=NAN),
+    "inf h": lambda lim: _cap_rows(h=INF),
+    "-inf h": lambda lim: _cap_rows(h=-INF),
+    "nan G": lambda lim: _cap_rows(G=np.full((2, N), NAN)),
+    "huge G": lambda lim: _cap_rows(G=np.full((2, N), 1e300)),  # its squares overflow
+    "nan h later": lambda lim: _cap_rows(h=NAN if lim.ticks > 5 else 1e-3),
+}
+
+
+@pytest.mark.parametrize("hierarchy", ["hqp", "pinv"])
+@pytest.mark.parametrize("case", list(BAD_LIMIT_VALUES))
+def test_a_non_finite_user_limit_is_a_latched_stop_naming_it(panda, hierarchy, case):
+    """A velocity cap whose h is NaN was silently dropped: the task drove qdot_0 = 0.5 with
+    every level 'solved', nothing active and no stop."""
+    _, _, q0, lam0 = panda
+    ctrl = _make(
+        panda, hierarchy, extra_tasks=[(_Pull(1.0), 1)],
+        extra_limits=[_Cap(BAD_LIMIT_VALUES[case])],
+    )  # fmt: skip
+    _, _, cmds = _run(ctrl, q0, lam0, 12)
+    stopped = [c.diagnostics.stopped for c in cmds]
+    assert any(stopped), case
+    first = stopped.index(True)
+    stops = cmds[first:]
+    assert all(stopped[first:])  # latched
+    assert "limit 'cap'" in stops[0].diagnostics.reason
+    assert all(_finite(c) for c in cmds)
+    assert all(np.all(c.qdot == 0.0) and c.lam_dot == 0.0 for c in stops)
+    assert max(abs(c.qdot[0]) for c in cmds) <= 1e-3 + 1e-9  # the cap held until the stop
+    ctrl.reset()  # the latch clears; the limit is still bad: stops again
+    assert ctrl.step(q0, lam0).diagnostics.stopped or case == "nan h later"
+
+
+BAD_LIMIT_TYPES = {
+    "G list": (lambda lim: LimitRows([[1.0] + [0.0] * 7] * 2, np.ones(2), ("a", "b")), "G"),
+    "h list": (lambda lim: LimitRows(np.eye(2, N), [1.0, 1.0], ("a", "b")), "h"),
+    "h str": (lambda lim: LimitRows(np.eye(2, N), np.array(["1", "1"]), ("a", "b")), "h"),
+    "G complex": (lambda lim: LimitRows(np.eye(2, N) + 0j, np.ones(2), ("a", "b")), "G"),
+    "rows None": (lambda lim: None, "LimitRows"),
+    "rows tuple": (lambda lim: (np.eye(2, N), np.ones(2), ("a", "b")), "LimitRows"),
+    "labels None": (lambda lim: LimitRows(np.eye(2, N), np.ones(2), None), "labels"),
+    "labels not str": (lambda lim: LimitRows(np.eye(2, N), np.ones(2), (1, 2)), "labels"),
+    "G 1d": (lambda lim: LimitRows(np.eye(2, N)[0], np.ones(1), ("a",)), "G"),
+    "G 7 columns": (lambda lim: LimitRows(np.eye(2, N - 1), np.ones(2), ("a", "b")), "G"),
+    "rows change": (
+        lambda lim: LimitRows(np.eye(1 + (lim.ticks > 3), N), np.ones(1 + (lim.ticks > 3)),
+                              ("a", "b")[: 1 + (lim.ticks > 3)]),
+        "h",
+    ),  # fmt: skip
+}
+
+
+@pytest.mark.parametrize("hierarchy", ["hqp", "pinv"])
+@pytest.mark.parametrize("case", list(BAD_LIMIT_TYPES))
+def test_malformed_user_limit_rows_are_typed_errors_naming_the_limit(panda, hierarchy, case):
+    _, _, q0, lam0 = panda
+    make, what = BAD_LIMIT_TYPES[case]
+    ctrl = _make(panda, hierarchy, extra_limits=[_Cap(make)])
+    with pytest.raises((InvalidShape, InvalidValue), match=rf"cap.*{what}") as info:
+        _run(ctrl, q0, lam0, 6)
+    assert not isinstance(info.value, NonFiniteInput)  # a programming error, not data

@@ -40,6 +40,7 @@ if TYPE_CHECKING:
 
 from rcmctl import _validate
 from rcmctl.control import _jit, kernel
+from rcmctl.control._checks import NonFiniteRows
 from rcmctl.control.alignment import AlignmentResult, RotationAligner
 from rcmctl.control.axial import AxialRegulator
 from rcmctl.control.command import Command, Diagnostics
@@ -453,8 +454,10 @@ class LaparoscopeController:
                 checker, cfg.d_safe, self.dt, cfg.collision_gain, cfg.max_collision_pairs
             )
             limits.append(self.collision)
+        n_builtin = len(limits)
         limits.extend(_extras("extra_limits", extra_limits, "Limit objects"))
-        self._limit_set = LimitSet(limits)  # validates every limit's kind
+        # validates every limit's kind; the extra limits' rows are checked every tick
+        self._limit_set = LimitSet(limits, user_from=n_builtin)
         # immutable: a limit appended later could not join the stacked rows
         self.limits: tuple[Limit, ...] = self._limit_set.limits
         self.extra_tasks: tuple[ExtraTask, ...] = tuple(
@@ -768,7 +771,10 @@ class LaparoscopeController:
             R_goal, axis_only = gen.R_des, refs.axis_only
         else:
             R_goal, axis_only = gen.R_hold, True
-        sol, xi, orient_err = self._solve(refs, state, q_next, R_goal, axis_only)
+        try:
+            sol, xi, orient_err = self._solve(refs, state, q_next, R_goal, axis_only)
+        except NonFiniteRows as exc:  # an extra task's or limit's data: rule 6, a stop
+            return self._stop(self.safety.fault(state, str(exc)), t0)
         if orient_err is None:
             if not math.isfinite(xi.sum()):  # (pinv_solve zeroes a non-finite result)
                 stop = self.safety.check_velocity(state, xi)

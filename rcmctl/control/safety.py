@@ -14,13 +14,16 @@ a *measurement* that cannot be trusted is a stop. Rules, checked in this order o
 3. while a stop is latched, every tick holds;
 4. an RCM error ||p_trocar - p_rcm(q, lambda)|| above `rcm_stop` latches a stop: the
    shaft has left the trocar further than the hierarchy may correct on its own;
-5. a non-finite velocity from the solver latches a stop.
+5. a non-finite velocity from the solver latches a stop;
+6. non-finite rows from an extra task or limit (a NaN or infinity, or entries whose
+   squares overflow: `rcmctl.control._checks.NonFiniteRows`) latch a stop whose reason
+   names the task or limit (`fault`); the solver never sees them.
 
 What a stop holds (zero velocity, `stop_command`): after a measurement fault (rules 1
 and 2) the last commanded configuration (q_next, lam_next of the last command; the last
 finite measurement if none was commanded yet), for the measurement may be wrong and must
 not become a set point, and it keeps holding it while latched; after a state fault (rules
-4 and 5) the measured state, which is trusted (the robot is not pulled anywhere).
+4 to 6) the measured state, which is trusted (the robot is not pulled anywhere).
 A latch is cleared by `reset()` (or `clear_latch()`, e.g. when a new mode is commanded).
 """
 
@@ -204,6 +207,12 @@ class SafetyMonitor:
             )
             return Stop(state.q, state.lam, self.latched, rcm_error)
         return state
+
+    def fault(self, state: ControlState, reason: str) -> Stop:
+        """Latch the `Stop` of rule 6 (an extra task or limit gave non-finite rows at the
+        admitted state: `reason` names it), holding the measured state."""
+        self.latched = reason
+        return Stop(state.q, state.lam, reason, self.rcm_error)
 
     def check_velocity(self, state: ControlState, xi_dot: Vec) -> Stop | None:
         """A `Stop` (rule 5) if xi_dot has a non-finite entry, else None."""

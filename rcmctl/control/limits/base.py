@@ -48,7 +48,7 @@ from enum import StrEnum
 import numpy as np
 from numpy.typing import NDArray
 
-from rcmctl.control import kernel
+from rcmctl.control import _checks, kernel
 from rcmctl.control.state import ControlState
 from rcmctl.errors import InvalidShape, InvalidValue
 
@@ -123,17 +123,36 @@ def check_limit(limit: object) -> LimitKind:
     return limit_kind(limit)
 
 
-def _checked(limit: object, part: LimitRows, n: int) -> LimitRows:
-    """`part` with its shapes checked against the tick (G (m, n), h (m,), m labels)."""
-    G, h = part.G, part.h
-    name = getattr(limit, "name", type(limit).__name__)
-    if G.ndim != 2 or G.shape[1] != n:
-        raise InvalidShape(f"{name} rows G", ("m", n), G.shape)
+def _checked(limit: object, part: object, n: int, rows: int | None = None) -> LimitRows:
+    """`part` checked against the tick: a `LimitRows` of numpy arrays of real numbers, G
+    (m, n), h (m,), m labels (str), m = `rows` when the row count is known; else
+    `InvalidValue` / `InvalidShape` naming the limit."""
+    label = f"limit {getattr(limit, 'name', type(limit).__name__)!r}: rows(state)"
+    if not isinstance(part, LimitRows):
+        raise InvalidValue(
+            f"{label} must return a LimitRows(G, h, labels), got {type(part).__name__}"
+        )
+    G = _checks.real_array(f"{label}.G", part.G, 2)
+    h = _checks.real_array(f"{label}.h", part.h, 1)
+    if G.shape[1] != n:
+        raise InvalidShape(f"{label}.G", ("m", n), G.shape)
     if h.shape != (G.shape[0],):
-        raise InvalidShape(f"{name} rows h", (G.shape[0],), h.shape)
-    if len(part.labels) != G.shape[0]:
-        raise InvalidShape(f"{name} row labels", (G.shape[0],), (len(part.labels),))
+        raise InvalidShape(f"{label}.h", (G.shape[0],), h.shape)
+    if rows is not None and h.shape != (rows,):  # a limit's row count is fixed
+        raise InvalidShape(f"{label}.h", (rows,), h.shape)
+    labels = part.labels
+    if not isinstance(labels, (tuple, list)) or not all(isinstance(x, str) for x in labels):
+        raise InvalidValue(f"{label}.labels must be a tuple of str, got {labels!r}")
+    if len(labels) != G.shape[0]:
+        raise InvalidShape(f"{label}.labels", (G.shape[0],), (len(labels),))
     return part
+
+
+def _finite(limit: object, part: LimitRows) -> None:
+    """`NonFiniteRows` naming the limit unless G's squares and h are finite."""
+    label = f"limit {getattr(limit, 'name', type(limit).__name__)!r}: rows(state)"
+    _checks.squares_finite(f"{label}.G", part.G)
+    _checks.finite(f"{label}.h", part.h)
 
 
 def stack_limits(limits: Sequence[Limit], state: ControlState) -> LimitRows:
@@ -143,6 +162,8 @@ def stack_limits(limits: Sequence[Limit], state: ControlState) -> LimitRows:
         return LimitRows(np.zeros((0, state.n)), np.zeros(0), ())
     kinds = [check_limit(lim) for lim in limits]
     parts = [_checked(lim, lim.rows(state), state.n) for lim in limits]
+    for lim, p in zip(limits, parts, strict=True):
+        _finite(lim, p)
     return LimitRows(
         np.vstack([p.G for p in parts]),
         np.concatenate([p.h for p in parts]),
@@ -161,10 +182,16 @@ class LimitSet:
     array, every tick otherwise. The per-row kinds are built once; the label tuple is
     rebuilt only when a limit's labels change (collision pairs). The returned arrays are
     overwritten by the next call.
+
+    The limits from index `user_from` on (the controller's extra limits; by default all)
+    are user code, checked at every call before anything is written: a malformed
+    `LimitRows` raises `InvalidValue` / `InvalidShape` naming the limit, non-finite rows
+    (or a G whose squares overflow) `NonFiniteRows` naming it (`rcmctl.control._checks`).
     """
 
-    def __init__(self, limits: Sequence[Limit]):
+    def __init__(self, limits: Sequence[Limit], user_from: int = 0):
         self.limits: tuple[Limit, ...] = tuple(limits)
+        self.user_from = int(user_from)
         self._kinds_of = tuple(check_limit(lim) for lim in self.limits)
         self._G = np.zeros((0, 0))
         self._h = np.zeros(0)
@@ -214,13 +241,19 @@ class LimitSet:
         first `skip` limits' parts as they are in the buffers: a caller that computes their
         h itself (the controller's kernel, for the constant-G built-in limits) writes it
         into `h_buffer` first."""
-        if skip and self._G.shape[1] == state.n and len(self._slices) == len(self.limits):
+        laid_out = self._G.shape[1] == state.n and len(self._slices) == len(self.limits)
+        if skip and laid_out:
             parts = [lim.rows(state) for lim in self.limits[skip:]]
         else:
             skip = 0
             parts = [lim.rows(state) for lim in self.limits]
-            if self._G.shape[1] != state.n or len(self._slices) != len(parts):
-                self._layout(parts, state.n)
+        # the user limits' rows, checked before anything is written
+        limits, n = self.limits, state.n
+        for i in range(max(skip, self.user_from), len(limits)):
+            p = _checked(limits[i], parts[i - skip], n, self._shapes[i][0] if laid_out else None)
+            _finite(limits[i], p)
+        if not laid_out:
+            self._layout(parts, n)
         changed = False
         last = self._last_parts
         for i, (p, sl) in enumerate(zip(parts, self._slices[skip:], strict=True), skip):

@@ -1,0 +1,83 @@
+"""Checks of what user code returns at a tick: the rows of extra tasks and limits.
+
+Two kinds of bad output, told apart as everywhere in rcmctl (docs/embedding.md, "Safety
+monitor"):
+
+- a *programming error* (an output of the wrong type, dtype or shape: a list, None, a
+  string array, a Jacobian with 7 columns): `InvalidValue` / `InvalidShape` naming the
+  task or limit and what was expected;
+- bad *data* (a NaN, an infinity, or entries so large that their squares overflow, which
+  the solvers form: J J^T, row norms): `NonFiniteRows`, a `NonFiniteInput` naming the task
+  or limit, which the controller's tick turns into a latched stop with that message as
+  its reason (never a silently dropped row or level, never a LinAlgError).
+
+Only the checked path (controllers with extra tasks or limits) runs these checks; the
+built-in tasks and limits are computed by the kernel from an admitted state.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from rcmctl.errors import InvalidShape, InvalidValue, NonFiniteInput
+
+Vec = NDArray[np.float64]
+_REAL = "fiu"  # dtype kinds of real numbers (float, int, unsigned)
+
+
+class NonFiniteRows(NonFiniteInput):
+    """An extra task's or limit's output at a tick is non-finite, or too large for its
+    squares to be representable. `LaparoscopeController.step` latches a stop whose
+    reason is this message (it names the task or limit)."""
+
+    def __init__(self, name: str, value: object, squares: bool = False):
+        self.name = name
+        self.value = value
+        rule = (
+            "finite, with representable squares (|entries| below about 1e154)"
+            if squares
+            else "finite"
+        )
+        Exception.__init__(self, f"{name} must be {rule}, got {_brief(value)}")
+
+
+def _brief(value: object) -> str:
+    if isinstance(value, np.ndarray):
+        return np.array2string(value.ravel(), threshold=8, precision=4)
+    return repr(value)
+
+
+def real_array(name: str, value: object, ndim: int) -> np.ndarray:
+    """`value` if it is a numpy array of real numbers with `ndim` dimensions, else
+    `InvalidValue` (no array, not real numbers) or `InvalidShape` (dimensions)."""
+    if not isinstance(value, np.ndarray):
+        raise InvalidValue(
+            f"{name} must be a numpy array of {ndim} dimension(s), got {type(value).__name__}"
+            f" {_brief(value)}"
+        )
+    if value.dtype.kind not in _REAL:
+        raise InvalidValue(f"{name} must hold real numbers, got dtype {value.dtype}")
+    if value.ndim != ndim:
+        expected = ("k",) if ndim == 1 else ("k", "n")
+        raise InvalidShape(name, expected, value.shape)
+    return value
+
+
+def finite(name: str, value: np.ndarray) -> None:
+    """`NonFiniteRows` unless every entry is finite."""
+    if not np.isfinite(value).all():
+        raise NonFiniteRows(name, value)
+
+
+def squares_finite(name: str, value: np.ndarray) -> None:
+    """`NonFiniteRows` unless size x max |entry|^2, a bound of the sum of the squares, is
+    finite (every entry finite and below about 1e154 / sqrt(size): what the solvers square
+    stays representable). Computed without an overflow warning (Python floats)."""
+    if not value.size:
+        return
+    m = float(np.abs(value).max())  # NaN if an entry is NaN
+    if not m * m * value.size < math.inf:
+        raise NonFiniteRows(name, value, squares=math.isfinite(m))
