@@ -6,6 +6,8 @@ nothing non-finite (or silently zero) leaving the control path (docs/embedding.m
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -277,3 +279,106 @@ def test_malformed_user_limit_rows_are_typed_errors_naming_the_limit(panda, hier
     with pytest.raises((InvalidShape, InvalidValue), match=rf"cap.*{what}") as info:
         _run(ctrl, q0, lam0, 6)
     assert not isinstance(info.value, NonFiniteInput)  # a programming error, not data
+
+
+# -- user tasks ---------------------------------------------------------------------------
+class _Evil(Task):
+    """error() and jacobian() from the functions given (each gets the task: `ticks`)."""
+
+    name = "evil"
+
+    def __init__(self, err, jac, gain=1.0):
+        super().__init__(gain)
+        self.err, self.jac, self.ticks = err, jac, 0
+
+    def error(self, state):
+        self.ticks += 1
+        return self.err(self)
+
+    def jacobian(self, state):
+        return self.jac(self)
+
+
+def _e0(task):
+    return np.zeros(1)
+
+
+def _j0(task):
+    return np.eye(1, N, 7)  # the lambda column: a row the hierarchy can meet
+
+
+BAD_TASK_VALUES = {
+    "nan error": (lambda t: np.array([NAN]), _j0, "error"),
+    "inf error": (lambda t: np.array([INF]), _j0, "error"),
+    "nan later": (lambda t: np.array([NAN if t.ticks > 5 else 0.0]), _j0, "error"),
+    "nan jacobian": (_e0, lambda t: np.full((1, N), NAN), "jacobian"),
+    "inf jacobian": (_e0, lambda t: np.full((1, N), INF), "jacobian"),
+    "huge jacobian": (_e0, lambda t: np.full((1, N), 1e300), "jacobian"),  # LinAlgError
+    "huge error": (lambda t: np.array([1e300]), _j0, "velocity"),  # its square overflows
+}
+
+
+@pytest.mark.parametrize("hierarchy", ["hqp", "pinv"])
+@pytest.mark.parametrize("level", [0, 5])
+@pytest.mark.parametrize("case", list(BAD_TASK_VALUES))
+def test_a_non_finite_user_task_is_a_latched_stop_naming_it(panda, hierarchy, level, case):
+    """A NaN error dropped its whole level silently (pinv: qdot = 0 forever with
+    stopped=False; hqp at level 5: 'solved' with residual NaN); a NaN Jacobian at level 0
+    (pinv) or a 1e300 one (both) raised numpy's LinAlgError."""
+    _, _, q0, lam0 = panda
+    err, jac, what = BAD_TASK_VALUES[case]
+    ctrl = _make(panda, hierarchy, extra_tasks=[(_Evil(err, jac), level)])
+    _, _, cmds = _run(ctrl, q0, lam0, 12)
+    stopped = [c.diagnostics.stopped for c in cmds]
+    assert any(stopped), case
+    first = stopped.index(True)
+    assert all(stopped[first:])  # latched
+    reason = cmds[first].diagnostics.reason
+    assert "task 'evil'" in reason and what in reason, reason
+    assert all(_finite(c) for c in cmds)
+    assert all(np.all(c.qdot == 0.0) and c.lam_dot == 0.0 for c in cmds[first:])
+    # the ticks before the stop solved every level (nothing dropped)
+    assert all(math.isfinite(r) for c in cmds[:first] for r in c.diagnostics.residuals)
+
+
+BAD_TASK_TYPES = {
+    "error None": (lambda t: None, _j0, InvalidValue, "error"),
+    "jacobian None": (_e0, lambda t: None, InvalidValue, "jacobian"),
+    "error str": (lambda t: np.array(["a"]), _j0, InvalidValue, "error"),  # ValueError
+    "error complex": (lambda t: np.array([1j]), _j0, InvalidValue, "error"),
+    "error list": (lambda t: [0.0], _j0, InvalidValue, "error"),
+    "error scalar": (lambda t: 0.0, _j0, InvalidValue, "error"),
+    "jacobian list": (_e0, lambda t: [[0.0] * 7 + [1.0]], InvalidValue, "jacobian"),
+    "error 2-d": (lambda t: np.zeros((1, 1)), _j0, InvalidShape, "error"),  # TypingError
+    "jacobian 1-d": (_e0, lambda t: np.eye(1, N, 7)[0], InvalidShape, "jacobian"),
+    "jacobian 7 columns": (_e0, lambda t: np.zeros((1, N - 1)), InvalidShape, "jacobian"),
+    "jacobian 2 rows": (_e0, lambda t: np.zeros((2, N)), InvalidShape, "error"),  # 16 J, 15 v
+    "error 2 rows": (lambda t: np.zeros(2), _j0, InvalidShape, "error"),
+}
+
+
+@pytest.mark.parametrize("hierarchy", ["hqp", "pinv"])
+@pytest.mark.parametrize("level", [0, 5])
+@pytest.mark.parametrize("case", list(BAD_TASK_TYPES))
+def test_malformed_user_task_output_is_a_typed_error_naming_it(panda, hierarchy, level, case):
+    """error() must be a 1-D numpy array (k,) of real numbers, jacobian() one (k, nv + 1):
+    mismatches were stacked silently (a (2, 8) Jacobian with a 1-row error: 16 rows of J
+    against 15 of v) or escaped as numba's TypingError, numpy's ValueError or
+    AttributeError."""
+    _, _, q0, lam0 = panda
+    err, jac, exc, what = BAD_TASK_TYPES[case]
+    ctrl = _make(panda, hierarchy, extra_tasks=[(_Evil(err, jac), level)])
+    with pytest.raises(exc, match=rf"task 'evil'.*{what}") as info:
+        ctrl.step(q0, lam0)
+    assert not isinstance(info.value, NonFiniteInput)
+
+
+def test_a_user_task_feedforward_of_the_wrong_shape_is_named(panda):
+    _, _, q0, lam0 = panda
+    task = _Evil(_e0, _j0)
+    task.feedforward = np.zeros(3)
+    ctrl = _make(panda, extra_tasks=[(task, 1)])
+    with pytest.raises(InvalidShape, match=r"task 'evil'.*feedforward"):
+        ctrl.step(q0, lam0)
+    task.feedforward = np.array([NAN])
+    assert "feedforward" in ctrl.step(q0, lam0).diagnostics.reason

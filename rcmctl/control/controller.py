@@ -72,8 +72,8 @@ from rcmctl.control.tasks import (
     PostureTask,
     RcmTask,
     Task,
-    stack,
 )
+from rcmctl.control.tasks.base import checked_rows
 from rcmctl.errors import InvalidShape, InvalidValue
 from rcmctl.kinematics.camera import Intrinsics
 from rcmctl.kinematics.obstacles import Obstacle
@@ -1123,20 +1123,25 @@ class LaparoscopeController:
         bounds = lev[: L + 1].tolist()
         Js = [J[bounds[k] : bounds[k + 1]] for k in range(L)]
         vs = [v[bounds[k] : bounds[k + 1]] for k in range(L)]
-        below: dict[int, list[Task]] = {}
+        below: dict[int, list[tuple[Task, Vec, Vec]]] = {}
         for e in self.extra_tasks:
             if mode not in e.modes:
                 continue
+            Jt, vt = checked_rows(e.task, state)  # typed errors, NonFiniteRows (a stop)
             if e.level < L:
                 w = e.task.weight
-                Js[e.level] = np.vstack([Js[e.level], np.multiply(e.task.jacobian(state), w)])
-                vs[e.level] = np.concatenate([vs[e.level], np.multiply(e.task.velocity(state), w)])
+                Js[e.level] = np.vstack([Js[e.level], np.multiply(Jt, w)])
+                vs[e.level] = np.concatenate([vs[e.level], np.multiply(vt, w)])
             else:
-                below.setdefault(e.level, []).append(e.task)
+                below.setdefault(e.level, []).append((e.task, Jt, vt))
         for k in sorted(below):
-            Jt, vt = stack(below[k], state)
-            Js.append(Jt)
-            vs.append(vt)
+            level = below[k]
+            if len(level) == 1:  # `stack`'s rule: a single task unweighted
+                Js.append(level[0][1])
+                vs.append(level[0][2])
+                continue
+            Js.append(np.vstack([np.multiply(Jt, t.weight) for t, Jt, _ in level]))
+            vs.append(np.concatenate([np.multiply(vt, t.weight) for t, _, vt in level]))
         sizes = [x.shape[0] for x in Js]
         lev_out = np.zeros(len(Js) + 1, dtype=np.int64)
         np.cumsum(sizes, out=lev_out[1:])

@@ -25,9 +25,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rcmctl import _validate
-from rcmctl.control import kernel
+from rcmctl.control import _checks, kernel
 from rcmctl.control.state import ControlState
-from rcmctl.errors import InvalidValue
+from rcmctl.errors import InvalidShape, InvalidValue
 
 Vec = NDArray[np.float64]
 
@@ -60,7 +60,10 @@ class Task(ABC):
     def velocity(self, state: ControlState) -> Vec:
         """v = K e + v_ff, scaled down to ||v|| <= max_speed when a saturation is set
         (`kernel.task_velocity`)."""
-        e = np.ascontiguousarray(self.error(state), dtype=float)
+        return self._velocity_of(np.ascontiguousarray(self.error(state), dtype=float))
+
+    def _velocity_of(self, e: Vec) -> Vec:
+        """`velocity` from the error e (a contiguous float vector)."""
         ff = self.feedforward
         v = np.empty(e.shape[0])
         kernel.task_velocity(
@@ -72,6 +75,43 @@ class Task(ABC):
             v,
         )
         return v
+
+
+def checked_rows(task: Task, state: ControlState) -> tuple[Vec, Vec]:
+    """(J, v) of an extra task at the state (unweighted), its output checked
+    (`rcmctl.control._checks`): `jacobian(state)` a numpy array (k, nv + 1) and `error(state)`
+    one (k,) of real numbers (`feedforward` None or k numbers), else `InvalidValue` /
+    `InvalidShape` naming the task; a non-finite error or feedforward, or a J or v whose
+    squares overflow, raise `NonFiniteRows` naming it. A task that overrides `velocity`
+    is checked on the v it returns instead of its error."""
+    label = f"task {task.name!r}"
+    J = _checks.real_array(f"{label}: jacobian(state)", task.jacobian(state), 2)
+    k = J.shape[0]
+    if J.shape[1] != state.n:
+        raise InvalidShape(f"{label}: jacobian(state)", (k, state.n), J.shape)
+    _checks.squares_finite(f"{label}: jacobian(state)", J)
+    if type(task).velocity is Task.velocity:  # v from the checked error
+        e = _checks.real_array(f"{label}: error(state)", task.error(state), 1)
+        if e.shape != (k,):
+            raise InvalidShape(
+                f"{label}: error(state) (one entry per row of jacobian(state), {J.shape})",
+                (k,),
+                e.shape,
+            )
+        _checks.finite(f"{label}: error(state)", e)
+        ff = task.feedforward
+        if ff is not None:
+            ff = _checks.real_array(f"{label}: feedforward", ff, 1)
+            if ff.shape != (k,):
+                raise InvalidShape(f"{label}: feedforward", (k,), ff.shape)
+            _checks.finite(f"{label}: feedforward", ff)
+        v = task._velocity_of(np.ascontiguousarray(e, dtype=float))
+    else:
+        v = _checks.real_array(f"{label}: velocity(state)", task.velocity(state), 1)
+        if v.shape != (k,):
+            raise InvalidShape(f"{label}: velocity(state)", (k,), v.shape)
+    _checks.squares_finite(f"{label}: velocity (K error + feedforward)", v)
+    return J, v
 
 
 class KernelTask(Task):
