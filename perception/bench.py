@@ -8,6 +8,11 @@
    synthetic frames at the data set's resolution (letterbox and colour conversion included).
 3. With --paper-e2e: end-to-end FPS of the paper configuration with a random-initialised
    DINOv3 ViT-B/16 (12 layers, 768 wide, 4 registers) at 512 x 512, on --device.
+4. With --decode (instead of 1-3): `train --stream`'s frame decoding, a clip of 32
+   1920 x 1080 JPEG frames (quality 90, written to a temporary folder) read and
+   letterboxed into 512 x 512 inputs by `StreamedFrames` with 1, 2, ... --decode-threads
+   threads, the settings interleaved over --decode-rounds rounds: median and worst ms per
+   clip and frames per second.
 
 The heads are timed twice in one process: with glibc's default malloc settings, then
 after `perception.runtime.keep_freed_memory()` (what `python -m perception` and `rcmctl
@@ -123,6 +128,38 @@ def bench_paper_e2e(frames: int, device: torch.device) -> dict[str, float]:
     return {"median_ms": statistics.median(ms), "fps": 1e3 / statistics.median(ms)}
 
 
+def bench_decode(max_threads: int, rounds: int) -> dict[int, list[float]]:
+    """Seconds per 32-frame clip for 1 .. max_threads decoding threads (item 4)."""
+    import tempfile
+    from pathlib import Path
+
+    import cv2
+
+    from perception.data.arrays import StreamedFrames
+    from perception.geometry import Letterbox
+
+    rng = np.random.default_rng(0)
+    noise = rng.integers(0, 256, (1080, 1920, 3), dtype=np.uint8)
+    base = cv2.GaussianBlur(noise, (0, 0), 3)  # texture a JPEG encoder has to work on
+    times: dict[int, list[float]] = {n: [] for n in range(1, max_threads + 1)}
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = []
+        for i in range(32):
+            path = Path(tmp) / f"frame_{i:04d}.jpg"
+            cv2.imwrite(str(path), np.roll(base, 7 * i, axis=1), [cv2.IMWRITE_JPEG_QUALITY, 90])
+            paths.append(path)
+        box = Letterbox(1080, 1920, 512)
+        clip = np.arange(32)
+        StreamedFrames(paths, 1080, 1920, box)[clip]  # warm the page cache and OpenCV
+        for _ in range(rounds):
+            for n in times:
+                frames = StreamedFrames(paths, 1080, 1920, box, n)
+                t0 = time.perf_counter()
+                frames[clip]
+                times[n].append(time.perf_counter() - t0)
+    return times
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="python -m perception.bench",
@@ -135,7 +172,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--paper-e2e", action="store_true")
     p.add_argument("--paper-frames", type=int, default=20)
+    p.add_argument("--decode", action="store_true", help="only item 4: frame decoding")
+    p.add_argument("--decode-threads", type=int, default=4)
+    p.add_argument("--decode-rounds", type=int, default=10)
     args = p.parse_args(argv)
+    if args.decode:
+        if args.decode_threads < 1 or args.decode_rounds < 1:
+            print("perception.bench: error: --decode-threads and --decode-rounds must be >= 1",
+                  file=sys.stderr)  # fmt: skip
+            return 2
+        print("a clip of 32 frames 1920x1080 JPEG -> 512x512 inputs, per setting:")
+        times = bench_decode(args.decode_threads, args.decode_rounds)
+        one = statistics.median(times[1])
+        for n, ts in times.items():
+            med = statistics.median(ts)
+            print(
+                f"  loader threads {n}: median {med * 1e3:7.1f} ms, worst {max(ts) * 1e3:7.1f} "
+                f"ms, {32 / med:6.1f} frames/s, x{one / med:.2f} of 1 thread"
+            )
+        return 0
     if args.threads:
         torch.set_num_threads(args.threads)
     try:

@@ -286,7 +286,7 @@ class TrainConfig(Config):
     `model`'s input_size, grid and embed_dim must match the encoder (the CLI takes them
     from it). Resuming a run refuses a config that differs from the stored one, except in
     the fields that change nothing that is trained (out_dir, num_threads, checkpoint_every,
-    device).
+    device, loader_threads).
     """
 
     data_root: str = field(metadata=doc("SurgAtt-format data set root", flag="data"))
@@ -358,12 +358,23 @@ class TrainConfig(Config):
             "being skipped, so a resume keeps the setting)",
         ),
     )
+    loader_threads: int = field(
+        default=1,
+        metadata=doc(
+            "with --stream: frames of a clip decoded side by side by this many threads "
+            "(OpenCV releases the GIL; the same batches and weights for any number)",
+            free_on_resume=True,
+        ),
+    )
 
     def __post_init__(self) -> None:
         for name in ("seed", "max_videos", "checkpoint_every", "num_threads"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise InvalidConfig(name, value, "a non-negative integer")
+        lt = self.loader_threads
+        if not isinstance(lt, int) or isinstance(lt, bool) or lt < 1:
+            raise InvalidConfig("loader_threads", lt, "a positive integer")
         if not self.grad_clip > 0:
             raise InvalidConfig("grad_clip", self.grad_clip, "a positive number")
         device = self.device

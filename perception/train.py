@@ -440,7 +440,7 @@ def build_data(
     instead of the images. Returns the data and whether it holds tokens."""
     size, limit = cfg.model.input_size, cfg.max_videos or None
     if cfg.stream:
-        videos = stream_split(cfg.data_root, cfg.split, size, limit)
+        videos = stream_split(cfg.data_root, cfg.split, size, limit, cfg.loader_threads)
     else:
         videos, _ = load_split(cfg.data_root, cfg.split, size, limit)
     if not videos:

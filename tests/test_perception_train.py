@@ -350,14 +350,16 @@ def test_streamed_split_trains_to_the_same_weights_as_the_split_in_memory(data, 
 
     # the streamed split reads the same letterboxed frames and targets as the one in memory
     held, _ = load_split(data, "train", 32)
-    streamed = stream_split(data, "train", 32)
-    assert [v.name for v in streamed] == [v.name for v in held]
-    for s, m in zip(streamed, held, strict=True):
-        assert len(s) == len(m)
-        np.testing.assert_array_equal(s.images[np.arange(len(s))], m.images)
-        np.testing.assert_array_equal(s.images[2:5], m.images[2:5])
-        for name in ("centers", "sizes", "valid", "boxes_px", "frame_indices"):
-            np.testing.assert_array_equal(getattr(s, name), getattr(m, name))
+    for n_threads in (1, 3):  # decoded one by one or side by side: the same
+        streamed = stream_split(data, "train", 32, threads=n_threads)
+        assert [v.name for v in streamed] == [v.name for v in held]
+        for s, m in zip(streamed, held, strict=True):
+            assert len(s) == len(m)
+            np.testing.assert_array_equal(s.images[np.arange(len(s))], m.images)
+            np.testing.assert_array_equal(s.images[2:5], m.images[2:5])
+            np.testing.assert_array_equal(s.images[[4, 1, 4]], m.images[[4, 1, 4]])
+            for name in ("centers", "sizes", "valid", "boxes_px", "frame_indices"):
+                np.testing.assert_array_equal(getattr(s, name), getattr(m, name))
     # so a run reading its batches from disk ends with the same weights, bit for bit, though
     # it gathers the next batch in a background thread while a step runs
     import threading
@@ -386,11 +388,35 @@ def test_streamed_split_trains_to_the_same_weights_as_the_split_in_memory(data, 
     for k, v in a.state_dict.items():
         assert torch.equal(v, b.state_dict[k]), k
     assert "streamed from disk" in (tmp_path / "disk" / "train.log").read_text()
+    # with --loader-threads 3 each clip's frames are decoded in a pool: the same weights
+    from perception.data import arrays
+
+    decoders: list[str] = []
+    decode = arrays.StreamedFrames._decode
+
+    def recording_decode(self, t):
+        decoders.append(threading.current_thread().name)
+        return decode(self, t)
+
+    arrays.StreamedFrames._decode = recording_decode
+    try:
+        pooled = replace(cfg, out_dir=str(tmp_path / "pool"), stream=True, loader_threads=3)
+        c = read_checkpoint(train(pooled))
+    finally:
+        arrays.StreamedFrames._decode = decode
+    assert decoders and all(t.startswith("ThreadPoolExecutor") for t in decoders)
+    for k, v in a.state_dict.items():
+        assert torch.equal(v, c.state_dict[k]), k
     # a resume keeps the setting: with a frame that cannot be decoded the two differ in length
-    from perception.errors import ConfigMismatch
+    from perception.errors import ConfigMismatch, InvalidConfig
 
     with pytest.raises(ConfigMismatch, match="stream"):
         train(replace(cfg, stream=True), resume=True)
+    # the number of decoding threads changes nothing that is trained: free on resume
+    train(replace(pooled, loader_threads=2), resume=True)
+    for bad in (0, -1, True, 1.5, "2"):
+        with pytest.raises(InvalidConfig, match="loader_threads"):
+            replace(cfg, loader_threads=bad)
 
 
 def test_streamed_frame_that_cannot_be_decoded_is_black_and_unlabelled(data, tmp_path):
@@ -405,19 +431,22 @@ def test_streamed_frame_that_cannot_be_decoded_is_black_and_unlabelled(data, tmp
     video = sorted((root / "images" / "train").iterdir())[0]
     frames = sorted(video.iterdir())
     frames[3].write_bytes(b"not a jpeg")
-    (v,) = [s for s in stream_split(root, "train", 32) if s.name == video.name]
-    assert v.valid[3]  # labelled until the frame is read
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        imgs = v.images[np.arange(2, 6)]
-        again = v.images[np.arange(3, 4)]  # warned once per frame
-    assert [w.category for w in caught] == [CorruptedFrameWarning]
-    assert str(frames[3].name) in str(caught[0].message)
-    assert not imgs[1].any() and not again.any() and imgs[0].any() and imgs[2].any()
-    # its targets become an unlabelled frame's (as load_split gives one), the others stay
-    assert not v.valid[3] and v.valid[2] and v.valid[4]
-    assert np.isnan(v.boxes_px[3]).all() and not np.isnan(v.boxes_px[2]).any()
-    assert v.centers[3].tolist() == [0.5, 0.5] and v.sizes[3].tolist() == [0.25, 0.25]
+    for n_threads in (1, 4):  # (warned and dropped in the caller's thread, in frame order)
+        (v,) = [
+            s for s in stream_split(root, "train", 32, threads=n_threads) if s.name == video.name
+        ]
+        assert v.valid[3]  # labelled until the frame is read
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            imgs = v.images[np.arange(2, 6)]
+            again = v.images[np.arange(3, 4)]  # warned once per frame
+        assert [w.category for w in caught] == [CorruptedFrameWarning]
+        assert str(frames[3].name) in str(caught[0].message)
+        assert not imgs[1].any() and not again.any() and imgs[0].any() and imgs[2].any()
+        # its targets become an unlabelled frame's (as load_split gives one), the others stay
+        assert not v.valid[3] and v.valid[2] and v.valid[4]
+        assert np.isnan(v.boxes_px[3]).all() and not np.isnan(v.boxes_px[2]).any()
+        assert v.centers[3].tolist() == [0.5, 0.5] and v.sizes[3].tolist() == [0.25, 0.25]
 
 
 def test_device_is_resolved_or_refused_naming_the_value(monkeypatch):
@@ -476,3 +505,14 @@ def test_a_run_that_cannot_start_leaves_no_run_directory(data, tmp_path):
         train(replace(_cfg(data, out, epochs=1, max_steps=1), split="nope"))
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
     assert (out / "notes.txt").read_text() == "mine"
+
+
+def test_decode_benchmark_times_each_thread_count(capsys):
+    """`python -m perception.bench --decode`: a clip through StreamedFrames per setting."""
+    from perception.bench import main as bench_main
+
+    assert bench_main(["--decode", "--decode-threads", "2", "--decode-rounds", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "loader threads 1:" in out and "loader threads 2:" in out and "frames/s" in out
+    assert bench_main(["--decode", "--decode-threads", "0"]) == 2
+    assert "--decode-threads" in capsys.readouterr().err

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -123,9 +124,10 @@ class StreamedFrames:
     (`CorruptedFrameWarning`), and its label is dropped (`_video_arrays`' targets of that
     frame become those of an unlabelled frame)."""
 
-    def __init__(self, paths: list[Path], h: int, w: int, box: Letterbox):
+    def __init__(self, paths: list[Path], h: int, w: int, box: Letterbox, threads: int = 1):
         self.paths = paths
         self.h, self.w, self.box = h, w, box
+        self.threads = threads  # frames of one request decoded side by side
         self.shape = (len(paths), box.size, box.size, 3)
         self.targets: VideoArrays | None = None  # the video's labels (`_video_arrays`)
         self._bad: set[int] = set()
@@ -133,21 +135,34 @@ class StreamedFrames:
     def __len__(self) -> int:
         return self.shape[0]
 
+    def _decode(self, t: int) -> np.ndarray | CorruptedImage | None:
+        """Frame t's network input, the error that kept it from being read, or None (a
+        frame already known to be bad). Runs in the decoding threads: touches no state."""
+        if t in self._bad:
+            return None
+        try:
+            img = read_image(self.paths[t])
+        except CorruptedImage as exc:
+            return exc
+        return _network_input(img, self.h, self.w, self.box)
+
     def __getitem__(self, index: int | slice | np.ndarray) -> np.ndarray:
         idx = np.arange(self.shape[0])[index]  # numpy's indexing rules and IndexError
         frames, inverse = np.unique(idx, return_inverse=True)
         out = np.zeros((frames.size, *self.shape[1:]), np.uint8)
-        for k, t in enumerate(frames.tolist()):
-            if t in self._bad:
-                continue
-            try:
-                img = read_image(self.paths[t])
-            except CorruptedImage as exc:
-                warnings.warn(f"black frame: {exc}", CorruptedFrameWarning, stacklevel=2)
+        todo = frames.tolist()
+        if self.threads > 1 and len(todo) > 1:  # OpenCV's decoding releases the GIL
+            with ThreadPoolExecutor(min(self.threads, len(todo))) as pool:
+                decoded = list(pool.map(self._decode, todo))
+        else:
+            decoded = [self._decode(t) for t in todo]
+        for k, (t, img) in enumerate(zip(todo, decoded, strict=True)):  # frame order
+            if isinstance(img, CorruptedImage):
+                warnings.warn(f"black frame: {img}", CorruptedFrameWarning, stacklevel=2)
                 self._bad.add(t)
                 self._drop_label(t)
-                continue
-            out[k] = _network_input(img, self.h, self.w, self.box)
+            elif img is not None:
+                out[k] = img
         return out[inverse.reshape(np.shape(idx))]
 
     def _drop_label(self, t: int) -> None:
@@ -158,11 +173,16 @@ class StreamedFrames:
 
 
 def stream_split(
-    root: str | Path, split: str, input_size: int, max_videos: int | None = None
+    root: str | Path,
+    split: str,
+    input_size: int,
+    max_videos: int | None = None,
+    threads: int = 1,
 ) -> list[VideoArrays]:
     """`load_split`'s videos with `StreamedFrames` as images: only the labels and one
-    frame per video (its size) are read here, each batch's frames when it is gathered.
-    With every frame decodable the images and targets are the same as `load_split`'s."""
+    frame per video (its size) are read here, each batch's frames when it is gathered,
+    `threads` of them side by side. With every frame decodable the images and targets are
+    the same as `load_split`'s, for any number of threads."""
     ds = SurgAttDataset(root, split)
     videos = []
     for record in ds.videos[: max_videos or None]:
@@ -179,6 +199,6 @@ def stream_split(
             continue
         h, w = first.shape[:2]
         box = Letterbox(h, w, input_size)
-        frames = StreamedFrames([fr.image_path for fr in record.frames], h, w, box)
+        frames = StreamedFrames([fr.image_path for fr in record.frames], h, w, box, threads)
         videos.append(_video_arrays(record, frames, h, w, box))
     return videos
