@@ -382,3 +382,92 @@ def test_a_user_task_feedforward_of_the_wrong_shape_is_named(panda):
         ctrl.step(q0, lam0)
     task.feedforward = np.array([NAN])
     assert "feedforward" in ctrl.step(q0, lam0).diagnostics.reason
+
+
+# -- a step that raises changes nothing ---------------------------------------------------
+class _Boom(Exception):
+    pass
+
+
+class _Flaky(Task):
+    """A well-behaved task on the lambda column whose error() raises at call `boom_at`."""
+
+    name = "flaky"
+
+    def __init__(self, boom_at=None):
+        super().__init__(1.0)
+        self.calls, self.boom_at = 0, boom_at
+
+    def error(self, state):
+        self.calls += 1
+        if self.calls == self.boom_at:
+            raise _Boom("user code failed")
+        return np.array([0.0])
+
+    def jacobian(self, state):
+        return np.eye(1, N, 7)
+
+
+class _FlakyLimit(Limit):
+    """A joint 0 speed cap whose rows() raises at call `boom_at` (`wrong`: returns one row
+    too many there, the limit set's own InvalidShape)."""
+
+    name = "flaky_limit"
+    kind = LimitKind.VELOCITY
+
+    def __init__(self, boom_at=None, wrong=False):
+        self.calls, self.boom_at, self.wrong = 0, boom_at, wrong
+
+    def rows(self, state):
+        self.calls += 1
+        m = 2
+        if self.calls == self.boom_at:
+            if not self.wrong:
+                raise _Boom("user code failed")
+            m = 3
+        G = np.zeros((m, N))
+        G[0, 0], G[1, 0] = 1.0, -1.0
+        return LimitRows(G, np.full(m, 0.2), ("cap:up", "cap:lo", "cap:extra")[:m])
+
+
+@pytest.mark.parametrize("hierarchy", ["hqp", "pinv"])
+@pytest.mark.parametrize(
+    ("what", "boom_at"),  # 1: the anchoring tick; 40: a tick in the motion
+    [("task", 1), ("task", 40), ("limit", 1), ("limit", 40), ("limit rows", 40)],
+)
+def test_a_step_that_raises_changes_nothing(panda, hierarchy, boom_at, what):
+    """An exception in the checked path (a user task or limit raising, the limit set's
+    InvalidShape for a limit whose row count changes) left the references advanced: the
+    retried tick's q_ref was 3.0e-4 ahead of an identical controller that did not fail."""
+    _, _, q0, lam0 = panda
+
+    def make(boom):
+        if what == "task":
+            extras = {"extra_tasks": [(_Flaky(boom), 2)], "extra_limits": [_FlakyLimit()]}
+        else:
+            extras = {
+                "extra_tasks": [(_Flaky(), 2)],
+                "extra_limits": [_FlakyLimit(boom, wrong=what == "limit rows")],
+            }
+        ctrl = _make(panda, hierarchy, **extras)
+        ctrl.initialize(q0 + np.r_[0.3, 0, 0, 0, 0, 0, 0])  # references that move
+        return ctrl
+
+    a, b = make(boom_at), make(None)
+    qa, la, qb, lb = q0, lam0, q0, lam0
+    raised = 0
+    for _ in range(60):
+        try:
+            ca = a.step(qa, la)
+        except (_Boom, InvalidShape):
+            raised += 1
+            ca = a.step(qa, la)  # the same input again
+        cb = b.step(qb, lb)
+        np.testing.assert_array_equal(ca.q_next, cb.q_next)
+        np.testing.assert_array_equal(ca.qdot, cb.qdot)
+        assert ca.lam_next == cb.lam_next
+        np.testing.assert_array_equal(a.references.q_ref, b.references.q_ref)
+        np.testing.assert_array_equal(a.references.v_ff, b.references.v_ff)
+        qa, la, qb, lb = ca.q_next, ca.lam_next, cb.q_next, cb.lam_next
+    assert raised == 1 and not ca.diagnostics.stopped
+    assert np.abs(b.references.q_ref - q0).max() > 1e-3  # the references did move

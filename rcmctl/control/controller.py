@@ -755,34 +755,47 @@ class LaparoscopeController:
                 lam_f = float(lam)  # type: ignore[arg-type]
             except (TypeError, ValueError):
                 raise InvalidValue(f"lam must be a number, got {lam!r}") from None
-        admitted = self.safety.check_input(q, lam_f)
+        safety = self.safety
+        record = safety.record()  # the last measurement, restored if the tick raises
+        admitted = safety.check_input(q, lam_f)
         if isinstance(admitted, Stop):
             return self._stop(admitted, t0)
         state = admitted
         gen = self.reference_generator
-        if gen.pending:
-            gen.anchor(state, self._posture_target(state))
-        t_ref = time.perf_counter()
-        refs, fallback = gen.advance(self.mode)
-        t_ref = time.perf_counter() - t_ref
-        self._refs = refs
-        q_next = self._qn.copy()
-        if self.mode == "track":  # the orientation diagnostic's goal
-            R_goal, axis_only = gen.R_des, refs.axis_only
-        else:
-            R_goal, axis_only = gen.R_hold, True
-        try:
-            sol, xi, orient_err = self._solve(refs, state, q_next, R_goal, axis_only)
-        except NonFiniteRows as exc:  # an extra task's or limit's data: rule 6, a stop
-            return self._stop(self.safety.fault(state, str(exc)), t0)
-        if orient_err is None:
-            if not math.isfinite(xi.sum()):  # (pinv_solve zeroes a non-finite result)
-                stop = self.safety.check_velocity(state, xi)
-                if stop is not None:
-                    return self._stop(stop, t0)
-            orient_err = kernel.finish(
-                self._km.JT, state.q, xi, self.dt, q_next, state.kb, R_goal, axis_only
-            )
+        pending, refs_before, advanced = gen.pending, self._refs, False
+        try:  # an exception (user code, a malformed extra) leaves everything as it was
+            if pending:
+                gen.anchor(state, self._posture_target(state))
+            t_ref = time.perf_counter()
+            refs, fallback = gen.advance(self.mode)
+            advanced = True
+            t_ref = time.perf_counter() - t_ref
+            self._refs = refs
+            q_next = self._qn.copy()
+            if self.mode == "track":  # the orientation diagnostic's goal
+                R_goal, axis_only = gen.R_des, refs.axis_only
+            else:
+                R_goal, axis_only = gen.R_hold, True
+            try:
+                sol, xi, orient_err = self._solve(refs, state, q_next, R_goal, axis_only)
+            except NonFiniteRows as exc:  # an extra task's or limit's data: rule 6, a stop
+                return self._stop(safety.fault(state, str(exc)), t0)
+            if orient_err is None:
+                if not math.isfinite(xi.sum()):  # (pinv_solve zeroes a non-finite result)
+                    stop = safety.check_velocity(state, xi)
+                    if stop is not None:
+                        return self._stop(stop, t0)
+                orient_err = kernel.finish(
+                    self._km.JT, state.q, xi, self.dt, q_next, state.kb, R_goal, axis_only
+                )
+        except BaseException:
+            if advanced:
+                gen.undo_advance()
+            if pending:  # anchored at this tick: anchor again at the next
+                gen.request_anchor()
+            self._refs = refs_before
+            safety.restore(record)
+            raise
         nv = self._km.nv
         v = xi[:nv].copy()
         lam_dot = float(xi[nv])

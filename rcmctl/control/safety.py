@@ -130,6 +130,16 @@ class SafetyMonitor:
         self._lam_cmd: float | None = None
         self.rcm_error = 0.0  # [m] RCM error of the last finite input
 
+    def record(self) -> tuple:
+        """The record of the last finite measurement (what rules 1, 2 and 4 compare to and
+        report), for `restore`."""
+        return (self._q_last, self._lam_last, self._ticks_since, self.rcm_error)
+
+    def restore(self, record: tuple) -> None:
+        """Put back a `record` (a tick that raised after `check_input` admitted its input
+        leaves the monitor as it was before it)."""
+        self._q_last, self._lam_last, self._ticks_since, self.rcm_error = record
+
     def clear_latch(self) -> None:
         """Clear a latched stop (the last finite input and command are kept)."""
         self.latched = None
