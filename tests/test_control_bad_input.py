@@ -471,3 +471,33 @@ def test_a_step_that_raises_changes_nothing(panda, hierarchy, boom_at, what):
         qa, la, qb, lb = ca.q_next, ca.lam_next, cb.q_next, cb.lam_next
     assert raised == 1 and not ca.diagnostics.stopped
     assert np.abs(b.references.q_ref - q0).max() > 1e-3  # the references did move
+
+
+# -- step's arguments ---------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "bad",
+    [
+        lambda q: [str(x) for x in q],  # parsed as numbers
+        lambda q: q.astype(str),
+        lambda q: [*q[:6].tolist(), "x"],
+        lambda q: q.astype(complex) + 1j,  # the imaginary part dropped with a warning
+        lambda q: q.astype(complex),
+        lambda q: np.array([*q[:6].tolist(), 1j], dtype=object),
+    ],
+    ids=["str list", "str array", "one str", "complex", "complex, zero imag", "object"],
+)
+@pytest.mark.parametrize("hierarchy", ["hqp", "pinv"])
+def test_a_q_of_strings_or_complex_numbers_is_rejected(panda, hierarchy, bad):
+    _, _, q0, lam0 = panda
+    ctrl = _make(panda, hierarchy)
+    ctrl.step(q0, lam0)
+    with pytest.raises(InvalidValue, match=r"q has non-numeric entries"):
+        ctrl.step(bad(q0), lam0)
+    assert not ctrl.step(q0, lam0).diagnostics.stopped  # nothing changed
+
+
+@pytest.mark.parametrize("lam", [np.complex128(0.5), complex(0.5, 0.0)])
+def test_a_complex_lam_is_rejected(panda, lam):
+    _, _, q0, _ = panda
+    with pytest.raises(InvalidValue, match="lam must be a"):
+        _make(panda).step(q0, lam)

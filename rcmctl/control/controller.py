@@ -742,19 +742,47 @@ class LaparoscopeController:
                 return cmd
         return self._checked_step(q, lam, t0)
 
-    def _checked_step(self, q: ArrayLike, lam: float, t0: float) -> Command:
-        """`step` through the safety monitor's checks and the limits' objects."""
+    def _arguments(self, q: ArrayLike, lam: float) -> tuple[ArrayLike, float]:
+        """(q, lam as a float), or the typed error of a q or lam that is no number (the
+        monitor checks q's shape and finiteness): strings, which float() would parse
+        ("0.5"), and complex numbers, whose imaginary part float() drops with only a
+        warning, are `InvalidValue`."""
         if lam.__class__ is float:
             lam_f: float = lam
         else:
             if isinstance(lam, (str, bytes)):  # float() would parse "0.5"
                 raise InvalidValue(f"lam must be a number, got {lam!r}")
+            if isinstance(lam, (complex, np.complexfloating)):
+                raise InvalidValue(f"lam must be a real number, got {lam!r}")
             if np.ndim(lam) != 0:
                 raise InvalidShape("lam", (), np.shape(lam))
             try:
                 lam_f = float(lam)  # type: ignore[arg-type]
             except (TypeError, ValueError):
                 raise InvalidValue(f"lam must be a number, got {lam!r}") from None
+        if q.__class__ is np.ndarray:
+            kind = q.dtype.kind  # type: ignore[union-attr]
+            if kind in "fiu":
+                return q, lam_f
+        elif isinstance(q, (list, tuple)):
+            try:
+                kind = np.asarray(q).dtype.kind
+            except (TypeError, ValueError):  # ragged: the monitor names its shape
+                return q, lam_f
+        else:
+            return q, lam_f
+        if kind in "USc" or (
+            kind == "O"
+            and any(isinstance(x, (str, bytes, complex, np.complexfloating)) for x in np.ravel(q))
+        ):
+            raise InvalidValue(
+                f"q has non-numeric entries (expected {self.robot.nq} real numbers), got {q!r}"
+            )
+        return q, lam_f
+
+    def _checked_step(self, q: ArrayLike, lam: float, t0: float) -> Command:
+        """`step` through the safety monitor's checks and the limits' objects."""
+        q, lam_f = self._arguments(q, lam)
         safety = self.safety
         record = safety.record()  # the last measurement, restored if the tick raises
         admitted = safety.check_input(q, lam_f)
