@@ -501,3 +501,79 @@ def test_a_complex_lam_is_rejected(panda, lam):
     _, _, q0, _ = panda
     with pytest.raises(InvalidValue, match="lam must be a"):
         _make(panda).step(q0, lam)
+
+
+# -- track's measurement ------------------------------------------------------------------
+def _camera_angle(kin, qa, qb) -> float:
+    Ra, Rb = kin.camera_pose(qa).rotation, kin.camera_pose(qb).rotation
+    return float(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1))))
+
+
+@pytest.mark.parametrize("hierarchy", ["hqp", "pinv"])
+def test_track_applies_the_monitors_rules_to_its_q(panda, hierarchy):
+    """A glitched q (joint 0 + 0.5 rad, a jump step() stops on) given to track anchored
+    the references: the camera then turned 28.6 deg toward a centre-pixel target and
+    nothing stopped. Now the same stop is latched, track returns None and changes
+    nothing (mode, anchor, targets), and the next steps hold."""
+    _, kin, q0, lam0 = panda
+    ctrl = _make(panda, hierarchy)
+    q, lam, _ = _run(ctrl, q0, lam0, 5)
+    glitch = q.copy()
+    glitch[0] += 0.5
+    target = Target(pixel=(320.0, 240.0), stamp=0.0)
+    assert ctrl.track(target, glitch, lam) is None
+    assert "track" in ctrl.safety.latched and "jumped" in ctrl.safety.latched
+    assert ctrl.mode == "hold" and ctrl.last_alignment is None
+    q_end, _, cmds = _run(ctrl, q, lam, 300)
+    assert all(c.diagnostics.stopped for c in cmds)
+    assert "panda_joint1" in cmds[0].diagnostics.reason
+    np.testing.assert_array_equal(q_end, q)  # held where it was
+    assert _camera_angle(kin, q, q_end) < 1e-3  # (was 28.6 deg)
+
+
+@pytest.mark.parametrize(
+    ("fault", "reason"),
+    [("nan q", "non-finite"), ("nan lam", "non-finite"), ("rcm", "RCM error")],
+)
+def test_track_latches_the_stop_step_would_for_its_q(panda, fault, reason):
+    _, _, q0, lam0 = panda
+    ctrl = _make(panda)
+    q, lam, _ = _run(ctrl, q0, lam0, 3)
+    if fault == "nan q":
+        q = np.full_like(q, np.nan)
+    elif fault == "nan lam":
+        lam = float("nan")
+    else:
+        lam = lam + 0.05  # the shaft slid 17 mm through the trocar: an RCM error
+    assert ctrl.track(Target(pixel=(400.0, 260.0)), q, lam) is None
+    assert reason in ctrl.safety.latched and ctrl.mode == "hold"
+    cmd = ctrl.step(q0, lam0)
+    assert cmd.diagnostics.stopped and reason in cmd.diagnostics.reason
+
+
+def test_track_before_any_step_raises_for_a_non_finite_q(panda):
+    """With nothing finite seen there is nothing to hold: NonFiniteInput, as step."""
+    _, _, q0, lam0 = panda
+    ctrl = _make(panda)
+    with pytest.raises(NonFiniteInput):
+        ctrl.track(Target(pixel=(400.0, 260.0)), np.full_like(q0, np.nan), lam0)
+    assert ctrl.safety.latched is None and ctrl.mode == "hold"
+
+
+@pytest.mark.parametrize(
+    ("q", "lam", "match"),
+    [
+        (None, "0.5", "lam must be a number"),
+        (None, np.complex128(0.5), "lam must be a real number"),
+        (lambda q: [str(x) for x in q], None, "q has non-numeric entries"),
+        (lambda q: q.astype(complex), None, "q has non-numeric entries"),
+    ],
+)
+def test_track_validates_q_and_lam_as_step_does(panda, q, lam, match):
+    _, _, q0, lam0 = panda
+    ctrl = _make(panda)
+    ctrl.step(q0, lam0)
+    with pytest.raises(InvalidValue, match=match):
+        ctrl.track(Target(pixel=(400.0, 260.0)), q0 if q is None else q(q0),
+                   lam0 if lam is None else lam)  # fmt: skip
+    assert ctrl.mode == "hold" and ctrl.safety.latched is None

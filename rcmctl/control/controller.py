@@ -604,13 +604,20 @@ class LaparoscopeController:
         read). Everything is validated, and the alignment solved, before anything changes:
         `InvalidValue` without intrinsics or for a `valid` that is not a bool,
         `InvalidShape` / `NonFiniteInput` / `InvalidValue` for a malformed target (its
-        stamp, when given, must be finite whether the target is valid or not) or (q, lam).
+        stamp, when given, must be finite whether the target is valid or not) or (q, lam)
+        (the same argument rules as `step`).
+
+        The measured (q, lam) passes the safety monitor's rules as a tick's would
+        (`SafetyMonitor.check_measurement`: non-finite, jump since the last tick's
+        measurement, RCM error): one they reject latches that stop (the next `step`
+        holds; its reason starts with "track: ") and track returns None with nothing else
+        changed, so a glitched measurement never anchors the references.
         """
         if not isinstance(target, Target):
             raise InvalidValue(f"target must be a Target, got {type(target).__name__}")
         if self.intrinsics is None:
             raise InvalidValue("track needs camera intrinsics: pass intrinsics= to the controller")
-        state = ControlState(self.kinematics, q, lam)
+        q, lam_f = self._arguments(q, lam)
         if not isinstance(target.valid, (bool, np.bool_)):
             raise InvalidValue(f"target.valid must be a bool, got {target.valid!r}")
         stamp = None if target.stamp is None else _validate.scalar("target.stamp", target.stamp)
@@ -623,6 +630,11 @@ class LaparoscopeController:
             e_d = None
             if target.depth_error is not None:
                 e_d = _validate.scalar("target.depth_error", target.depth_error)
+        admitted = self.safety.check_measurement(q, lam_f)  # rules 1, 2, 4 (may latch)
+        if isinstance(admitted, Stop):
+            return None
+        state = admitted
+        if target.valid:
             if self._aligner is None:
                 cfg = self.config
                 self._aligner = RotationAligner(

@@ -224,6 +224,43 @@ class SafetyMonitor:
         self.latched = reason
         return Stop(state.q, state.lam, reason, self.rcm_error)
 
+    def check_measurement(self, q: ArrayLike, lam: float) -> ControlState | Stop:
+        """Rules 1, 2 and 4 for a measurement given between ticks (the controller's
+        `track`): its `ControlState`, or the `Stop` latched (reason prefixed "track: "),
+        holding what `check_input` would hold. Not a tick: the record of the last tick's
+        measurement, which the next tick's jump is measured against, is kept. While a stop
+        is latched, an admissible measurement is returned as is (`track` does not clear a
+        latch; the ticks keep holding).
+
+        Raises as `check_input` does (`NonFiniteInput` before any finite input)."""
+        try:
+            state = ControlState(self.kinematics, q, lam)  # validates shape and finiteness
+        except NonFiniteInput:
+            if self._q_last is None or self._lam_last is None:
+                raise
+            if self._held is None or self.latched is None:  # (a state fault gives way)
+                return self._hold_last(f"track: {NON_FINITE_INPUT}")
+            return Stop(self._held[0], self._held[1], self.latched, self.rcm_error)
+        if self._q_last is None:  # no tick measured since reset: no jump rule
+            rcm_error = kernel.rcm_error_norm(state.kb, state.lam, self.p_trocar)
+        else:
+            i, count, rcm_error = kernel.admit(
+                self._JT, self._q_last, state.q, self._step_max, self._ticks_since, self._dq,
+                state.kb, state.lam, self.p_trocar,
+            )  # fmt: skip
+            if i >= 0:  # never hold a glitched measurement
+                if self._held is None or self.latched is None:
+                    return self._hold_last(f"track: {self._jump_reason(i, count)}")
+                return Stop(self._held[0], self._held[1], self.latched, rcm_error)
+        if rcm_error > self.rcm_stop:
+            if self.latched is None:
+                self.latched = (
+                    f"track: RCM error {rcm_error * 1e3:.3f} mm > rcm_stop "
+                    f"{self.rcm_stop * 1e3:.3f} mm"
+                )
+            return Stop(state.q, state.lam, self.latched, rcm_error)
+        return state
+
     def check_velocity(self, state: ControlState, xi_dot: Vec) -> Stop | None:
         """A `Stop` (rule 5) if xi_dot has a non-finite entry, else None."""
         if math.isfinite(xi_dot.sum()):
