@@ -577,3 +577,29 @@ def test_track_validates_q_and_lam_as_step_does(panda, q, lam, match):
         ctrl.track(Target(pixel=(400.0, 260.0)), q0 if q is None else q(q0),
                    lam0 if lam is None else lam)  # fmt: skip
     assert ctrl.mode == "hold" and ctrl.safety.latched is None
+
+
+# -- camera-rate inputs -------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("far", "reference"),
+    [
+        ((1e160, 260.0), (1e150, 260.0)),
+        ((-1e300, 260.0), (-1e150, 260.0)),
+        ((400.0, 1e300), (400.0, 1e150)),
+        ((1.7e308, 1.7e308), (1e150, 1e150)),
+    ],
+)
+def test_a_huge_pixel_aligns_to_its_direction(panda, far, reference):
+    """Beyond about 1e154 px the back-projected point's squared distance overflowed, its
+    direction became 0 and the alignment reported success with omega = 0 and
+    misalignment 0 (a false success)."""
+    _, _, q0, lam0 = panda
+    out = {}
+    for pixel in (far, reference):
+        ctrl = _make(panda)
+        ctrl.step(q0, lam0)
+        out[pixel] = ctrl.track(Target(pixel=pixel), q0, lam0)
+    a, b = out[far], out[reference]
+    assert a.success and np.linalg.norm(b.omega) > 0.5  # a large turn toward the target
+    np.testing.assert_allclose(a.omega, b.omega, atol=1e-6)
+    assert abs(a.misalignment - b.misalignment) < 1e-6

@@ -48,6 +48,22 @@ def exp_so3(omega: ca.SX) -> ca.SX:
     return ca.SX.eye(3) + A * K + B * (K @ K)
 
 
+FAR = 1e9  # [m] the NLP's farthest target point from the RCM point (see `_within_reach`)
+
+
+def _within_reach(r_w: Vec, p_w: Vec) -> Vec:
+    """r_w, or for a point farther than `FAR` from p_w (max-abs component: no squares,
+    which overflow beyond about 1e154 m and made b' = 0, a false "aligned") the point at
+    that distance along the same direction. The NLP only sees the direction of
+    b = (r_w - p_w) - R (O_w - p_w); this moves it by at most |O_w - p_w| / FAR rad
+    (1e-9 rad for a 1 m scope)."""
+    d = r_w - p_w
+    m = float(np.max(np.abs(d)))
+    if m <= FAR:
+        return r_w
+    return p_w + d * (FAR / m)
+
+
 @dataclass(frozen=True)
 class AlignmentResult:
     """Outcome of one alignment solve."""
@@ -148,7 +164,7 @@ class RotationAligner:
         R_cur = T_cam_world.rotation
         O_w = T_cam_world.translation
         a_w = R_cur[:, 2]
-        par = np.concatenate([a_w, r_w, p_w, O_w])
+        par = np.concatenate([a_w, _within_reach(r_w, p_w), p_w, O_w])
         w0 = np.zeros(3)
         if self._R_des_prev is not None:
             w0 = np.asarray(pin.log3(self._R_des_prev @ R_cur.T))
