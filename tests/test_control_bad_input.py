@@ -603,3 +603,18 @@ def test_a_huge_pixel_aligns_to_its_direction(panda, far, reference):
     assert a.success and np.linalg.norm(b.omega) > 0.5  # a large turn toward the target
     np.testing.assert_allclose(a.omega, b.omega, atol=1e-6)
     assert abs(a.misalignment - b.misalignment) < 1e-6
+
+
+@pytest.mark.parametrize(
+    ("line", "field"),
+    [
+        ('{"x": 1' + "0" * 400 + ', "y": 2}', "x"),  # OverflowError: int too large
+        ({"x": 1, "y": -(10**400)}, "y"),
+        ({"x": 1, "y": 2, "D": 10**400}, "D"),
+        ({"x": 1, "y": 2, "stamp": 10**400}, "stamp"),
+        ({"x": 10**5000, "y": 2}, "x"),  # (str() of it raises ValueError)
+    ],
+)
+def test_from_perception_names_a_number_too_large_for_a_float(line, field):
+    with pytest.raises(InvalidValue, match=rf"'{field}'"):
+        Target.from_perception(line)

@@ -189,6 +189,16 @@ class Target:
                 )
             try:
                 return float(value)  # type: ignore[arg-type]
+            except OverflowError:  # an int (or Fraction) beyond the float range
+                got = (
+                    f"an integer of {int(value.bit_length() * 0.30103) + 1} digits"
+                    if isinstance(value, int)  # (str() of a long int may raise)
+                    else f"a {type(value).__name__} beyond it"
+                )
+                raise InvalidValue(
+                    f"perception target field {name!r} must be a number within the float "
+                    f"range (|x| < 1.8e308), got {got}"
+                ) from None
             except (TypeError, ValueError):
                 raise InvalidValue(
                     f"perception target field {name!r} must be a number, got {value!r}"
