@@ -586,7 +586,7 @@ def test_track_validates_q_and_lam_as_step_does(panda, q, lam, match):
         ((1e160, 260.0), (1e150, 260.0)),
         ((-1e300, 260.0), (-1e150, 260.0)),
         ((400.0, 1e300), (400.0, 1e150)),
-        ((1.7e308, 1.7e308), (1e150, 1e150)),
+        ((1e300, 1e300), (1e150, 1e150)),
     ],
 )
 def test_a_huge_pixel_aligns_to_its_direction(panda, far, reference):

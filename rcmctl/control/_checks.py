@@ -50,9 +50,11 @@ def _brief(value: object) -> str:
     return repr(value)
 
 
-def real_array(name: str, value: object, ndim: int) -> np.ndarray:
-    """`value` if it is a numpy array of real numbers with `ndim` dimensions, else
+def real_array(name: str, value: object, expected: tuple) -> np.ndarray:
+    """`value` if it is a numpy array of real numbers with as many dimensions as the
+    `expected` shape (e.g. ("m", 8): the number of columns is checked by the caller), else
     `InvalidValue` (no array, not real numbers) or `InvalidShape` (dimensions)."""
+    ndim = len(expected)
     if not isinstance(value, np.ndarray):
         raise InvalidValue(
             f"{name} must be a numpy array of {ndim} dimension(s), got {type(value).__name__}"
@@ -61,7 +63,6 @@ def real_array(name: str, value: object, ndim: int) -> np.ndarray:
     if value.dtype.kind not in _REAL:
         raise InvalidValue(f"{name} must hold real numbers, got dtype {value.dtype}")
     if value.ndim != ndim:
-        expected = ("k",) if ndim == 1 else ("k", "n")
         raise InvalidShape(name, expected, value.shape)
     return value
 

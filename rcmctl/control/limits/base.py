@@ -132,8 +132,8 @@ def _checked(limit: object, part: object, n: int, rows: int | None = None) -> Li
         raise InvalidValue(
             f"{label} must return a LimitRows(G, h, labels), got {type(part).__name__}"
         )
-    G = _checks.real_array(f"{label}.G", part.G, 2)
-    h = _checks.real_array(f"{label}.h", part.h, 1)
+    G = _checks.real_array(f"{label}.G", part.G, ("m", n))
+    h = _checks.real_array(f"{label}.h", part.h, ("m",))
     if G.shape[1] != n:
         raise InvalidShape(f"{label}.G", ("m", n), G.shape)
     if h.shape != (G.shape[0],):

@@ -85,13 +85,13 @@ def checked_rows(task: Task, state: ControlState) -> tuple[Vec, Vec]:
     squares overflow, raise `NonFiniteRows` naming it. A task that overrides `velocity`
     is checked on the v it returns instead of its error."""
     label = f"task {task.name!r}"
-    J = _checks.real_array(f"{label}: jacobian(state)", task.jacobian(state), 2)
+    J = _checks.real_array(f"{label}: jacobian(state)", task.jacobian(state), ("k", state.n))
     k = J.shape[0]
     if J.shape[1] != state.n:
         raise InvalidShape(f"{label}: jacobian(state)", (k, state.n), J.shape)
     _checks.squares_finite(f"{label}: jacobian(state)", J)
     if type(task).velocity is Task.velocity:  # v from the checked error
-        e = _checks.real_array(f"{label}: error(state)", task.error(state), 1)
+        e = _checks.real_array(f"{label}: error(state)", task.error(state), (k,))
         if e.shape != (k,):
             raise InvalidShape(
                 f"{label}: error(state) (one entry per row of jacobian(state), {J.shape})",
@@ -101,13 +101,13 @@ def checked_rows(task: Task, state: ControlState) -> tuple[Vec, Vec]:
         _checks.finite(f"{label}: error(state)", e)
         ff = task.feedforward
         if ff is not None:
-            ff = _checks.real_array(f"{label}: feedforward", ff, 1)
+            ff = _checks.real_array(f"{label}: feedforward", ff, (k,))
             if ff.shape != (k,):
                 raise InvalidShape(f"{label}: feedforward", (k,), ff.shape)
             _checks.finite(f"{label}: feedforward", ff)
         v = task._velocity_of(np.ascontiguousarray(e, dtype=float))
     else:
-        v = _checks.real_array(f"{label}: velocity(state)", task.velocity(state), 1)
+        v = _checks.real_array(f"{label}: velocity(state)", task.velocity(state), (k,))
         if v.shape != (k,):
             raise InvalidShape(f"{label}: velocity(state)", (k,), v.shape)
     _checks.squares_finite(f"{label}: velocity (K error + feedforward)", v)
