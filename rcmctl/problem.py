@@ -1,9 +1,9 @@
 """Declarative problem instances (TOML): robot, scope, camera, trocar, q0, weights, limits.
 
 A problem file is validated completely on load: an unknown key, a missing
-required key or a value of the wrong type raises `ProblemError` naming the key
-(as `section.key`) and what was expected. See docs/problems.md for the schema
-and problems/panda.toml for an example.
+required key or a value of the wrong type or outside its range raises `ProblemError`
+naming the key (as `section.key`) and what was expected. See docs/problems.md for the
+schema, the ranges and why, and problems/panda.toml for an example.
 """
 
 from __future__ import annotations
@@ -37,19 +37,61 @@ PROBLEMS_DIR = _problems_dir()
 
 _REQUIRED = object()
 # [rad or m] |q0_i| beyond this is no joint value (sin/cos of 1e300 are noise), whatever the
-# joint's limits: refused at load, before any kinematics is evaluated
+# joint's limits: refused at load, before any kinematics is evaluated. The same bound applies
+# to the other angles of a file (scope.offset_rpy, obstacle rpy) and to limits.joint_margin.
 MAX_JOINT_VALUE = 1e3
+# [m] a position, offset, size or distance of a problem (trocar, scope offset, obstacles,
+# limits.d_safe) is within this of the robot base: a generous bound (a robot cell is a few
+# metres) that keeps 1e300 m out of the kinematics, the QP and MuJoCo (docs/problems.md)
+MAX_DISTANCE = 100.0
+SCOPE_LENGTH_RANGE = (1e-3, 5.0)  # [m] scope.length: clinical scopes are 0.2-0.5 m
+IMAGE_SIZE_RANGE = (16, 16384)  # [px] camera.width, camera.height (16: --render-size's minimum)
+VELOCITY_LIMIT_RANGE = (1e-3, 1e3)  # [rad/s or m/s] robot.velocity_limits overrides
+# weights.w_kappa, weights.w_m: beyond 1e6 one term swamps the others by more than the score's
+# resolution, and IPOPT fails on 1e300 (Error_In_Step_Computation)
+MAX_WEIGHT = 1e6
+# initconf.grid: seeds per direction; grid**2 seeds for 7+ joints (1e8 at 10000, about 14 h
+# at 0.5 ms a seed: solve-init's --force territory); far beyond, numpy cannot even allocate
+# the grid ("Maximum allowed size exceeded")
+GRID_RANGE = (1, 10_000)
+
+
+def _float(v: Any) -> float | None:
+    """`v` as a finite float, or None: not a number (a bool, a string), NaN, infinite, or an
+    integer beyond float range (TOML integers are unbounded; float() overflows on them)."""
+    if not isinstance(v, (int, float)) or isinstance(v, bool):
+        return None
+    try:
+        x = float(v)
+    except OverflowError:
+        return None
+    return x if math.isfinite(x) else None
 
 
 def _number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    return _float(v) is not None
 
 
-def _vec(n: int | None):
+def _in(lo: float, hi: float, unit: str, open_low: bool = False):
     def check(v: Any) -> bool:
-        return isinstance(v, list) and (n is None or len(v) == n) and all(_number(x) for x in v)
+        x = _float(v)
+        return x is not None and (lo < x if open_low else lo <= x) and x <= hi
 
-    check.__doc__ = f"a list of {n if n is not None else 'N'} finite numbers"
+    unit_text = f" ({unit})" if unit else ""
+    check.__doc__ = f"a number in {'(' if open_low else '['}{lo:g}, {hi:g}]{unit_text}"
+    return check
+
+
+def _vec(n: int | None, bound: float | None = None, unit: str = ""):
+    def check(v: Any) -> bool:
+        return (
+            isinstance(v, list)
+            and (n is None or len(v) == n)
+            and all(_number(x) and (bound is None or abs(x) <= bound) for x in v)
+        )
+
+    within = f" within +-{bound:g} ({unit})" if bound is not None else ""
+    check.__doc__ = f"a list of {n if n is not None else 'N'} finite numbers{within}"
     return check
 
 
@@ -65,20 +107,35 @@ def _strings(v: Any) -> bool:
     return isinstance(v, list) and all(_string(x) for x in v)
 
 
-def _integer(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and v > 0
+def _integer_in(lo: int, hi: int):
+    def check(v: Any) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool) and lo <= v <= hi
+
+    check.__doc__ = f"an integer in [{lo}, {hi}]"
+    return check
 
 
 def _table(v: Any) -> bool:
     return isinstance(v, dict)
 
 
+def _show(value: Any, limit: int = 120) -> str:
+    """repr(value) for a message, shortened when long (a 400-digit integer, a long list)."""
+    text = repr(value)
+    if len(text) <= limit:
+        return text
+    return f"{text[: limit // 2]}...{text[-20:]} ({len(text)} characters)"
+
+
 _number.__doc__ = "a finite number"
 _positive.__doc__ = "a number > 0"
 _string.__doc__ = "a non-empty string"
 _strings.__doc__ = "a list of strings"
-_integer.__doc__ = "an integer > 0"
 _table.__doc__ = "a table"
+
+_METRES = _vec(3, MAX_DISTANCE, "m")
+_WEIGHT = _in(0.0, MAX_WEIGHT, "")
+_RADIANS = _vec(3, MAX_JOINT_VALUE, "rad")
 
 # section -> key -> (check, default or _REQUIRED)
 _SCHEMA: dict[str, dict[str, tuple[Any, Any]]] = {
@@ -93,31 +150,33 @@ _SCHEMA: dict[str, dict[str, tuple[Any, Any]]] = {
     },
     "scope": {
         "mount_frame": (_string, None),
-        "length": (_positive, _REQUIRED),
+        "length": (_in(*SCOPE_LENGTH_RANGE, "m"), _REQUIRED),
         "angle_deg": (_number, 0.0),
-        "offset_xyz": (_vec(3), [0.0, 0.0, 0.0]),
-        "offset_rpy": (_vec(3), [0.0, 0.0, 0.0]),
+        "offset_xyz": (_METRES, [0.0, 0.0, 0.0]),
+        "offset_rpy": (_RADIANS, [0.0, 0.0, 0.0]),
     },
     "camera": {
-        "width": (_integer, 640),
-        "height": (_integer, 480),
+        "width": (_integer_in(*IMAGE_SIZE_RANGE), 640),
+        "height": (_integer_in(*IMAGE_SIZE_RANGE), 480),
         "hfov_deg": (_positive, 70.0),
     },
-    "trocar": {"position": (_vec(3), _REQUIRED)},
+    "trocar": {"position": (_METRES, _REQUIRED)},
     "initial": {"q0": (_vec(None), _REQUIRED)},
     "insertion": {"lambda_min": (_number, 0.3), "lambda_max": (_number, 0.95)},
     "weights": {
-        "w_kappa": (_number, 0.05),  # weight of the condition number in the init score
-        "w_m": (_number, 1.0),  # weight of the joint-limit margin in the init score
+        "w_kappa": (_WEIGHT, 0.05),  # weight of the condition number in the init score
+        "w_m": (_WEIGHT, 1.0),  # weight of the joint-limit margin in the init score
     },
     "initconf": {
-        "grid": (_integer, 9),  # seeds per null-space direction
+        "grid": (_integer_in(*GRID_RANGE), 9),  # seeds per null-space direction
         "radius": (_positive, 2.0),  # r: alpha, beta in [-r, r] [rad]
         "sigma_tol": (_positive, 1e-9),
     },
     "limits": {
-        "d_safe": (_positive, 0.02),  # [m] minimum robot-environment distance
-        "joint_margin": (_number, 0.0),  # [rad] kept from the position limits
+        # [m] minimum robot-environment distance
+        "d_safe": (_in(0.0, MAX_DISTANCE, "m", open_low=True), 0.02),
+        # [rad] kept from the position limits
+        "joint_margin": (_in(0.0, MAX_JOINT_VALUE, "rad or m"), 0.0),
     },
     "obstacles": {},  # array of tables, checked by _obstacle
 }
@@ -126,8 +185,8 @@ _OBSTACLE_KEYS = {
     "name": (_string, _REQUIRED),
     "shape": (_string, _REQUIRED),
     "size": (_vec(None), _REQUIRED),
-    "position": (_vec(3), _REQUIRED),
-    "rpy": (_vec(3), [0.0, 0.0, 0.0]),
+    "position": (_METRES, _REQUIRED),
+    "rpy": (_RADIANS, [0.0, 0.0, 0.0]),
 }
 
 
@@ -190,13 +249,29 @@ class Problem:
                 raise ProblemError(
                     f"{where}robot.position_limits.{key}: "
                     "expected [lower, upper] with lower < upper, "
-                    f"got {value!r}"
+                    f"got {_show(value)}"
                 )
+        velocity = _in(*VELOCITY_LIMIT_RANGE, "rad/s or m/s")
         for key, value in robot["velocity_limits"].items():
-            if not _positive(value):
+            if not velocity(value):
                 raise ProblemError(
-                    f"{where}robot.velocity_limits.{key}: expected a number > 0, got {value!r}"
+                    f"{where}robot.velocity_limits.{key}: expected {velocity.__doc__}, "
+                    f"got {_show(value)}"
                 )
+        # every number as a float from here on: a TOML integer stays a Python int, which
+        # numpy holds as an object array beyond int64 (np.isfinite then fails)
+        robot["position_limits"] = {
+            k: [float(v[0]), float(v[1])] for k, v in robot["position_limits"].items()
+        }
+        robot["velocity_limits"] = {k: float(v) for k, v in robot["velocity_limits"].items()}
+        scope = sections["scope"]
+        for key in ("length", "angle_deg"):
+            scope[key] = float(scope[key])
+        for key in ("offset_xyz", "offset_rpy"):
+            scope[key] = [float(x) for x in scope[key]]
+        sections["camera"]["hfov_deg"] = float(sections["camera"]["hfov_deg"])
+        for key in ("radius", "sigma_tol"):
+            sections["initconf"][key] = float(sections["initconf"][key])
         ins = sections["insertion"]
         if not 0.0 <= ins["lambda_min"] < ins["lambda_max"] <= 1.0:
             raise ProblemError(
@@ -317,6 +392,11 @@ def read_problem_file(path: str | Path) -> tuple[dict[str, Any], Path]:
         return tomllib.loads(p.read_text()), p
     except tomllib.TOMLDecodeError as exc:
         raise ProblemError(f"{p}: not valid TOML: {exc}") from exc
+    except ValueError as exc:  # an integer of more than 4300 digits (int()'s limit)
+        reason = str(exc).split(";")[0]  # without "use sys.set_int_max_str_digits()"
+        raise ProblemError(
+            f"{p}: not valid TOML: a number the parser cannot read ({reason})"
+        ) from exc
     except (OSError, UnicodeDecodeError) as exc:
         raise ProblemError(f"{p}: cannot read the problem file: {exc}") from exc
 
@@ -350,7 +430,9 @@ def _check_section(
             continue
         value = raw[key]
         if not check(value):
-            raise ProblemError(f"{where}{prefix}{key}: expected {check.__doc__}, got {value!r}")
+            raise ProblemError(
+                f"{where}{prefix}{key}: expected {check.__doc__}, got {_show(value)}"
+            )
         out[key] = value
     return out
 
@@ -374,15 +456,15 @@ def _obstacle(where: str, index: int, raw: Any) -> Obstacle:
             f"got {o['shape']!r}"
         )
     n = SHAPE_SIZES[o["shape"]]
-    if len(o["size"]) != n or not all(s > 0 for s in o["size"]):
+    if len(o["size"]) != n or not all(0 < s <= MAX_DISTANCE for s in o["size"]):
         raise ProblemError(
-            f"{where}obstacles[{index}].size: a {o['shape']} takes {n} positive sizes, "
-            f"got {o['size']!r}"
+            f"{where}obstacles[{index}].size: a {o['shape']} takes {n} sizes in "
+            f"(0, {MAX_DISTANCE:g}] (m), got {_show(o['size'])}"
         )
     return Obstacle(
         o["name"],
         o["shape"],
-        tuple(o["size"]),
-        tuple(o["position"]),
-        tuple(o["rpy"]),  # type: ignore[arg-type]
+        tuple(float(x) for x in o["size"]),
+        tuple(float(x) for x in o["position"]),  # type: ignore[arg-type]
+        tuple(float(x) for x in o["rpy"]),  # type: ignore[arg-type]
     )

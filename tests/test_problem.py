@@ -73,7 +73,10 @@ def test_minimal_problem_takes_defaults(tmp_path: Path) -> None:
             ("position = [0.5, 0.0, 0.2]", "position = [0.5, 0.0]"),
             "trocar.position: expected a list of 3",
         ),
-        (("length = 0.3", "length = -0.3"), "scope.length: expected a number > 0, got -0.3"),
+        (
+            ("length = 0.3", "length = -0.3"),
+            "scope.length: expected a number in [0.001, 5]",
+        ),
         (('name = "t"', 'name = "t"\ncolour = 3'), "unknown key 'colour'"),
         (
             ("[initial]", "[insertion]\nlambda_min = 0.9\nlambda_max = 0.2\n[initial]"),

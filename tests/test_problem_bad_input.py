@@ -1,0 +1,225 @@
+"""Absurd but parseable problem files: every one is a `ProblemError` (or an exit-2 message
+naming the problem) before any work starts, never an internal error, and a run that fails
+leaves its output folder as it was."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from rcmctl import Problem
+from rcmctl.cli import EXIT_BAD_INPUT, main
+from rcmctl.errors import ProblemError
+from rcmctl.problem import PROBLEMS_DIR
+
+PANDA = (PROBLEMS_DIR / "panda.toml").read_text()
+HUGE_INT = "9" * 400  # a TOML integer far beyond float range (1.8e308)
+
+
+def _variant(tmp_path: Path, old: str, new: str, name: str = "bad.toml") -> Path:
+    """panda.toml with one edit (`old` must occur in it)."""
+    assert old in PANDA, old
+    path = tmp_path / name
+    path.write_text(PANDA.replace(old, new, 1))
+    return path
+
+
+Q0 = "q0 = [0.895058,"
+TROCAR = "position = [0.5, 0.05, 0.25]"
+ROBOT = 'name = "panda"          # bundled: fingers locked at 0'
+
+
+# -- integers beyond float range ---------------------------------------------------------
+@pytest.mark.parametrize(
+    ("old", "new", "key"),
+    [
+        (Q0, f"q0 = [{HUGE_INT},", "initial.q0"),
+        (TROCAR, f"position = [{HUGE_INT}, 0.05, 0.25]", "trocar.position"),
+        ("length = 0.35", f"length = {HUGE_INT}", "scope.length"),
+        ("angle_deg = 0.0", f"angle_deg = -{HUGE_INT}", "scope.angle_deg"),
+        (
+            ROBOT,
+            f'name = "panda"\nvelocity_limits = {{ panda_joint1 = {HUGE_INT} }}',
+            "robot.velocity_limits.panda_joint1",
+        ),
+        (
+            ROBOT,
+            f'name = "panda"\nposition_limits = {{ panda_joint1 = [0, {HUGE_INT}] }}',
+            "robot.position_limits.panda_joint1",
+        ),
+    ],
+)
+def test_an_integer_beyond_float_range_is_a_problem_error_naming_the_key(
+    tmp_path: Path, old: str, new: str, key: str
+) -> None:
+    with pytest.raises(ProblemError, match=re.escape(key)) as info:
+        Problem.load(_variant(tmp_path, old, new))
+    assert len(str(info.value)) < 600  # the 400 digits are not pasted whole into the message
+
+
+def test_an_integer_too_long_for_python_to_read_is_a_problem_error(tmp_path: Path) -> None:
+    # tomllib raises a plain ValueError (Python's 4300-digit limit), not TOMLDecodeError
+    path = _variant(tmp_path, Q0, f"q0 = [{'9' * 5000},")
+    with pytest.raises(ProblemError, match="not valid TOML"):
+        Problem.load(path)
+
+
+@pytest.mark.parametrize("command", ["solve-init", "bench", "compare"])
+def test_cli_refuses_a_huge_integer_with_exit_2_not_an_internal_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], command: str
+) -> None:
+    path = _variant(tmp_path, Q0, f"q0 = [{HUGE_INT},")
+    argv = {
+        "solve-init": ["solve-init", "--problem", str(path)],
+        "bench": ["bench", "control", "--problem", str(path), "--repeat", "10"],
+        "compare": [
+            "compare",
+            "--problem",
+            str(path),
+            "--duration",
+            "0.05",
+            "--scenario",
+            "trajectory_following",
+            "--out",
+            str(tmp_path / "out"),
+        ],
+    }[command]
+    assert main(argv) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "initial.q0" in err and "internal error" not in err and err.count("\n") == 1
+    assert not (tmp_path / "out").exists()
+
+
+# -- camera size -------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("old", "new", "key"),
+    [
+        ("width = 640", "width = 999999999999999999999999999999", "camera.width"),
+        ("width = 640", "width = 1000000", "camera.width"),
+        ("height = 480", "height = 8", "camera.height"),
+        ("height = 480", "height = 480.0", "camera.height"),
+    ],
+)
+def test_camera_size_is_a_bounded_integer(tmp_path: Path, old: str, new: str, key: str) -> None:
+    with pytest.raises(ProblemError, match=re.escape(key) + r": expected an integer in \[16, "):
+        Problem.load(_variant(tmp_path, old, new))
+
+
+def test_a_large_but_sane_camera_is_accepted(tmp_path: Path) -> None:
+    p = Problem.load(_variant(tmp_path, "width = 640", "width = 7680"))
+    assert p.intrinsics().width == 7680
+
+
+# -- physically absurd magnitudes --------------------------------------------------------
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        ("length = 0.35", "length = 1e300", r"scope.length: expected a number in [0.001, 5]"),
+        ("length = 0.35", "length = 1e-300", r"scope.length: expected a number in [0.001, 5]"),
+        ("length = 0.35", "length = 5.5", r"scope.length: expected a number in [0.001, 5]"),
+        (
+            "offset_xyz = [0.0, 0.0, 0.0]",
+            "offset_xyz = [1e300, 0.0, 0.0]",
+            "scope.offset_xyz: expected a list of 3 finite numbers within +-100",
+        ),
+        (
+            "offset_rpy = [0.0, 0.0, 0.0]",
+            "offset_rpy = [1e300, 0.0, 0.0]",
+            "scope.offset_rpy: expected a list of 3 finite numbers within +-1000",
+        ),
+        (
+            TROCAR,
+            "position = [1e300, 0.05, 0.25]",
+            "trocar.position: expected a list of 3 finite numbers within +-100",
+        ),
+        (
+            "size = [1.2, 0.8, 0.05]",
+            "size = [1e300, 0.8, 0.05]",
+            "obstacles[0].size: a box takes 3 sizes in (0, 100]",
+        ),
+        (
+            "position = [0.6, 0.0, 0.025]",
+            "position = [0.6, -1e300, 0.025]",
+            "obstacles[0].position: expected a list of 3 finite numbers within +-100",
+        ),
+        (
+            "position = [0.6, 0.0, 0.025]",
+            "position = [0.6, 0.0, 0.025]\nrpy = [0, 1e300, 0]",
+            "obstacles[0].rpy: expected a list of 3 finite numbers within +-1000",
+        ),
+        ("d_safe = 0.02", "d_safe = 1e300", "limits.d_safe: expected a number in (0, 100]"),
+        (
+            "joint_margin = 0.0",
+            "joint_margin = -1e300",
+            "limits.joint_margin: expected a number in [0, 1000]",
+        ),
+        # negative: the controller's rule (it would move the limits past the URDF's)
+        ("joint_margin = 0.0", "joint_margin = -1", "limits.joint_margin: expected a number in [0"),
+        (
+            ROBOT,
+            'name = "panda"\nvelocity_limits = { panda_joint1 = 1e-300 }',
+            "robot.velocity_limits.panda_joint1: expected a number in [0.001, 1000]",
+        ),
+        (
+            ROBOT,
+            'name = "panda"\nvelocity_limits = { panda_joint1 = 1e300 }',
+            "robot.velocity_limits.panda_joint1: expected a number in [0.001, 1000]",
+        ),
+        ("grid = 9", f"grid = {HUGE_INT}", "initconf.grid: expected an integer in [1, 10000]"),
+        ("grid = 9", "grid = 10001", "initconf.grid: expected an integer in [1, 10000]"),
+    ],
+)
+def test_absurd_magnitudes_are_refused_at_load_naming_the_key_and_the_range(
+    tmp_path: Path, old: str, new: str, message: str
+) -> None:
+    with pytest.raises(ProblemError, match=re.escape(message)):
+        Problem.load(_variant(tmp_path, old, new))
+
+
+def test_the_bounds_accept_every_bundled_problem() -> None:
+    for path in sorted(PROBLEMS_DIR.glob("*.toml")):
+        Problem.load(path)
+
+
+# -- weights, grid, integers in range ----------------------------------------------------
+@pytest.mark.parametrize(
+    ("old", "new", "key"),
+    [
+        ("w_kappa = 0.05", "w_kappa = -1e300", "weights.w_kappa"),
+        ("w_m = 1.0", "w_m = -1", "weights.w_m"),
+        ("w_kappa = 0.05", "w_kappa = 1e300", "weights.w_kappa"),  # IPOPT fails on it
+        ("w_m = 1.0", f"w_m = {HUGE_INT}", "weights.w_m"),
+    ],
+)
+def test_negative_or_absurd_weights_are_refused_like_the_flags(
+    tmp_path: Path, old: str, new: str, key: str
+) -> None:
+    with pytest.raises(ProblemError, match=re.escape(key + ": expected a number in [0, 1e+06]")):
+        Problem.load(_variant(tmp_path, old, new))
+
+
+def test_solve_init_refuses_a_weight_beyond_the_bound_set_by_a_flag_naming_it(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert main(["solve-init", "--problem", "panda", "--w-kappa", "1e300"]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "--w-kappa: expected a number in [0, 1e+06]" in err and err.count("\n") == 1
+
+
+def test_a_grid_too_large_to_allocate_is_exit_2_even_with_force(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    argv = ["solve-init", "--problem", "panda", "--grid", "99999999999999999999", "--force"]
+    assert main(argv) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "--grid: expected an integer in [1, 10000]" in err and "internal error" not in err
+
+
+def test_large_integers_in_range_reach_the_robot_as_floats(tmp_path: Path) -> None:
+    """A TOML integer within float range stays a Python int; numpy made an object array of
+    one beyond int64 and np.isfinite raised TypeError in the robot's limits."""
+    new = f'name = "panda"\nposition_limits = {{ panda_joint1 = [-3, {"9" * 30}] }}'
+    p = Problem.load(_variant(tmp_path, ROBOT, new))
+    assert p.robot().upper[0] == pytest.approx(1e30)
