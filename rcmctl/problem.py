@@ -103,6 +103,15 @@ def _string(v: Any) -> bool:
     return isinstance(v, str) and v != ""
 
 
+def _name(v: Any) -> bool:
+    # printable: MuJoCo cuts a name at NUL, a newline splits a one-line message or title
+    return _string(v) and v.isprintable()
+
+
+def _line(v: Any) -> bool:
+    return isinstance(v, str) and v.isprintable()
+
+
 def _strings(v: Any) -> bool:
     return isinstance(v, list) and all(_string(x) for x in v)
 
@@ -130,6 +139,8 @@ def _show(value: Any, limit: int = 120) -> str:
 _number.__doc__ = "a finite number"
 _positive.__doc__ = "a number > 0"
 _string.__doc__ = "a non-empty string"
+_name.__doc__ = "a non-empty string of printable characters (no NUL, newline or other control)"
+_line.__doc__ = "one line of printable characters (no NUL, newline or other control)"
 _strings.__doc__ = "a list of strings"
 _table.__doc__ = "a table"
 
@@ -139,7 +150,7 @@ _RADIANS = _vec(3, MAX_JOINT_VALUE, "rad")
 
 # section -> key -> (check, default or _REQUIRED)
 _SCHEMA: dict[str, dict[str, tuple[Any, Any]]] = {
-    "": {"name": (_string, _REQUIRED), "description": (_string, "")},
+    "": {"name": (_name, _REQUIRED), "description": (_line, "")},
     "robot": {
         "name": (_string, None),
         "urdf": (_string, None),
@@ -182,7 +193,7 @@ _SCHEMA: dict[str, dict[str, tuple[Any, Any]]] = {
 }
 
 _OBSTACLE_KEYS = {
-    "name": (_string, _REQUIRED),
+    "name": (_name, _REQUIRED),
     "shape": (_string, _REQUIRED),
     "size": (_vec(None), _REQUIRED),
     "position": (_METRES, _REQUIRED),
@@ -293,6 +304,7 @@ class Problem:
                     f"+-{MAX_JOINT_VALUE:g} (rad or m), got {x!r}"
                 )
         obstacles = tuple(_obstacle(where, i, o) for i, o in enumerate(_obstacle_list(where, data)))
+        _check_unique_names(where, obstacles)
         return cls(
             name=sections[""]["name"],
             description=sections[""]["description"],
@@ -468,3 +480,16 @@ def _obstacle(where: str, index: int, raw: Any) -> Obstacle:
         tuple(float(x) for x in o["position"]),  # type: ignore[arg-type]
         tuple(float(x) for x in o["rpy"]),  # type: ignore[arg-type]
     )
+
+
+def _check_unique_names(where: str, obstacles: Sequence[Obstacle]) -> None:
+    """ProblemError naming the first obstacle whose name an earlier one already has (the
+    names identify the obstacles in the controller's distances and in the MuJoCo scene)."""
+    first: dict[str, int] = {}
+    for i, o in enumerate(obstacles):
+        if o.name in first:
+            raise ProblemError(
+                f"{where}obstacles[{i}].name: {o.name!r} is already the name of "
+                f"obstacles[{first[o.name]}]; obstacle names must be unique"
+            )
+        first[o.name] = i

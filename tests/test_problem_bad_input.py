@@ -112,6 +112,34 @@ def test_a_large_but_sane_camera_is_accepted(tmp_path: Path) -> None:
     assert p.intrinsics().width == 7680
 
 
+# -- names: printable, obstacle names unique ---------------------------------------------
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        ('name = "panda"\n', 'name = "pa\\u0000nda"\n', "name: expected a non-empty string of"),
+        ('name = "panda"\n', 'name = "panda\\n2"\n', "name: expected a non-empty string of"),
+        ('description = "', 'description = "\\u001b[31m', "description: expected one line of"),
+    ],
+)
+def test_names_with_control_characters_are_refused(
+    tmp_path: Path, old: str, new: str, message: str
+) -> None:
+    """A NUL made MuJoCo cut an obstacle's name (compare: internal error, KeyError); in the
+    problem's name it reached plot titles and one-line messages."""
+    with pytest.raises(ProblemError, match=re.escape(message)):
+        Problem.load(_variant(tmp_path, old, new))
+
+
+def test_duplicate_obstacle_names_are_a_problem_error(tmp_path: Path) -> None:
+    path = _variant(tmp_path, 'name = "patient"', 'name = "table"')
+    with pytest.raises(
+        ProblemError,
+        match=r"obstacles\[1\]\.name: 'table' is already the name of "
+        r"obstacles\[0\]",
+    ):
+        Problem.load(path)
+
+
 # -- physically absurd magnitudes --------------------------------------------------------
 @pytest.mark.parametrize(
     ("old", "new", "message"),
@@ -169,6 +197,11 @@ def test_a_large_but_sane_camera_is_accepted(tmp_path: Path) -> None:
         ),
         ("grid = 9", f"grid = {HUGE_INT}", "initconf.grid: expected an integer in [1, 10000]"),
         ("grid = 9", "grid = 10001", "initconf.grid: expected an integer in [1, 10000]"),
+        (
+            'name = "table"',
+            'name = "ta\\u0000ble"',
+            "obstacles[0].name: expected a non-empty string of printable characters",
+        ),
     ],
 )
 def test_absurd_magnitudes_are_refused_at_load_naming_the_key_and_the_range(
