@@ -14,7 +14,7 @@ import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -24,6 +24,9 @@ from rcmctl.kinematics.obstacles import SHAPE_SIZES, Obstacle
 from rcmctl.kinematics.rcm import RcmKinematics
 from rcmctl.kinematics.robot import Robot, load_robot
 from rcmctl.kinematics.tool import Laparoscope
+
+if TYPE_CHECKING:
+    from rcmctl.control.controller import ControllerConfig
 
 
 def _problems_dir() -> Path:
@@ -374,6 +377,50 @@ class Problem:
                 f"{where}at q0 the trocar meets the shaft at lambda = {at.lam:.6f} (insertion "
                 f"depth {at.insertion_depth * 1e3:.1f} mm of a {kin.scope.length:g} m scope), "
                 f"outside the insertion range [{self.lambda_min}, {self.lambda_max}]"
+            )
+
+    def check_closed_loop_start(
+        self, kin: RcmKinematics, config: ControllerConfig, cause: str = ""
+    ) -> None:
+        """Refuse (`ProblemError`) a problem that a closed-loop run (bench control, compare,
+        track) with controllers configured by `config` cannot start from, before any
+        controller is built: a joint of q0 outside its position limits (`cause` says what
+        set them, e.g. a --position-limit flag), a shaft farther than `config.rcm_stop` from
+        the trocar (the controllers' safety monitor would stop at the first tick, with no
+        references to give a peer), a trocar that meets the shaft outside [lambda_min,
+        lambda_max] (PlaCo's insertion limits are hard), or obstacles with a
+        limits.d_safe the controllers cannot enforce (not below `config.d_influence`)."""
+        where = f"{self.source}: " if self.source else ""
+        rcm_stop = config.rcm_stop
+        outside = self.q0_limit_violations(kin.robot)
+        if outside:
+            raise ProblemError(
+                f"{where}q0 of {self.name} is outside the joint limits{cause}: "
+                f"{'; '.join(outside)}; "
+                "a closed-loop run must start within them"
+            )
+        d_safe = self.limits["d_safe"]
+        if self.obstacles and not d_safe < config.d_influence:
+            raise ProblemError(
+                f"{where}limits.d_safe: expected less than the controllers' collision "
+                f"influence distance d_influence = {config.d_influence:g} m (pairs farther "
+                f"apart are no constraint rows, so d_safe would never be enforced), got {d_safe:g}"
+            )
+        at = kin.lambda_at(self.q0_configuration(kin.robot), self.p_trocar)
+        if not at.distance <= rcm_stop:  # NaN included
+            raise ProblemError(
+                f"{where}initial.q0 does not put the shaft through the trocar: trocar.position "
+                f"{list(self.p_trocar)} is {at.distance * 1e3:.2f} mm from the shaft at q0, more "
+                f"than the {rcm_stop * 1e3:g} mm at which the controllers stop (rcm_stop); a "
+                "closed-loop run starts from a q0 whose shaft passes through the trocar "
+                "(`rcmctl info` shows the RCM error at q0)"
+            )
+        if not self.lambda_min <= at.lam <= self.lambda_max:
+            raise ProblemError(
+                f"{where}at initial.q0 the trocar meets the shaft at lambda = {at.lam:.4f} "
+                f"(insertion depth {at.insertion_depth * 1e3:.1f} mm), outside the insertion "
+                f"range [{self.lambda_min}, {self.lambda_max}] (insertion.lambda_min, "
+                "insertion.lambda_max); a closed-loop run must start within it"
             )
 
     def intrinsics(self) -> Intrinsics:

@@ -256,3 +256,118 @@ def test_large_integers_in_range_reach_the_robot_as_floats(tmp_path: Path) -> No
     new = f'name = "panda"\nposition_limits = {{ panda_joint1 = [-3, {"9" * 30}] }}'
     p = Problem.load(_variant(tmp_path, ROBOT, new))
     assert p.robot().upper[0] == pytest.approx(1e30)
+
+
+# -- a problem a closed-loop run cannot start from ---------------------------------------
+def _bench(path: Path) -> list[str]:
+    return ["bench", "control", "--problem", str(path), "--repeat", "10"]
+
+
+def _compare(path: Path, out: Path) -> list[str]:
+    return [
+        "compare",
+        "--problem",
+        str(path),
+        "--duration",
+        "0.05",
+        "--scenario",
+        "trajectory_following",
+        "--out",
+        str(out),
+    ]
+
+
+@pytest.mark.parametrize(
+    ("old", "new"),
+    [
+        (TROCAR, "position = [10.0, 10.0, 10.0]"),  # far from the shaft
+        (Q0, "q0 = [0.2,"),  # within the joint limits, the shaft elsewhere
+        ("offset_rpy = [0.0, 0.0, 0.0]", "offset_rpy = [1.0, 0.0, 0.0]"),
+    ],
+)
+def test_a_shaft_that_misses_the_trocar_is_exit_2_before_any_timing_or_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], old: str, new: str
+) -> None:
+    path = _variant(tmp_path, old, new)
+    assert main(_bench(path)) == EXIT_BAD_INPUT
+    out, err = capsys.readouterr()
+    assert out == ""  # no header of a benchmark that does not run
+    assert "does not put the shaft through the trocar" in err and "mm from the shaft" in err
+    assert str(path) in err and "internal error" not in err and err.count("\n") == 1
+    out = tmp_path / "cmp"
+    assert main(_compare(path, out)) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "does not put the shaft through the trocar" in err and err.count("\n") == 1
+    assert not out.exists()
+
+
+def test_a_shaft_through_the_trocar_outside_the_insertion_range_is_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # the trocar on the shaft line at q0 but at lambda = 1.2 (beyond the camera tip)
+    p = Problem.load("panda")
+    kin = p.kinematics()
+    point = kin.state(p.q0_configuration(kin.robot)).p_rcm(1.2)
+    path = _variant(tmp_path, TROCAR, f"position = [{', '.join(repr(float(x)) for x in point)}]")
+    assert main(_bench(path)) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "lambda = 1.2000" in err and "insertion range [0.35, 0.9]" in err
+    assert "internal error" not in err and err.count("\n") == 1
+
+
+def test_bench_control_refuses_a_q0_outside_the_joint_limits_like_compare(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = _variant(
+        tmp_path, ROBOT, 'name = "panda"\nposition_limits = { panda_joint1 = [0.0, 1e-300] }'
+    )
+    assert main(_bench(path)) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "q0 of panda is outside the joint limits: panda_joint1 = 0.895058 outside" in err
+    assert "internal error" not in err and err.count("\n") == 1
+
+
+def test_the_placo_peer_refuses_missing_references_with_a_typed_error() -> None:
+    """A controller that stopped before shaping references gives None; `PeerMethod`
+    records an `InvalidValue` (a ValueError) as a stop, where an AttributeError crashed."""
+    pytest.importorskip("placo")
+    from rcmctl.errors import InvalidValue
+    from rcmctl.peers.placo_rcm import PlacoRcmSolver
+
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    peer = PlacoRcmSolver(kin, problem.p_trocar)
+    with pytest.raises(InvalidValue, match="no references"):
+        peer.step(problem.q0_configuration(kin.robot), 0.7, None)  # type: ignore[arg-type]
+
+
+def test_a_d_safe_the_controllers_cannot_enforce_names_the_problem_key(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = _variant(tmp_path, "d_safe = 0.02", "d_safe = 0.5")
+    assert main(_bench(path)) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err
+    assert "limits.d_safe: expected less than" in err and "d_influence = 0.05 m" in err
+    assert str(path) in err and err.count("\n") == 1
+
+
+def test_a_placo_failure_in_bench_control_is_a_message_not_an_internal_error(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    pytest.importorskip("placo")
+    from rcmctl.peers.placo_rcm import PlacoRcmSolver
+
+    real = PlacoRcmSolver.step
+    calls = {"n": 0}
+
+    def step(self, q, lam, references):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise RuntimeError("QPError: Problem: Infeasible QP")
+        return real(self, q, lam, references)
+
+    monkeypatch.setattr(PlacoRcmSolver, "step", step)
+    assert main(["bench", "control", "--problem", "panda", "--repeat", "10"]) == EXIT_BAD_INPUT
+    out, err = capsys.readouterr()
+    assert "PlaCo's solve failed at tick 4 (QPError: Problem: Infeasible QP)" in err
+    assert out == "" and err.count("\n") == 1

@@ -39,6 +39,7 @@ import numpy as np
 
 from rcmctl.bench.timing import report
 from rcmctl.control.controller import ControllerConfig, LaparoscopeController, Target
+from rcmctl.errors import InvalidValue
 from rcmctl.problem import Problem
 
 CAMERA_PERIOD = 33  # ticks between camera frames (~30 Hz at 1 kHz)
@@ -65,8 +66,12 @@ SCHEDULES = {
 
 
 def bench_control(problem: Problem, ticks: int, with_placo: bool = True) -> list[str]:
-    """Run the comparison under both schedules (`SCHEDULES`); returns the report lines."""
+    """Run the comparison under both schedules (`SCHEDULES`); returns the report lines.
+
+    A q0 no closed-loop run can start from is refused first (`ProblemError`, see
+    `Problem.check_closed_loop_start`), before anything is built or timed."""
     kin = problem.kinematics()
+    problem.check_closed_loop_start(kin, ControllerConfig())
     intr = problem.intrinsics()
     q0 = problem.q0_configuration(kin.robot)
     lam0 = kin.lambda_at(q0, np.asarray(problem.p_trocar)).lam
@@ -91,6 +96,11 @@ def _placo_references(problem, kin, q0, lam0, pixels, ticks: int) -> list:
             ref_ctrl.track(Target(pixel=pixels[i // CAMERA_PERIOD], stamp=i * 1e-3), q, lam)
         cmd = ref_ctrl.step(q, lam)
         q, lam = cmd.q_next, cmd.lam_next
+        if ref_ctrl.references is None:  # stopped before shaping any: nothing to give PlaCo
+            raise InvalidValue(
+                f"{problem.name}: the hqp reference controller stopped at tick {i} "
+                f"({cmd.diagnostics.reason}) before shaping references for PlaCo"
+            )
         out.append(ref_ctrl.references)
     return out
 
@@ -172,7 +182,15 @@ def _placo_block(peer, refs, states, times, cpu, rcm_max, start, stop):
     references of each tick."""
     q, lam = states[PLACO]
     for i in range(start, stop):
-        pc = peer.step(q, lam, refs[i])
+        try:
+            pc = peer.step(q, lam, refs[i])
+        except (RuntimeError, ValueError) as exc:  # e.g. QPError: Infeasible QP
+            raise InvalidValue(
+                f"PlaCo's solve failed at tick {i} ({exc}): with this problem's limits (its "
+                "velocity and position limits, its insertion range) PlaCo's hard RCM task has "
+                "no solution, so the methods cannot be timed side by side (rcmctl compare "
+                "records such a failure as stops instead)"
+            ) from exc
         cpu[PLACO][i] = peer.last_cpu_time  # the timed part only, like step_time
         q, lam = pc.q_next, pc.lam_next
         times[PLACO][i] = pc.diagnostics.step_time

@@ -27,18 +27,24 @@ def run(args: argparse.Namespace) -> int:
     from rcmctl.problem import Problem
 
     problem = Problem.load(args.problem)
-    print(
+    header = (
         f"# rcmctl bench {args.what} --problem {problem.name}  "
         f"({platform.processor() or platform.machine()}, "
         f"python {platform.python_version()})"
     )
     if args.what == "kinematics":
+        print(header)
         for line in bench_kinematics(problem, args.repeat or 20000):
             print(line)
     elif args.what == "solve-init":
+        print(header)
         for line in bench_solve_init(args.problem, args.repeat or 5):
             print(line)
     elif args.what == "control":
-        for line in bench_control(problem, args.repeat or 5000):
+        # the lines come at the end of the run; a q0 it cannot start from is refused
+        # before then, with the error alone on the terminal
+        lines = bench_control(problem, args.repeat or 5000)
+        print(header)
+        for line in lines:
             print(line)
     return 0

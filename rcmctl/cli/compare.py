@@ -139,7 +139,10 @@ WALL_PER_SIMULATED = 0.7  # [s] wall time per simulated second and method (docs/
 
 def load_episode_problem(args: argparse.Namespace, methods: int) -> Problem:
     """The problem with the --position-limit overrides, refused if a run cannot start from
-    it (q0 outside the joint limits) or would be longer than the cap without --force."""
+    it (q0 outside the joint limits, the shaft not through the trocar or outside the
+    insertion range: `Problem.check_closed_loop_start`) or would be longer than the cap
+    without --force."""
+    from rcmctl.control.controller import ControllerConfig
     from rcmctl.problem import Problem
     from rcmctl.sim.compare import with_position_limits
 
@@ -150,15 +153,8 @@ def load_episode_problem(args: argparse.Namespace, methods: int) -> Problem:
             "per scenario here); pass --force to run it anyway"
         )
     problem = with_position_limits(Problem.load(args.problem), args.position_limit)
-    outside = problem.q0_limit_violations(problem.robot())
-    if outside:
-        cause = (
-            " with --position-limit " + " ".join(args.position_limit) if args.position_limit else ""
-        )
-        raise InvalidValue(
-            f"q0 of {problem.name} is outside the joint limits{cause}: {'; '.join(outside)}; "
-            "a closed-loop run must start within them"
-        )
+    cause = " with --position-limit " + " ".join(args.position_limit) if args.position_limit else ""
+    problem.check_closed_loop_start(problem.kinematics(), ControllerConfig(), cause)
     return problem
 
 

@@ -247,7 +247,14 @@ class PlacoRcmSolver:
 
         The clock (`Diagnostics.step_time`, `last_cpu_time`) covers exactly that; the
         diagnostics (rcmctl's own forward kinematics) are built after it stops.
+        `references` None (a controller that stopped before shaping any, e.g. at an RCM
+        error above its rcm_stop) is an `InvalidValue`, which `PeerMethod` records as a stop.
         """
+        if references is None:
+            raise InvalidValue(
+                "PlaCo step: no references (the controller that shapes them stopped before "
+                "its first reference, e.g. with the shaft not through the trocar)"
+            )
         t0 = time.perf_counter()
         c0 = time.thread_time()
         q_in = np.asarray(q, dtype=float)
