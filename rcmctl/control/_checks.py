@@ -50,6 +50,12 @@ def _brief(value: object) -> str:
     return repr(value)
 
 
+def real_ok(value: object, ndim: int) -> bool:
+    """Whether `value` is a numpy array of real numbers with `ndim` dimensions (the
+    tick's cheap test; `real_array` raises the error that names what is wrong)."""
+    return isinstance(value, np.ndarray) and value.dtype.kind in _REAL and value.ndim == ndim
+
+
 def real_array(name: str, value: object, expected: tuple) -> np.ndarray:
     """`value` if it is a numpy array of real numbers with as many dimensions as the
     `expected` shape (e.g. ("m", 8): the number of columns is checked by the caller), else
@@ -67,18 +73,28 @@ def real_array(name: str, value: object, expected: tuple) -> np.ndarray:
     return value
 
 
+def finite_ok(value: np.ndarray) -> bool:
+    """Whether every entry is finite."""
+    return bool(np.isfinite(value).all())
+
+
+def squares_ok(value: np.ndarray) -> bool:
+    """Whether size x max |entry|^2, a bound of the sum of the squares, is finite (every
+    entry finite and below about 1e154 / sqrt(size): what the solvers square stays
+    representable). Without an overflow warning (the product is of Python floats)."""
+    if not value.size:
+        return True
+    m = float(np.abs(value).max())  # NaN if an entry is NaN
+    return m * m * value.size < math.inf
+
+
 def finite(name: str, value: np.ndarray) -> None:
     """`NonFiniteRows` unless every entry is finite."""
-    if not np.isfinite(value).all():
+    if not finite_ok(value):
         raise NonFiniteRows(name, value)
 
 
 def squares_finite(name: str, value: np.ndarray) -> None:
-    """`NonFiniteRows` unless size x max |entry|^2, a bound of the sum of the squares, is
-    finite (every entry finite and below about 1e154 / sqrt(size): what the solvers square
-    stays representable). Computed without an overflow warning (Python floats)."""
-    if not value.size:
-        return
-    m = float(np.abs(value).max())  # NaN if an entry is NaN
-    if not m * m * value.size < math.inf:
-        raise NonFiniteRows(name, value, squares=math.isfinite(m))
+    """`NonFiniteRows` unless `squares_ok`."""
+    if not squares_ok(value):
+        raise NonFiniteRows(name, value, squares=finite_ok(value))

@@ -123,36 +123,50 @@ def check_limit(limit: object) -> LimitKind:
     return limit_kind(limit)
 
 
-def _checked(limit: object, part: object, n: int, rows: int | None = None) -> LimitRows:
+_UNSEEN = object()  # `_checked`'s labels when there were none before
+
+
+def _label(limit: object) -> str:
+    return f"limit {getattr(limit, 'name', type(limit).__name__)!r}: rows(state)"
+
+
+def _checked(
+    limit: object, part: object, n: int, rows: int | None = None, labels: object = _UNSEEN
+) -> LimitRows:
     """`part` checked against the tick: a `LimitRows` of numpy arrays of real numbers, G
     (m, n), h (m,), m labels (str), m = `rows` when the row count is known; else
-    `InvalidValue` / `InvalidShape` naming the limit."""
-    label = f"limit {getattr(limit, 'name', type(limit).__name__)!r}: rows(state)"
+    `InvalidValue` / `InvalidShape` naming the limit (`labels`: the part's labels last
+    time, not checked again when they are the same object). Messages are built only on
+    failure."""
     if not isinstance(part, LimitRows):
         raise InvalidValue(
-            f"{label} must return a LimitRows(G, h, labels), got {type(part).__name__}"
+            f"{_label(limit)} must return a LimitRows(G, h, labels), got {type(part).__name__}"
         )
-    G = _checks.real_array(f"{label}.G", part.G, ("m", n))
-    h = _checks.real_array(f"{label}.h", part.h, ("m",))
-    if G.shape[1] != n:
-        raise InvalidShape(f"{label}.G", ("m", n), G.shape)
-    if h.shape != (G.shape[0],):
-        raise InvalidShape(f"{label}.h", (G.shape[0],), h.shape)
-    if rows is not None and h.shape != (rows,):  # a limit's row count is fixed
-        raise InvalidShape(f"{label}.h", (rows,), h.shape)
-    labels = part.labels
-    if not isinstance(labels, (tuple, list)) or not all(isinstance(x, str) for x in labels):
-        raise InvalidValue(f"{label}.labels must be a tuple of str, got {labels!r}")
-    if len(labels) != G.shape[0]:
-        raise InvalidShape(f"{label}.labels", (G.shape[0],), (len(labels),))
+    G, h = part.G, part.h
+    if not _checks.real_ok(G, 2) or G.shape[1] != n:
+        _checks.real_array(f"{_label(limit)}.G", G, ("m", n))
+        raise InvalidShape(f"{_label(limit)}.G", ("m", n), G.shape)
+    m = G.shape[0]
+    if not _checks.real_ok(h, 1) or h.shape[0] != m:
+        _checks.real_array(f"{_label(limit)}.h", h, ("m",))
+        raise InvalidShape(f"{_label(limit)}.h", (m,), h.shape)
+    if rows is not None and m != rows:  # a limit's row count is fixed
+        raise InvalidShape(f"{_label(limit)}.h", (rows,), h.shape)
+    tags = part.labels
+    if tags is not labels:
+        if not isinstance(tags, (tuple, list)) or not all(isinstance(x, str) for x in tags):
+            raise InvalidValue(f"{_label(limit)}.labels must be a tuple of str, got {tags!r}")
+        if len(tags) != m:
+            raise InvalidShape(f"{_label(limit)}.labels", (m,), (len(tags),))
     return part
 
 
 def _finite(limit: object, part: LimitRows) -> None:
     """`NonFiniteRows` naming the limit unless G's squares and h are finite."""
-    label = f"limit {getattr(limit, 'name', type(limit).__name__)!r}: rows(state)"
-    _checks.squares_finite(f"{label}.G", part.G)
-    _checks.finite(f"{label}.h", part.h)
+    if not _checks.squares_ok(part.G):
+        _checks.squares_finite(f"{_label(limit)}.G", part.G)
+    if not _checks.finite_ok(part.h):
+        _checks.finite(f"{_label(limit)}.h", part.h)
 
 
 def stack_limits(limits: Sequence[Limit], state: ControlState) -> LimitRows:
@@ -250,7 +264,11 @@ class LimitSet:
         # the user limits' rows, checked before anything is written
         limits, n = self.limits, state.n
         for i in range(max(skip, self.user_from), len(limits)):
-            p = _checked(limits[i], parts[i - skip], n, self._shapes[i][0] if laid_out else None)
+            if laid_out:
+                p = _checked(limits[i], parts[i - skip], n, self._shapes[i][0],
+                             self._part_labels[i])  # fmt: skip
+            else:
+                p = _checked(limits[i], parts[i - skip], n)
             _finite(limits[i], p)
         if not laid_out:
             self._layout(parts, n)

@@ -80,37 +80,46 @@ class Task(ABC):
 def checked_rows(task: Task, state: ControlState) -> tuple[Vec, Vec]:
     """(J, v) of an extra task at the state (unweighted), its output checked
     (`rcmctl.control._checks`): `jacobian(state)` a numpy array (k, nv + 1) and `error(state)`
-    one (k,) of real numbers (`feedforward` None or k numbers), else `InvalidValue` /
+    one (k,) of real numbers (`feedforward` None or such an array), else `InvalidValue` /
     `InvalidShape` naming the task; a non-finite error or feedforward, or a J or v whose
     squares overflow, raise `NonFiniteRows` naming it. A task that overrides `velocity`
-    is checked on the v it returns instead of its error."""
-    label = f"task {task.name!r}"
-    J = _checks.real_array(f"{label}: jacobian(state)", task.jacobian(state), ("k", state.n))
+    is checked on the v it returns instead of its error. The messages are built only on
+    failure (the tick's cost is a few numpy reductions)."""
+    n = state.n
+    J = task.jacobian(state)
+    if not _checks.real_ok(J, 2) or J.shape[1] != n:
+        name = f"task {task.name!r}: jacobian(state)"
+        _checks.real_array(name, J, ("k", n))
+        raise InvalidShape(name, (J.shape[0], n), J.shape)
     k = J.shape[0]
-    if J.shape[1] != state.n:
-        raise InvalidShape(f"{label}: jacobian(state)", (k, state.n), J.shape)
-    _checks.squares_finite(f"{label}: jacobian(state)", J)
+    if not _checks.squares_ok(J):
+        _checks.squares_finite(f"task {task.name!r}: jacobian(state)", J)
     if type(task).velocity is Task.velocity:  # v from the checked error
-        e = _checks.real_array(f"{label}: error(state)", task.error(state), (k,))
-        if e.shape != (k,):
-            raise InvalidShape(
-                f"{label}: error(state) (one entry per row of jacobian(state), {J.shape})",
-                (k,),
-                e.shape,
-            )
-        _checks.finite(f"{label}: error(state)", e)
+        e = task.error(state)
+        if not _checks.real_ok(e, 1) or e.shape[0] != k:
+            name = f"task {task.name!r}: error(state)"
+            _checks.real_array(name, e, (k,))
+            raise InvalidShape(f"{name} (one entry per row of jacobian(state), {J.shape})",
+                               (k,), e.shape)  # fmt: skip
         ff = task.feedforward
-        if ff is not None:
-            ff = _checks.real_array(f"{label}: feedforward", ff, (k,))
-            if ff.shape != (k,):
-                raise InvalidShape(f"{label}: feedforward", (k,), ff.shape)
-            _checks.finite(f"{label}: feedforward", ff)
+        if ff is not None and (not _checks.real_ok(ff, 1) or ff.shape[0] != k):
+            name = f"task {task.name!r}: feedforward"
+            _checks.real_array(name, ff, (k,))
+            raise InvalidShape(name, (k,), ff.shape)
         v = task._velocity_of(np.ascontiguousarray(e, dtype=float))
+        if not _checks.squares_ok(v):  # which input: the error, the feedforward, or K e
+            _checks.finite(f"task {task.name!r}: error(state)", e)
+            if ff is not None:
+                _checks.finite(f"task {task.name!r}: feedforward", ff)
+            _checks.squares_finite(f"task {task.name!r}: velocity (K error + feedforward)", v)
     else:
-        v = _checks.real_array(f"{label}: velocity(state)", task.velocity(state), (k,))
-        if v.shape != (k,):
-            raise InvalidShape(f"{label}: velocity(state)", (k,), v.shape)
-    _checks.squares_finite(f"{label}: velocity (K error + feedforward)", v)
+        v = task.velocity(state)
+        if not _checks.real_ok(v, 1) or v.shape[0] != k:
+            name = f"task {task.name!r}: velocity(state)"
+            _checks.real_array(name, v, (k,))
+            raise InvalidShape(name, (k,), v.shape)
+        if not _checks.squares_ok(v):
+            _checks.squares_finite(f"task {task.name!r}: velocity(state)", v)
     return J, v
 
 
