@@ -728,7 +728,10 @@ class LaparoscopeController:
         anything changes; measurements that cannot be trusted are latched stops
         (`rcmctl.control.safety`): a non-finite q or lam (`NonFiniteInput` if nothing finite
         was seen yet) and a jump beyond `jump_factor` x the velocity limits hold the last
-        command; an RCM error above `rcm_stop` holds the measured state.
+        command; an RCM error above `rcm_stop`, and non-finite rows from an extra task or
+        limit (the reason names it), hold the measured state. Malformed output of an
+        extra task or limit raises `InvalidValue` / `InvalidShape` naming it; a tick that
+        raises changes nothing (the references and the monitor's record are put back).
 
         The common tick (pinv or hqp without extra tasks or limits, no stop latched, no
         anchor pending) runs on data packed once (`_fast_step`). Its references come

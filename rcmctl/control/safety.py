@@ -25,6 +25,10 @@ finite measurement if none was commanded yet), for the measurement may be wrong 
 not become a set point, and it keeps holding it while latched; after a state fault (rules
 4 to 6) the measured state, which is trusted (the robot is not pulled anywhere).
 A latch is cleared by `reset()` (or `clear_latch()`, e.g. when a new mode is commanded).
+
+A measurement given between ticks (the controller's `track`) passes rules 1, 2 and 4 in
+`check_measurement`, which latches the same stops (reason prefixed "track: ") without
+counting a tick or replacing the record the next tick's jump is measured against.
 """
 
 from __future__ import annotations
