@@ -6,6 +6,9 @@
 - `atomic_output` writes a whole file (JSON, PNG, MP4, NPZ) to a temporary name beside the
   target and renames it over the target only once it is complete: an existing file is
   replaced by a whole one or left untouched.
+- `staged_folder` has a run write a whole output folder into a temporary one, moved into
+  place only when the run succeeded: a failed run leaves an existing folder as it was and
+  creates none.
 - `JsonLinesSink` opens its file only when the first line is written, flushes every line
   and keeps each complete line whatever happens next.
 """
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import tempfile
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -107,6 +111,101 @@ def atomic_output(path: str | Path, flag: str = "output") -> Iterator[Path]:
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
+
+
+@contextlib.contextmanager
+def staged_folder(path: str | Path, flag: str = "--out") -> Iterator[Path]:
+    """Yield an empty temporary folder in which a run writes its whole output folder `path`;
+    move the result into place only when the run succeeds.
+
+    - `path` does not exist: the temporary folder is a hidden sibling, renamed to `path`
+      (one rename); on failure it is removed, and so are the parent folders made for it,
+      so a failed run leaves nothing behind.
+    - `path` is an existing folder: the temporary folder is hidden inside it; on success
+      each file is moved to its place (`os.replace`: every file whole), the files the run
+      did not write are kept, and the temporary folder is removed; on failure only the
+      temporary folder is removed, so `path` holds exactly what it held.
+
+    A failure is any exception, Ctrl-C included. An OSError (a full disk) is re-raised as
+    `InvalidValue` naming `flag`; so is a file of the run whose place is a folder.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InvalidValue(f"{flag} {str(path)!r} is an existing file; expected a folder")
+    existed = path.is_dir()
+    made = [] if existed else _make_parents(flag, path.parent)
+    try:
+        tmp = Path(
+            tempfile.mkdtemp(
+                prefix=".rcmctl-partial-" if existed else f".{path.name}.",
+                suffix="" if existed else ".partial",
+                dir=path if existed else path.parent,
+            )
+        )
+    except OSError as exc:
+        _remove_made(made)
+        raise InvalidValue(f"{flag} {str(path)!r}: cannot write: {exc.strerror or exc}") from exc
+    done = False
+    try:
+        yield tmp
+        if existed:
+            _move_into(tmp, path, flag)
+        else:
+            os.chmod(tmp, _mode_for_folder())  # mkdtemp makes 0700; give what mkdir would
+            os.rename(tmp, path)
+        done = True
+    except OSError as exc:
+        raise InvalidValue(f"{flag} {str(path)!r}: cannot write: {exc.strerror or exc}") from exc
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)  # all of it on failure, the empty folders else
+        if not done:
+            _remove_made(made)
+
+
+def _make_parents(flag: str, folder: Path) -> list[Path]:
+    """Create `folder` and its missing ancestors; return the ones created, outermost first."""
+    missing = []
+    while not folder.exists():
+        missing.append(folder)
+        folder = folder.parent
+    if missing:
+        _mkdir(flag, missing[0])
+    return missing[::-1]
+
+
+def _remove_made(made: list[Path]) -> None:
+    """Remove the (empty) folders `_make_parents` created, innermost first."""
+    for folder in reversed(made):
+        with contextlib.suppress(OSError):
+            folder.rmdir()
+
+
+def _move_into(src: Path, dst: Path, flag: str) -> None:
+    """Move every file under `src` to the same relative place under `dst` (folders made as
+    needed); checked first, so that a file whose place is a folder moves nothing."""
+    files = sorted(p for p in src.rglob("*") if not p.is_dir())
+    for f in files:
+        target = dst / f.relative_to(src)
+        if target.is_dir() and not target.is_symlink():
+            raise InvalidValue(f"{flag}: {str(target)!r} is a folder; the run writes a file there")
+        for parent in target.relative_to(dst).parents:
+            if (dst / parent).exists() and not (dst / parent).is_dir():
+                raise InvalidValue(
+                    f"{flag}: {str(dst / parent)!r} is a file; the run writes a folder there"
+                )
+    for f in files:
+        target = dst / f.relative_to(src)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if target.is_file():  # a file replaced keeps its permissions, as in atomic_output
+            os.chmod(f, _mode_for(target))
+        os.replace(f, target)
+
+
+def _mode_for_folder() -> int:
+    """The permissions `mkdir` gives a new folder under the umask."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o777 & ~umask
 
 
 def _mode_for(path: Path) -> int:

@@ -371,3 +371,153 @@ def test_a_placo_failure_in_bench_control_is_a_message_not_an_internal_error(
     out, err = capsys.readouterr()
     assert "PlaCo's solve failed at tick 4 (QPError: Problem: Infeasible QP)" in err
     assert out == "" and err.count("\n") == 1
+
+
+# -- a failed run leaves its output folder as it was -------------------------------------
+def _tree(root: Path) -> dict[str, bytes | None]:
+    """Every entry under `root` (hidden ones included): a file's bytes, None for a folder."""
+    return {
+        str(p.relative_to(root)): None if p.is_dir() else p.read_bytes()
+        for p in sorted(root.rglob("*"))
+    }
+
+
+def _disk_full(*args: object, **kwargs: object) -> None:
+    raise OSError(28, "No space left on device")
+
+
+def _quick_compare(out: Path, seed: int) -> list[str]:
+    return [
+        "compare",
+        "--problem",
+        "panda",
+        "--methods",
+        "hqp",
+        "--duration",
+        "0.05",
+        "--scenario",
+        "trajectory_following",
+        "--seed",
+        str(seed),
+        "--out",
+        str(out),
+    ]
+
+
+def test_a_failed_compare_leaves_an_existing_out_exactly_as_it_was(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    import rcmctl.sim.plots as plots
+
+    out = tmp_path / "D"
+    assert main(_quick_compare(out, seed=0)) == 0
+    (out / "notes.txt").write_text("the lab's own file\n")
+    before = _tree(out)
+    with monkeypatch.context() as m:  # the run fails after its episode log is written
+        m.setattr(plots, "plot_tick_times", _disk_full)
+        assert main(_quick_compare(out, seed=1)) == EXIT_BAD_INPUT
+    assert "No space left on device" in capsys.readouterr().err
+    assert _tree(out) == before  # the old run's npz, plots and summary, and nothing more
+    # a run that succeeds replaces the run's files and keeps the others
+    assert main(_quick_compare(out, seed=1)) == 0
+    assert json.loads((out / "summary.json").read_text())["seed"] == 1
+    assert (out / "notes.txt").read_text() == "the lab's own file\n"
+    after = _tree(out)
+    assert set(after) == set(before)  # no temporary folder left behind
+    assert (
+        after["trajectories/trajectory_following__hqp.npz"]
+        != before["trajectories/trajectory_following__hqp.npz"]
+    )
+
+
+def _ctrl_c(*args: object, **kwargs: object) -> None:
+    raise KeyboardInterrupt
+
+
+@pytest.mark.parametrize(("fail", "code"), [(_disk_full, EXIT_BAD_INPUT), (_ctrl_c, 130)])
+def test_a_failed_compare_into_a_new_folder_leaves_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fail, code: int
+) -> None:
+    import rcmctl.sim.plots as plots
+
+    monkeypatch.setattr(plots, "plot_tick_times", fail)
+    assert main(_quick_compare(tmp_path / "a" / "b" / "D", seed=0)) == code
+    assert list(tmp_path.iterdir()) == []  # neither D nor the parents made for it
+
+
+def _fake_videos(fail_at: int | None):
+    """A stand-in for `rcmctl.sim.dataset.write_video` (no rendering): writes one frame
+    file per video, and fails (a full disk) at video `fail_at`."""
+    calls = []
+
+    def write_video(root: Path, split: str, seed: int, **kwargs: object) -> dict[str, object]:
+        calls.append(seed)
+        if len(calls) == fail_at:
+            raise OSError(28, "No space left on device")
+        frame = root / "images" / split / f"v{seed}" / f"v{seed}_frame_0000.jpg"
+        frame.parent.mkdir(parents=True, exist_ok=True)
+        frame.write_bytes(b"jpeg")
+        return {"video": f"v{seed}", "scenario": "x", "frames": 1, "boxes": 1}
+
+    return write_video
+
+
+@pytest.mark.parametrize("existing", [False, True])
+def test_a_failed_sim_dataset_leaves_out_as_it_was(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, existing: bool
+) -> None:
+    import rcmctl.sim.dataset as dataset
+
+    out = tmp_path / "data"
+    if existing:
+        out.mkdir()
+        (out / "README").write_text("mine\n")
+    before = _tree(tmp_path)
+    argv = ["sim-dataset", "--out", str(out), "--videos", "3", "--frames", "2"]
+    monkeypatch.setattr(dataset, "write_video", _fake_videos(fail_at=2))
+    assert main(argv) == EXIT_BAD_INPUT
+    assert _tree(tmp_path) == before  # no partial dataset for the next run to refuse
+    monkeypatch.setattr(dataset, "write_video", _fake_videos(fail_at=None))
+    assert main(argv) == 0
+    names = sorted(p.name for p in (out / "images" / "train").iterdir())
+    assert names == ["v1000", "v1001", "v1002"] and (out / "videos.json").is_file()
+    assert (out / "README").is_file() == existing
+    assert not [p for p in tmp_path.rglob(".*")]  # no temporary folder left behind
+
+
+def test_a_failed_plot_leaves_an_existing_solve_init_json_as_it_was(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import rcmctl.cli.solve_init as solve_init
+
+    out_json = tmp_path / "r.json"
+    out_json.write_text('{"an earlier run": true}\n')
+    monkeypatch.setattr(solve_init, "plot_landscape", _disk_full)
+    argv = ["solve-init", "--problem", "panda", "--grid", "3"]
+    assert main([*argv, "--json", str(out_json), "--plot", str(tmp_path / "p.png")]) == 2
+    assert "No space left on device" in capsys.readouterr().err
+    assert out_json.read_text() == '{"an earlier run": true}\n'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json"]
+
+
+def test_staged_folder_moves_nothing_when_one_file_of_the_run_has_no_place(
+    tmp_path: Path,
+) -> None:
+    """The check runs before the first move: a run whose output needs a folder where the
+    existing one holds a file changes none of the existing files."""
+    from rcmctl._io import staged_folder
+    from rcmctl.errors import InvalidValue
+
+    out = tmp_path / "D"
+    out.mkdir()
+    (out / "a.txt").write_text("old\n")
+    (out / "sub").write_text("a file, where the run writes a folder\n")
+    before = _tree(out)
+    with pytest.raises(InvalidValue, match="is a file; the run writes a folder there"):
+        with staged_folder(out) as tmp:
+            (tmp / "a.txt").write_text("new\n")
+            (tmp / "sub").mkdir()
+            (tmp / "sub" / "b.txt").write_text("new\n")
+    assert _tree(out) == before

@@ -26,7 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rcmctl._io import check_writable, write_text_atomic
+    from rcmctl._io import check_writable, staged_folder, write_text_atomic
     from rcmctl._progress import Progress
     from rcmctl.errors import InvalidValue
     from rcmctl.problem import Problem
@@ -38,9 +38,15 @@ def run(args: argparse.Namespace) -> int:
         raise InvalidValue(f"--out {str(args.out)!r} already holds a dataset; give a new folder")
     check_writable("--out", args.out / "videos.json")
     problem = Problem.load(args.problem)
-    with Progress(args.videos + args.val_videos, "sim-dataset videos") as bar:
+    # the dataset is written to a temporary folder, moved into --out once complete: a run
+    # that fails or is interrupted leaves --out as it was (no partial dataset that the
+    # next run would refuse as "already holds a dataset")
+    with (
+        staged_folder(args.out, "--out") as staging,
+        Progress(args.videos + args.val_videos, "sim-dataset videos") as bar,
+    ):
         records = write_dataset(
-            args.out,
+            staging,
             problem,
             videos=args.videos,
             seed=args.seed,
@@ -51,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
             camera_rate=args.camera_rate,
             progress=lambda r: bar.update(1, f"{r['video']} {r['scenario']}"),
         )
-    write_text_atomic(args.out / "videos.json", json.dumps(records, indent=2) + "\n", "--out")
+        write_text_atomic(staging / "videos.json", json.dumps(records, indent=2) + "\n", "--out")
     frames = sum(r["frames"] for r in records)
     boxes = sum(r["boxes"] for r in records)
     print(f"wrote {len(records)} videos, {frames} frames ({boxes} with a box) to {args.out}")

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -322,7 +324,7 @@ def _seed_count(grid: int, nv: int) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rcmctl._io import atomic_output, check_paths, write_text_atomic
+    from rcmctl._io import atomic_output, check_paths
     from rcmctl.initconf import solve_initial_configuration
 
     inputs = [("--urdf", Path(args.urdf) if args.urdf else None)]
@@ -357,11 +359,17 @@ def run(args: argparse.Namespace) -> int:
         kin, problem.q0_configuration(kin.robot), problem.p_trocar, cfg
     )
     print(format_result(problem, result, kin.robot))
-    if args.json is not None:
-        write_text_atomic(args.json, dumps(result_json(problem, result)), "--json")
-        print(f"wrote {args.json}")
-    if args.plot is not None:
-        with atomic_output(args.plot, "--plot") as tmp:
-            plot_landscape(result, tmp)
-        print(f"wrote {args.plot}")
+    # both outputs are made in temporary files and renamed only once both are complete: a
+    # failing plot leaves an existing --json as it was (not one of this run beside an old plot)
+    with contextlib.ExitStack() as outputs:
+        if args.json is not None:
+            with outputs.enter_context(atomic_output(args.json, "--json")).open("w") as f:
+                f.write(dumps(result_json(problem, result)))
+                f.flush()
+                os.fsync(f.fileno())
+        if args.plot is not None:
+            plot_landscape(result, outputs.enter_context(atomic_output(args.plot, "--plot")))
+    for path in (args.json, args.plot):
+        if path is not None:
+            print(f"wrote {path}")
     return 0

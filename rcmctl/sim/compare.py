@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from rcmctl._io import write_text_atomic
+from rcmctl._io import staged_folder, write_text_atomic
 from rcmctl._json import dumps
 from rcmctl.control.safety import stop_command
 from rcmctl.errors import SimError
@@ -221,11 +221,25 @@ def run_compare(
     progress: Callable[[str], None] | None = None,
     command: str = "",
 ) -> dict[str, Any]:
-    """Run every (scenario, method) pair, write all outputs to `out_dir`; return the summary."""
+    """Run every (scenario, method) pair, write all outputs to `out_dir`; return the summary.
+
+    The outputs are written to a temporary folder and moved into `out_dir` only once the
+    whole run succeeded (`rcmctl._io.staged_folder`): a run that fails (an error, Ctrl-C)
+    leaves an existing `out_dir` exactly as it was and creates no new one, so summary.json
+    never describes other trajectories than those beside it."""
+    with staged_folder(out_dir, "--out") as staging:
+        return _run_compare_into(staging, problem, settings, progress, command)
+
+
+def _run_compare_into(
+    out: Path,
+    problem: Problem,
+    settings: CompareSettings,
+    progress: Callable[[str], None] | None,
+    command: str,
+) -> dict[str, Any]:
     from rcmctl.sim.plots import plot_depth, plot_errors, plot_joints, plot_tick_times
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     say = progress or (lambda _msg: None)
     scene = Scene(problem, settings.scene)
     dt = float(scene.model.opt.timestep)
