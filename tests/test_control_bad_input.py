@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from rcmctl import ControllerConfig, LaparoscopeController, Problem, Target
-from rcmctl.control import ControlState, Limit, LimitKind, LimitRows, Task
+from rcmctl.control import Limit, LimitKind, LimitRows, Task
 from rcmctl.errors import InvalidShape, InvalidValue, NonFiniteInput
 
 N = 8  # panda: nv + 1
@@ -170,9 +170,7 @@ def test_a_task_that_skips_super_init_is_named(panda):
         ("k_d", float("nan")),
     ],
 )
-def test_config_fields_of_the_wrong_type_are_invalid_values_naming_the_field(
-    panda, field, value
-):
+def test_config_fields_of_the_wrong_type_are_invalid_values_naming_the_field(panda, field, value):
     with pytest.raises(InvalidValue, match=rf"ControllerConfig\.{field}"):
         _explicit(panda, ControllerConfig(**{field: value}))
 
@@ -263,10 +261,13 @@ BAD_LIMIT_TYPES = {
     "G 1d": (lambda lim: LimitRows(np.eye(2, N)[0], np.ones(1), ("a",)), "G"),
     "G 7 columns": (lambda lim: LimitRows(np.eye(2, N - 1), np.ones(2), ("a", "b")), "G"),
     "rows change": (
-        lambda lim: LimitRows(np.eye(1 + (lim.ticks > 3), N), np.ones(1 + (lim.ticks > 3)),
-                              ("a", "b")[: 1 + (lim.ticks > 3)]),
+        lambda lim: LimitRows(
+            np.eye(1 + (lim.ticks > 3), N),
+            np.ones(1 + (lim.ticks > 3)),
+            ("a", "b")[: 1 + (lim.ticks > 3)],
+        ),
         "h",
-    ),  # fmt: skip
+    ),
 }
 
 

@@ -254,7 +254,11 @@ def _task_settings(task: Task) -> None:
             f"{label} has no {', '.join(missing)}: its __init__ must call "
             f"super().__init__(gain, max_speed=None, weight=1.0)"
         )
-    for attr, value in (("gain", task.gain), ("weight", task.weight), ("max_speed", task.max_speed)):
+    for attr, value in (
+        ("gain", task.gain),
+        ("weight", task.weight),
+        ("max_speed", task.max_speed),
+    ):
         if attr == "max_speed" and value is None:
             continue
         if not (_is_real(value) and math.isfinite(value) and value > 0):
