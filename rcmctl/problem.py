@@ -388,8 +388,9 @@ class Problem:
         set them, e.g. a --position-limit flag), a shaft farther than `config.rcm_stop` from
         the trocar (the controllers' safety monitor would stop at the first tick, with no
         references to give a peer), a trocar that meets the shaft outside [lambda_min,
-        lambda_max] (PlaCo's insertion limits are hard), or obstacles with a
-        limits.d_safe the controllers cannot enforce (not below `config.d_influence`)."""
+        lambda_max] (PlaCo's insertion limits are hard). (A limits.d_safe beyond
+        `config.d_influence` is no reason: `LaparoscopeController.from_problem` widens
+        d_influence.)"""
         where = f"{self.source}: " if self.source else ""
         rcm_stop = config.rcm_stop
         outside = self.q0_limit_violations(kin.robot)
@@ -398,13 +399,6 @@ class Problem:
                 f"{where}q0 of {self.name} is outside the joint limits{cause}: "
                 f"{'; '.join(outside)}; "
                 "a closed-loop run must start within them"
-            )
-        d_safe = self.limits["d_safe"]
-        if self.obstacles and not d_safe < config.d_influence:
-            raise ProblemError(
-                f"{where}limits.d_safe: expected less than the controllers' collision "
-                f"influence distance d_influence = {config.d_influence:g} m (pairs farther "
-                f"apart are no constraint rows, so d_safe would never be enforced), got {d_safe:g}"
             )
         at = kin.lambda_at(self.q0_configuration(kin.robot), self.p_trocar)
         if not at.distance <= rcm_stop:  # NaN included

@@ -341,14 +341,28 @@ def test_the_placo_peer_refuses_missing_references_with_a_typed_error() -> None:
         peer.step(problem.q0_configuration(kin.robot), 0.7, None)  # type: ignore[arg-type]
 
 
-def test_a_d_safe_the_controllers_cannot_enforce_names_the_problem_key(
+def test_a_d_safe_beyond_the_default_influence_distance_widens_it(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    path = _variant(tmp_path, "d_safe = 0.02", "d_safe = 0.5")
-    assert main(_bench(path)) == EXIT_BAD_INPUT
-    err = capsys.readouterr().err
-    assert "limits.d_safe: expected less than" in err and "d_influence = 0.05 m" in err
-    assert str(path) in err and err.count("\n") == 1
+    """A problem's d_safe at or beyond d_influence (0.05 m) keeps the default 0.03 m band of
+    collision rows above it (the rows start at d_influence: without the band a d_safe of
+    0.06 m would never be a row, and the constructor refuses that), so the file runs."""
+    from rcmctl.control.controller import ControllerConfig, LaparoscopeController
+
+    path = _variant(tmp_path, "d_safe = 0.02", "d_safe = 0.06")
+    problem = Problem.load(path)
+    for cfg in (None, ControllerConfig(d_influence=0.04), ControllerConfig(d_influence=0.2)):
+        ctrl = LaparoscopeController.from_problem(problem, hierarchy="pinv", config=cfg)
+        assert ctrl.collision.d_safe == 0.06
+        want = 0.2 if cfg is not None and cfg.d_influence == 0.2 else 0.06 + 0.03
+        assert ctrl.collision.checker.d_influence == pytest.approx(want)
+    # below d_influence a config's own value stands
+    narrow = LaparoscopeController.from_problem(
+        Problem.load("panda"), config=ControllerConfig(d_influence=0.04)
+    )
+    assert narrow.collision.checker.d_influence == 0.04
+    assert main(_bench(path)) == 0
+    assert "pinv 2 levels" in capsys.readouterr().out
 
 
 def test_a_placo_failure_in_bench_control_is_a_message_not_an_internal_error(

@@ -564,12 +564,19 @@ class LaparoscopeController:
         extra_limits: Sequence[Limit] = (),
     ) -> LaparoscopeController:
         """Controller for a `Problem`: its trocar, obstacles, insertion range, camera and
-        limits; `extra_tasks` and `extra_limits` as in the constructor."""
+        limits; `extra_tasks` and `extra_limits` as in the constructor. The problem's
+        limits.d_safe and joint_margin replace `config`'s; a d_safe at or beyond
+        `config.d_influence` raises d_influence to d_safe plus the defaults' band (0.03 m),
+        so that the collision rows start that far before d_safe, as they do by default."""
         cfg = config if config is not None else ControllerConfig()
         if not isinstance(cfg, ControllerConfig):  # (`replace` would raise a TypeError)
             raise InvalidValue(f"config must be a ControllerConfig, got {type(config).__name__}")
+        d_safe = problem.limits["d_safe"]
+        d_influence = cfg.d_influence
+        if not d_safe < d_influence:  # keep the default band of rows above the file's d_safe
+            d_influence = d_safe + (ControllerConfig.d_influence - ControllerConfig.d_safe)
         cfg = replace(
-            cfg, d_safe=problem.limits["d_safe"], joint_margin=problem.limits["joint_margin"]
+            cfg, d_safe=d_safe, d_influence=d_influence, joint_margin=problem.limits["joint_margin"]
         )
         return cls(
             kinematics if kinematics is not None else problem.kinematics(),
