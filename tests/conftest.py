@@ -109,3 +109,16 @@ def tiny_depth_anything(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("depth_anything")
     DepthAnythingForDepthEstimation(cfg).save_pretrained(path)
     return path
+
+
+@pytest.fixture(scope="module")
+def panda_start():
+    """The bundled panda problem, its kinematics, q0 and the lambda at q0: the start of a
+    controller test's closed loop."""
+    from rcmctl import Problem
+
+    problem = Problem.load("panda")
+    kin = problem.kinematics()
+    q0 = problem.q0_configuration(kin.robot)
+    lam0 = kin.lambda_at(q0, problem.p_trocar).lam
+    return problem, kin, q0, lam0

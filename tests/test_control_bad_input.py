@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from rcmctl import ControllerConfig, LaparoscopeController, Problem, Target
+from rcmctl import ControllerConfig, LaparoscopeController, Target
 from rcmctl.control import Limit, LimitKind, LimitRows, Task
 from rcmctl.errors import InvalidShape, InvalidValue, NonFiniteInput
 
@@ -19,12 +19,8 @@ N = 8  # panda: nv + 1
 
 
 @pytest.fixture(scope="module")
-def panda():
-    problem = Problem.load("panda")
-    kin = problem.kinematics()
-    q0 = problem.q0_configuration(kin.robot)
-    lam0 = kin.lambda_at(q0, problem.p_trocar).lam
-    return problem, kin, q0, lam0
+def panda(panda_start):
+    return panda_start
 
 
 def _make(panda, hierarchy="hqp", **kw):

@@ -17,7 +17,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rcmctl import ControllerConfig, LaparoscopeController, Problem, Target, load_robot
+from rcmctl import ControllerConfig, LaparoscopeController, Target, load_robot
 from rcmctl.errors import InvalidValue, RcmctlError
 
 FUZZ = settings(
@@ -29,12 +29,8 @@ FUZZ = settings(
 
 
 @pytest.fixture(scope="module")
-def setup():
-    problem = Problem.load("panda")
-    kin = problem.kinematics()
-    q0 = problem.q0_configuration(kin.robot)
-    lam0 = kin.lambda_at(q0, problem.p_trocar).lam
-    return problem, kin, q0, lam0
+def setup(panda_start):
+    return panda_start
 
 
 def _controller(setup, hierarchy="pinv", **cfg):

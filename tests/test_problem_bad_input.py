@@ -73,18 +73,8 @@ def test_cli_refuses_a_huge_integer_with_exit_2_not_an_internal_error(
     path = _variant(tmp_path, Q0, f"q0 = [{HUGE_INT},")
     argv = {
         "solve-init": ["solve-init", "--problem", str(path)],
-        "bench": ["bench", "control", "--problem", str(path), "--repeat", "10"],
-        "compare": [
-            "compare",
-            "--problem",
-            str(path),
-            "--duration",
-            "0.05",
-            "--scenario",
-            "trajectory_following",
-            "--out",
-            str(tmp_path / "out"),
-        ],
+        "bench": _bench(path),
+        "compare": _compare(path, tmp_path / "out"),
     }[command]
     assert main(argv) == EXIT_BAD_INPUT
     err = capsys.readouterr().err

@@ -178,6 +178,18 @@ class SafetyMonitor:
             + (f"; {more} more joint(s) beyond their bound" if more else "")
         )
 
+    def _jump_and_rcm(self, state: ControlState) -> tuple[str | None, float]:
+        """(rule 2's reason for a jump of state.q since the last tick's measurement, or
+        None; the RCM error at the state). No jump rule before the first tick after a
+        reset."""
+        if self._q_last is None:
+            return None, kernel.rcm_error_norm(state.kb, state.lam, self.p_trocar)
+        i, count, rcm_error = kernel.admit(
+            self._JT, self._q_last, state.q, self._step_max, self._ticks_since, self._dq,
+            state.kb, state.lam, self.p_trocar,
+        )  # fmt: skip
+        return (self._jump_reason(i, count) if i >= 0 else None), rcm_error
+
     def check_input(self, q: ArrayLike, lam: float) -> ControlState | Stop:
         """The tick's `ControlState`, or the `Stop` rules 1-4 call for.
 
@@ -194,16 +206,7 @@ class SafetyMonitor:
             if self._held is None or self.latched is None:  # (a state fault gives way)
                 return self._hold_last(NON_FINITE_INPUT)
             return Stop(self._held[0], self._held[1], self.latched, self.rcm_error)
-        jump = None
-        if self._q_last is None:  # the first tick after reset: no jump rule
-            rcm_error = kernel.rcm_error_norm(state.kb, state.lam, self.p_trocar)
-        else:
-            i, count, rcm_error = kernel.admit(
-                self._JT, self._q_last, state.q, self._step_max, self._ticks_since, self._dq,
-                state.kb, state.lam, self.p_trocar,
-            )  # fmt: skip
-            if i >= 0:
-                jump = self._jump_reason(i, count)
+        jump, rcm_error = self._jump_and_rcm(state)
         self._q_last, self._lam_last = state.q, state.lam  # the state's own copy of q
         self._ticks_since = 1
         self.rcm_error = rcm_error
@@ -245,17 +248,11 @@ class SafetyMonitor:
             if self._held is None or self.latched is None:  # (a state fault gives way)
                 return self._hold_last(f"track: {NON_FINITE_INPUT}")
             return Stop(self._held[0], self._held[1], self.latched, self.rcm_error)
-        if self._q_last is None:  # no tick measured since reset: no jump rule
-            rcm_error = kernel.rcm_error_norm(state.kb, state.lam, self.p_trocar)
-        else:
-            i, count, rcm_error = kernel.admit(
-                self._JT, self._q_last, state.q, self._step_max, self._ticks_since, self._dq,
-                state.kb, state.lam, self.p_trocar,
-            )  # fmt: skip
-            if i >= 0:  # never hold a glitched measurement
-                if self._held is None or self.latched is None:
-                    return self._hold_last(f"track: {self._jump_reason(i, count)}")
-                return Stop(self._held[0], self._held[1], self.latched, rcm_error)
+        jump, rcm_error = self._jump_and_rcm(state)
+        if jump is not None:  # never hold a glitched measurement
+            if self._held is None or self.latched is None:
+                return self._hold_last(f"track: {jump}")
+            return Stop(self._held[0], self._held[1], self.latched, rcm_error)
         if rcm_error > self.rcm_stop:
             if self.latched is None:
                 self.latched = (
