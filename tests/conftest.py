@@ -122,3 +122,13 @@ def panda_start():
     q0 = problem.q0_configuration(kin.robot)
     lam0 = kin.lambda_at(q0, problem.p_trocar).lam
     return problem, kin, q0, lam0
+
+
+def command_is_finite(cmd) -> bool:
+    """Every number of a controller `Command` (q_next, qdot, lam_next, lam_dot) is finite."""
+    return bool(
+        np.all(np.isfinite(cmd.q_next))
+        and np.all(np.isfinite(cmd.qdot))
+        and np.isfinite(cmd.lam_next)
+        and np.isfinite(cmd.lam_dot)
+    )

@@ -14,6 +14,7 @@ import pytest
 from rcmctl import ControllerConfig, LaparoscopeController, Target
 from rcmctl.control import Limit, LimitKind, LimitRows, Task
 from rcmctl.errors import InvalidShape, InvalidValue, NonFiniteInput
+from tests.conftest import command_is_finite
 
 N = 8  # panda: nv + 1
 
@@ -53,13 +54,7 @@ def _run(ctrl, q, lam, ticks):
     return q, lam, cmds
 
 
-def _finite(cmd) -> bool:
-    return bool(
-        np.all(np.isfinite(cmd.q_next))
-        and np.all(np.isfinite(cmd.qdot))
-        and np.isfinite(cmd.lam_next)
-        and np.isfinite(cmd.lam_dot)
-    )
+_finite = command_is_finite
 
 
 # -- construction -------------------------------------------------------------------------

@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 
 from rcmctl import ControllerConfig, LaparoscopeController, Target, load_robot
 from rcmctl.errors import InvalidValue, RcmctlError
+from tests.conftest import command_is_finite
 
 FUZZ = settings(
     max_examples=150,
@@ -41,13 +42,7 @@ def _controller(setup, hierarchy="pinv", **cfg):
     )
 
 
-def _finite(cmd) -> bool:
-    return bool(
-        np.all(np.isfinite(cmd.q_next))
-        and np.all(np.isfinite(cmd.qdot))
-        and np.isfinite(cmd.lam_next)
-        and np.isfinite(cmd.lam_dot)
-    )
+_finite = command_is_finite
 
 
 def _same(a, b) -> bool:
