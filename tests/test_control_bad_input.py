@@ -135,7 +135,7 @@ def test_a_task_that_skips_super_init_is_named(panda):
         name = "no_super"
 
         def __init__(self):  # no super().__init__(gain): no gain, weight, feedforward
-            pass
+            self.note = "forgot super().__init__"
 
     with pytest.raises(InvalidValue, match=r"no_super.*super\(\).__init__"):
         _make(panda, extra_tasks=[(NoSuper(), 0)])
@@ -378,7 +378,7 @@ def test_a_user_task_feedforward_of_the_wrong_shape_is_named(panda):
 
 # -- a step that raises changes nothing ---------------------------------------------------
 class _Boom(Exception):
-    pass
+    """What a user task or limit raises in these tests."""
 
 
 class _Flaky(Task):

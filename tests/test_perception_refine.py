@@ -51,10 +51,10 @@ class FakeModelTracker:
         return AttentionOutput(heat, (x, y), (x - 40, y - 30, x + 40, y + 30), 0.6, 3, a)
 
     def reset(self) -> None:
-        pass
+        """Stateless: nothing to forget."""
 
     def set_picture(self, picture: object) -> None:
-        pass
+        """The area is fixed at construction."""
 
 
 def refined(
