@@ -7,6 +7,8 @@ nothing non-finite (or silently zero) leaving the control path (docs/embedding.m
 from __future__ import annotations
 
 import math
+from decimal import Decimal
+from fractions import Fraction
 
 import numpy as np
 import pytest
@@ -166,6 +168,27 @@ def test_config_fields_of_the_wrong_type_are_invalid_values_naming_the_field(pan
         _explicit(panda, ControllerConfig(**{field: value}))
 
 
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("max_collision_pairs", 8.0),  # an integral float, as CollisionLimit takes it
+        ("max_collision_pairs", np.int32(8)),
+        ("smoothing", 1),
+        ("track_posture", np.bool_(False)),
+        ("rcm_stop", np.array(2e-3)),  # a 0-d array stands for its number
+        ("k_orientation", np.float32(5.0)),
+        ("k_orientation", Fraction(5)),
+        ("d_safe", Decimal("0.02")),
+        ("k_posture", 1),  # an int where the default is a float
+    ],
+)
+def test_config_fields_given_as_other_kinds_of_the_same_number_are_taken(panda, field, value):
+    """What worked before the type checks keeps working: a number is a number."""
+    ctrl = _explicit(panda, ControllerConfig(**{field: value}))
+    _, _, q0, lam0 = panda
+    assert _finite(ctrl.step(q0, lam0))
+
+
 @pytest.mark.parametrize("dt", ["0.001", b"0.001"])
 def test_a_dt_that_is_no_number_is_rejected(panda, dt):
     with pytest.raises(InvalidValue, match="dt"):
@@ -208,7 +231,6 @@ def _cap_rows(h=1e-3, G=None):
 NAN, INF = float("nan"), float("inf")
 BAD_LIMIT_VALUES = {
     "nan h": lambda lim: _cap_rows(h=NAN),
-    "inf h": lambda lim: _cap_rows(h=INF),
     "-inf h": lambda lim: _cap_rows(h=-INF),
     "nan G": lambda lim: _cap_rows(G=np.full((2, N), NAN)),
     "huge G": lambda lim: _cap_rows(G=np.full((2, N), 1e300)),  # its squares overflow
@@ -333,14 +355,49 @@ def test_a_non_finite_user_task_is_a_latched_stop_naming_it(panda, hierarchy, le
     assert all(math.isfinite(r) for c in cmds[:first] for r in c.diagnostics.residuals)
 
 
+@pytest.mark.parametrize("hierarchy", ["hqp", "pinv"])
+def test_a_limit_h_of_plus_inf_is_a_row_that_does_not_bind(panda, hierarchy):
+    """h = +inf is an unbounded row ("no limit on this side" or "inactive now"): solved as
+    a large finite h is, no stop (only NaN and -inf are bad data)."""
+    _, _, q0, lam0 = panda
+    runs = []
+    for h in (INF, 1e9):
+        ctrl = _make(panda, hierarchy, extra_tasks=[(_Pull(1.0), 1)],
+                     extra_limits=[_Cap(lambda lim, h=h: _cap_rows(h=h))])  # fmt: skip
+        runs.append(_run(ctrl, q0, lam0, 12)[2])
+    for a, b in zip(*runs, strict=True):
+        assert not a.diagnostics.stopped
+        np.testing.assert_array_equal(a.q_next, b.q_next)
+        np.testing.assert_array_equal(a.qdot, b.qdot)
+    assert max(abs(c.qdot[0]) for c in runs[0]) > 0.1  # the cap does not bind
+
+
+@pytest.mark.parametrize("hierarchy", ["hqp", "pinv"])
+@pytest.mark.parametrize("level", [0, 5])
+def test_a_user_task_may_return_lists_of_numbers(panda, hierarchy, level):
+    """error(), jacobian() and feedforward as lists (as they worked before the checks): the
+    same commands, bit for bit, as with numpy arrays."""
+    _, _, q0, lam0 = panda
+    runs = []
+    for wrap in (np.array, lambda a: np.asarray(a).tolist()):
+        task = _Evil(lambda t, w=wrap: w([0.01]), lambda t, w=wrap: w(np.eye(1, N, 0)))
+        task.feedforward = wrap([0.002])
+        runs.append(_run(_make(panda, hierarchy, extra_tasks=[(task, level)]), q0, lam0, 8)[2])
+    for a, b in zip(*runs, strict=True):
+        assert not a.diagnostics.stopped
+        np.testing.assert_array_equal(a.q_next, b.q_next)
+        np.testing.assert_array_equal(a.qdot, b.qdot)
+
+
 BAD_TASK_TYPES = {
     "error None": (lambda t: None, _j0, InvalidValue, "error"),
     "jacobian None": (_e0, lambda t: None, InvalidValue, "jacobian"),
     "error str": (lambda t: np.array(["a"]), _j0, InvalidValue, "error"),  # ValueError
     "error complex": (lambda t: np.array([1j]), _j0, InvalidValue, "error"),
-    "error list": (lambda t: [0.0], _j0, InvalidValue, "error"),
+    "error ragged list": (lambda t: [0.0, [1.0]], _j0, InvalidValue, "error"),
+    "error list of str": (lambda t: ["a"], _j0, InvalidValue, "error"),
     "error scalar": (lambda t: 0.0, _j0, InvalidValue, "error"),
-    "jacobian list": (_e0, lambda t: [[0.0] * 7 + [1.0]], InvalidValue, "jacobian"),
+    "jacobian ragged list": (_e0, lambda t: [[0.0] * 7 + [1.0], [0.0]], InvalidValue, "jacobian"),
     "error 2-d": (lambda t: np.zeros((1, 1)), _j0, InvalidShape, "error"),  # TypingError
     "jacobian 1-d": (_e0, lambda t: np.eye(1, N, 7)[0], InvalidShape, "jacobian"),
     "jacobian 7 columns": (_e0, lambda t: np.zeros((1, N - 1)), InvalidShape, "jacobian"),

@@ -25,8 +25,10 @@ the limits) is the command that leaves `step`.
 
 from __future__ import annotations
 
+import decimal
 import json
 import math
+import numbers
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, fields, replace
@@ -300,10 +302,10 @@ def _extra_task(entry: object) -> ExtraTask:
 
 
 def _is_real(value: object) -> bool:
-    """A real number (int or float, numpy's included), not a bool, str or complex."""
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(
-        value, (bool, np.bool_)
-    )
+    """A real number (int, float, numpy's, a Fraction or a Decimal), not a bool, str or
+    complex."""
+    real = (numbers.Real, decimal.Decimal, np.integer, np.floating)
+    return isinstance(value, real) and not isinstance(value, (bool, np.bool_))
 
 
 def _check_config(cfg: ControllerConfig) -> None:
@@ -314,11 +316,13 @@ def _check_config(cfg: ControllerConfig) -> None:
     for f in fields(cfg):
         value, default = getattr(cfg, f.name), f.default
         name = f"ControllerConfig.{f.name}"
+        if isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "biuf":
+            value = value.item()  # a 0-d numpy array stands for its number
         if isinstance(default, bool):
-            if not isinstance(value, (bool, np.bool_)):
+            if not (isinstance(value, (bool, np.bool_)) or (_is_real(value) and value in (0, 1))):
                 raise InvalidValue(f"{name} must be a bool, got {value!r}")
         elif isinstance(default, int):
-            if not _is_real(value) or not isinstance(value, (int, np.integer)):
+            if not (_is_real(value) and math.isfinite(value) and value == int(value)):
                 raise InvalidValue(f"{name} must be an integer, got {value!r}")
         elif isinstance(default, float):
             if not _is_real(value):

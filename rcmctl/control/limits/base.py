@@ -162,11 +162,12 @@ def _checked(
 
 
 def _finite(limit: object, part: LimitRows) -> None:
-    """`NonFiniteRows` naming the limit unless G's squares and h are finite."""
+    """`NonFiniteRows` naming the limit unless G's squares are finite and h holds bounds
+    (finite or +inf: a row that does not bind)."""
     if not _checks.squares_ok(part.G):
         _checks.squares_finite(f"{_label(limit)}.G", part.G)
-    if not _checks.finite_ok(part.h):
-        _checks.finite(f"{_label(limit)}.h", part.h)
+    if not _checks.bound_ok(part.h):
+        _checks.bound(f"{_label(limit)}.h", part.h)
 
 
 def stack_limits(limits: Sequence[Limit], state: ControlState) -> LimitRows:

@@ -80,13 +80,14 @@ class Task(ABC):
 def checked_rows(task: Task, state: ControlState) -> tuple[Vec, Vec]:
     """(J, v) of an extra task at the state (unweighted), its output checked
     (`rcmctl.control._checks`): `jacobian(state)` a numpy array (k, nv + 1) and `error(state)`
-    one (k,) of real numbers (`feedforward` None or such an array), else `InvalidValue` /
-    `InvalidShape` naming the task; a non-finite error or feedforward, or a J or v whose
-    squares overflow, raise `NonFiniteRows` naming it. A task that overrides `velocity`
+    one (k,) of real numbers (`feedforward` None or such an array; lists of numbers are
+    taken as arrays), else `InvalidValue` / `InvalidShape` naming the task; a non-finite
+    error or feedforward, or a J or v whose squares overflow, raise `NonFiniteRows` naming
+    it. A task that overrides `velocity`
     is checked on the v it returns instead of its error. The messages are built only on
     failure (the tick's cost is a few numpy reductions)."""
     n = state.n
-    J = task.jacobian(state)
+    J = _checks.as_array(task.jacobian(state))
     if not _checks.real_ok(J, 2) or J.shape[1] != n:
         name = f"task {task.name!r}: jacobian(state)"
         _checks.real_array(name, J, ("k", n))
@@ -95,13 +96,13 @@ def checked_rows(task: Task, state: ControlState) -> tuple[Vec, Vec]:
     if not _checks.squares_ok(J):
         _checks.squares_finite(f"task {task.name!r}: jacobian(state)", J)
     if type(task).velocity is Task.velocity:  # v from the checked error
-        e = task.error(state)
+        e = _checks.as_array(task.error(state))
         if not _checks.real_ok(e, 1) or e.shape[0] != k:
             name = f"task {task.name!r}: error(state)"
             _checks.real_array(name, e, (k,))
             raise InvalidShape(f"{name} (one entry per row of jacobian(state), {J.shape})",
                                (k,), e.shape)  # fmt: skip
-        ff = task.feedforward
+        ff = _checks.as_array(task.feedforward)
         if ff is not None and (not _checks.real_ok(ff, 1) or ff.shape[0] != k):
             name = f"task {task.name!r}: feedforward"
             _checks.real_array(name, ff, (k,))
@@ -113,7 +114,7 @@ def checked_rows(task: Task, state: ControlState) -> tuple[Vec, Vec]:
                 _checks.finite(f"task {task.name!r}: feedforward", ff)
             _checks.squares_finite(f"task {task.name!r}: velocity (K error + feedforward)", v)
     else:
-        v = task.velocity(state)
+        v = _checks.as_array(task.velocity(state))
         if not _checks.real_ok(v, 1) or v.shape[0] != k:
             name = f"task {task.name!r}: velocity(state)"
             _checks.real_array(name, v, (k,))
