@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
 import tempfile
@@ -126,8 +127,10 @@ def staged_folder(path: str | Path, flag: str = "--out") -> Iterator[Path]:
       did not write are kept, and the temporary folder is removed; on failure only the
       temporary folder is removed, so `path` holds exactly what it held.
 
-    A failure is any exception, Ctrl-C included. An OSError (a full disk) is re-raised as
-    `InvalidValue` naming `flag`; so is a file of the run whose place is a folder.
+    A failure is any exception, Ctrl-C included. An OSError of writing the output (a file
+    under the folder, or a full disk, a quota, a read-only file system) is re-raised as
+    `InvalidValue` naming `flag`, and so is a file of the run whose place is a folder; any
+    other exception of the run (an input it could not read) propagates as it is.
     """
     path = Path(path)
     if path.exists() and not path.is_dir():
@@ -147,19 +150,49 @@ def staged_folder(path: str | Path, flag: str = "--out") -> Iterator[Path]:
         raise InvalidValue(f"{flag} {str(path)!r}: cannot write: {exc.strerror or exc}") from exc
     done = False
     try:
-        yield tmp
-        if existed:
-            _move_into(tmp, path, flag)
-        else:
-            os.chmod(tmp, _mode_for_folder())  # mkdtemp makes 0700; give what mkdir would
-            os.rename(tmp, path)
+        try:
+            yield tmp
+        except OSError as exc:
+            if not _writing(exc, (tmp, path)):  # the run's own error (an input it read)
+                raise
+            raise InvalidValue(
+                f"{flag} {str(path)!r}: cannot write: {exc.strerror or exc}"
+            ) from exc
+        try:
+            if existed:
+                _move_into(tmp, path, flag)
+            else:
+                os.chmod(tmp, _mode_for_folder())  # mkdtemp makes 0700; give what mkdir would
+                os.rename(tmp, path)
+        except OSError as exc:
+            raise InvalidValue(
+                f"{flag} {str(path)!r}: cannot write: {exc.strerror or exc}"
+            ) from exc
         done = True
-    except OSError as exc:
-        raise InvalidValue(f"{flag} {str(path)!r}: cannot write: {exc.strerror or exc}") from exc
     finally:
         shutil.rmtree(tmp, ignore_errors=True)  # all of it on failure, the empty folders else
         if not done:
             _remove_made(made)
+
+
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EFBIG}
+
+
+def _writing(exc: OSError, places: tuple[Path, ...]) -> bool:
+    """Whether `exc` came from writing the output: its file lies under one of `places`, or
+    it names no file and is an errno only writing gives (a full disk, a quota, a
+    read-only file system, a file too large)."""
+    names = [n for n in (exc.filename, exc.filename2) if n is not None]
+    if not names:
+        return exc.errno in _WRITE_ERRNOS
+    for name in names:
+        try:
+            p = Path(os.fsdecode(name)).absolute()
+        except (TypeError, ValueError):
+            continue
+        if any(p.is_relative_to(place.absolute()) for place in places):
+            return True
+    return False
 
 
 def _make_parents(flag: str, folder: Path) -> list[Path]:
@@ -201,11 +234,23 @@ def _move_into(src: Path, dst: Path, flag: str) -> None:
         os.replace(f, target)
 
 
-def _mode_for_folder() -> int:
-    """The permissions `mkdir` gives a new folder under the umask."""
+def _umask() -> int:
+    """The process's umask, read without changing it where the system tells it (Linux's
+    /proc/self/status): `os.umask(0)` sets it for every thread until it is put back, so a
+    file another thread creates meanwhile would get mode 0666."""
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
     umask = os.umask(0)
     os.umask(umask)
-    return 0o777 & ~umask
+    return umask
+
+
+def _mode_for_folder() -> int:
+    """The permissions `mkdir` gives a new folder under the umask."""
+    return 0o777 & ~_umask()
 
 
 def _mode_for(path: Path) -> int:
@@ -213,9 +258,7 @@ def _mode_for(path: Path) -> int:
     try:
         return path.stat().st_mode & 0o7777
     except OSError:
-        umask = os.umask(0)
-        os.umask(umask)
-        return 0o666 & ~umask
+        return 0o666 & ~_umask()
 
 
 def write_text_atomic(path: str | Path, text: str, flag: str = "output") -> None:

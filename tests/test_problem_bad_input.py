@@ -525,3 +525,37 @@ def test_staged_folder_moves_nothing_when_one_file_of_the_run_has_no_place(
             (tmp / "sub").mkdir()
             (tmp / "sub" / "b.txt").write_text("new\n")
     assert _tree(out) == before
+
+
+@pytest.mark.parametrize("existed", [False, True])
+def test_staged_folder_lets_the_runs_own_errors_through(tmp_path: Path, existed: bool) -> None:
+    """Only writing the output is reported as a --out problem: an input the run cannot
+    read propagates as itself (it was an InvalidValue blaming --out), and nothing is left
+    behind either way."""
+    import os
+
+    from rcmctl._io import _umask, staged_folder
+    from rcmctl.errors import InvalidValue
+
+    out = tmp_path / "new" / "D"
+    if existed:
+        out.mkdir(parents=True)
+    missing = tmp_path / "no_such_input.txt"
+    with pytest.raises(FileNotFoundError, match="no_such_input"):
+        with staged_folder(out):
+            missing.read_text()
+    assert out.is_dir() == existed and (existed or not out.parent.exists())
+    with pytest.raises(InvalidValue, match=r"--out .*cannot write: No space left"):
+        with staged_folder(out) as tmp:
+            (tmp / "a.txt").write_text("partial")
+            raise OSError(28, "No space left on device")  # a write with no file name
+    with pytest.raises(InvalidValue, match=r"--out .*cannot write"):
+        with staged_folder(out) as tmp:
+            raise PermissionError(13, "Permission denied", str(tmp / "a.txt"))
+    assert not out.exists() or _tree(out) == {}
+    # the umask is read without being changed (os.umask(0) would be seen by other threads)
+    mask = os.umask(0o027)
+    try:
+        assert _umask() == 0o027
+    finally:
+        os.umask(mask)
