@@ -114,6 +114,54 @@ def test_candidates_and_centre_follow_the_picture_area() -> None:
     assert area.x0 <= out.box_px[0] and out.box_px[2] <= area.x1
 
 
+class FixedHeatTracker(FakeModelTracker):
+    """Returns the heatmap it is given (centre fixed), for checks of the cell lookup that
+    do not go through Letterbox."""
+
+    def __init__(self, area: PictureArea, heat: np.ndarray, centre):
+        super().__init__(area, centre)
+        self.heat = heat
+
+    def step(self, frame: np.ndarray) -> AttentionOutput:
+        out = super().step(frame)
+        return AttentionOutput(self.heat, out.center_px, out.box_px, 0.6, 3, self.area)
+
+
+def test_the_heatmap_is_read_in_the_cell_under_the_tip() -> None:
+    """The full 480 x 360 frame letterboxed into 128 px: scale 128 / 480, 16 px of padding
+    above, so frame pixel (x, y) lies in heatmap cell (row, col) = (floor(y / 15 + 4),
+    floor(x / 15)) of 32 x 32 (worked out by hand here, not with Letterbox)."""
+    img = instrument(tissue(), (-20, 300), (240, 180), 60)
+    area = PictureArea.full(H, W)
+    ((x, y),) = tip_candidates(img, area)
+    row, col = int(np.floor(y / 15 + 4)), int(np.floor(x / 15))
+    for cell, taken in (((row, col), True), ((row, col + 2), False), ((row - 2, col), False)):
+        heat = np.zeros((N, N), np.float32)
+        heat[cell] = 0.6
+        t = TipRefinedTracker(small_model())
+        t.tracker = FixedHeatTracker(area, heat, (100, 100))  # type: ignore[assignment]
+        out = t.step(img)
+        assert t.last_refined == taken, cell
+        assert out.center_px == (pytest.approx((x, y)) if taken else (100, 100))
+
+
+def test_a_circular_picture_gives_tips_inside_the_circle() -> None:
+    """Behind a circular mask the instrument enters from the circle's edge; its tip is
+    found, and the centre snapped onto it lies inside the circle."""
+    frame = np.zeros((H, W, 3), np.uint8)
+    cx, cy, r = 240.0, 180.0, 170.0
+    yy, xx = np.mgrid[0:H, 0:W]
+    inside = (xx + 0.5 - cx) ** 2 + (yy + 0.5 - cy) ** 2 <= r * r
+    scene = instrument(tissue(), (40, 230), (250, 170), 50)
+    frame[inside] = scene[inside]
+    area = PictureArea(70, 10, 410, 350, (cx, cy, r))
+    (tip,) = tip_candidates(frame, area)
+    assert area.contains(*tip) and np.linalg.norm(tip - [250, 170]) < 0.05 * np.hypot(H, W)
+    t, out = refined(frame, area, tip + np.array([8, -6]))
+    assert t.last_refined and out.center_px == pytest.approx(tuple(tip))
+    assert area.contains(*out.center_px)
+
+
 def test_fraction_is_checked() -> None:
     model = small_model()
     for bad in (0.0, -0.5, 1.5, float("nan"), "0.5", True, None):
