@@ -140,7 +140,7 @@ def staged_folder(path: str | Path, flag: str = "--out") -> Iterator[Path]:
     try:
         tmp = Path(
             tempfile.mkdtemp(
-                prefix=".rcmctl-partial-" if existed else f".{path.name}.",
+                prefix=".rcmctl-partial-" if existed else f".{path.name[:200]}.",
                 suffix="" if existed else ".partial",
                 dir=path if existed else path.parent,
             )

@@ -559,3 +559,14 @@ def test_staged_folder_lets_the_runs_own_errors_through(tmp_path: Path, existed:
         assert _umask() == 0o027
     finally:
         os.umask(mask)
+
+
+def test_staged_folder_takes_a_name_as_long_as_the_file_system_allows(tmp_path: Path) -> None:
+    """The hidden sibling is named after the folder, shortened: a 250-character name (the
+    limit is 255) is no reason to fail."""
+    from rcmctl._io import staged_folder
+
+    out = tmp_path / ("d" * 250)
+    with staged_folder(out) as tmp:
+        (tmp / "a.txt").write_text("x")
+    assert (out / "a.txt").read_text() == "x"
