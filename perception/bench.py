@@ -176,11 +176,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--decode-threads", type=int, default=4)
     p.add_argument("--decode-rounds", type=int, default=10)
     args = p.parse_args(argv)
-    if args.decode:
-        if args.decode_threads < 1 or args.decode_rounds < 1:
-            print("perception.bench: error: --decode-threads and --decode-rounds must be >= 1",
+    least = {  # each statistic needs frames: the heads' steady state starts after both caches
+        "--long-frames": (args.long_frames, SurgLATConfig().long_cache + 36),
+        "--shipped-frames": (args.shipped_frames, 20),  # the worst case skips 10 warm-up
+        "--paper-frames": (args.paper_frames, 1),
+        "--threads": (args.threads, 0),
+        "--decode-threads": (args.decode_threads, 1),
+        "--decode-rounds": (args.decode_rounds, 1),
+    }
+    for flag, (value, low) in least.items():
+        if value < low:
+            print(f"perception.bench: error: {flag} {value}: expected an integer >= {low}",
                   file=sys.stderr)  # fmt: skip
             return 2
+    if args.decode:
         print("a clip of 32 frames 1920x1080 JPEG -> 512x512 inputs, per setting:")
         times = bench_decode(args.decode_threads, args.decode_rounds)
         one = statistics.median(times[1])

@@ -242,6 +242,8 @@ def _generate(args: argparse.Namespace, flags: list[ConfigFlag]) -> None:
     ):
         if n < 0:
             raise InvalidConfig(flag, n, "a number of videos >= 0")
+    if args.seed < 0:
+        raise InvalidConfig("--seed", args.seed, "an integer >= 0 (numpy's seeds)")
     if args.examples:
         from perception.data.examples import write_examples
 
@@ -265,6 +267,10 @@ def _generate(args: argparse.Namespace, flags: list[ConfigFlag]) -> None:
     _check_out_dir("--out", args.out)
     if args.generator_version is None:
         args.generator_version = GENERATOR_VERSIONS[-1]
+    if args.train_videos + args.val_videos + args.unseen_videos == 0:
+        raise InvalidConfig(
+            "--train-videos/--val-videos/--unseen-videos", 0, "at least one video to write"
+        )
     if args.unseen_videos > 0 and args.generator_version != 2:
         raise InvalidConfig(
             "--unseen-videos",
@@ -296,11 +302,28 @@ def _check_out_dir(flag: str, path: str) -> None:
 def _evaluate(args: argparse.Namespace) -> None:
     from perception.evaluate import evaluate_split, format_table
 
-    models = {}
+    models: dict[str, str] = {}
     for item in args.checkpoint:
         name, _, path = item.rpartition("=")
-        models[name or Path(path).stem] = path
+        if not path:
+            raise InvalidConfig("--checkpoint", item, "NAME=PATH or PATH, with a path")
+        name = name or Path(path).stem
+        if name in models:
+            raise InvalidConfig(
+                "--checkpoint", item, f"a name not given twice ({name!r} is {models[name]!r})"
+            )
+        models[name] = path
     baselines = [b for b in args.baselines.split(",") if b]
+    for flag, value in (("--max-videos", args.max_videos), ("--threads", args.threads)):
+        if value < 0:
+            raise InvalidConfig(flag, value, "an integer >= 0 (0: all videos / the default)")
+    if not models and not baselines:
+        raise InvalidConfig("--checkpoint/--baselines", "", "a checkpoint or a baseline to run")
+    if args.tips and not models:
+        raise InvalidConfig("--tips", True, "a --checkpoint to refine onto tips")
+    json_path = Path(args.json) if args.json else None
+    if json_path is not None and (json_path.is_dir() or not json_path.parent.is_dir()):
+        raise InvalidConfig("--json", args.json, "a file name in an existing folder")
     results = evaluate_split(
         args.data,
         args.split,
@@ -312,8 +335,14 @@ def _evaluate(args: argparse.Namespace) -> None:
         tips=args.tips,
     )
     print(format_table(results, args.data, args.split))
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2))
+    if json_path is not None:  # whole or not at all: a temporary file renamed over it
+        tmp = json_path.with_name(f".{json_path.name[:200]}.{os.getpid()}.partial")
+        try:
+            tmp.write_text(json.dumps(results, indent=2))
+            os.replace(tmp, json_path)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            raise InvalidConfig("--json", args.json, f"a writable file ({exc.strerror})") from exc
 
 
 def main(argv: Sequence[str] | None = None) -> int:

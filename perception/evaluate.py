@@ -148,6 +148,8 @@ def evaluate_split(
     """Run every model checkpoint and baseline on the split; returns metrics per method.
     With `tips`, each checkpoint runs a second time as a `TipRefinedTracker` ("NAME +
     tips")."""
+    if max_videos is not None and not (isinstance(max_videos, int) and max_videos >= 0):
+        raise InvalidConfig("max_videos", max_videos, "an integer >= 0, or None for all")
     unknown = [b for b in baselines if b not in BASELINES]
     if unknown:
         raise InvalidConfig("baselines", unknown, f"a subset of {BASELINES}")
@@ -167,6 +169,10 @@ def evaluate_split(
                 gt[t] = [(cx - bw / 2) * w, (cy - bh / 2) * h, (cx + bw / 2) * w, (cy + bh / 2) * h]
         if np.isfinite(gt[:, 0]).sum() >= 2:
             videos.append((frames, gt))
+    if not videos:
+        raise DatasetError(
+            f"no video of split {split!r} in {str(root)!r} has two labelled frames to score"
+        )
     methods: dict[str, Any] = {}
     if "center" in baselines:
         methods["Fixed centre box"] = CenterBoxBaseline(*_mean_train_size(root))

@@ -218,3 +218,20 @@ def test_a_cut_restarts_the_tracker_on_the_new_picture(tmp_path: Path, capsys) -
     assert {tuple(x["picture"]) for x in lines[:10]} == {(68, 0, 388, 256)}
     assert {tuple(x["picture"]) for x in lines[10:]} == {(0, 28, 456, 228)}
     assert "1 restarts" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("model", ["surglat", "surglat-tips", "classical"])
+def test_a_video_too_small_to_track_is_exit_2_and_keeps_the_output(
+    tmp_path: Path, capsys, model: str
+) -> None:
+    """A 1 x 1 pixel video gave 'valid' targets with a score of 0.21 and no warning."""
+    path = tmp_path / "one.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 25.0, (1, 1))
+    for _ in range(5):
+        writer.write(np.full((1, 1, 3), 128, np.uint8))
+    writer.release()
+    out = tmp_path / "t.jsonl"
+    out.write_text("earlier\n")
+    assert main(["perceive", "--video", str(path), "--out", str(out), "--model", model]) == 2
+    assert "1 x 1 px; expected at least 16 x 16" in capsys.readouterr().err
+    assert out.read_text() == "earlier\n"

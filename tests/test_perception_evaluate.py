@@ -161,3 +161,82 @@ def test_cli_evaluate_and_generate(setup, tmp_path, capsys):
         == 0
     )
     assert len(list((tmp_path / "g" / "images" / "train" / "synth_train_000").glob("*.jpg"))) == 3
+
+
+@pytest.mark.parametrize(
+    ("extra", "named"),
+    [
+        (["--max-videos", "-1"], "--max-videos"),  # was a Python slice: 1 of 2 videos scored
+        (["--threads", "-3"], "--threads"),  # torch's RuntimeError
+        (["--baselines", ""], "--checkpoint/--baselines"),  # nothing to run: StopIteration
+        (["--baselines", ",,", "--tips"], "--checkpoint/--baselines"),
+        (["--tips"], "--tips"),  # silently ignored without a checkpoint
+        (["--checkpoint", "a="], "--checkpoint"),  # "no usable weights at '.'"
+        (["--checkpoint", "x=CKPT", "--checkpoint", "x=CKPT"], "given twice"),
+        (["--checkpoint", "CKPT", "--checkpoint", "CKPT"], "given twice"),  # both stems
+        (["--json", "NOFOLDER/r.json"], "--json"),  # failed after the whole run
+        (["--json", "TMP"], "--json"),  # a directory
+    ],
+)
+def test_evaluate_flags_that_cannot_work_are_exit_2_before_the_run(
+    setup, tmp_path, capsys, extra, named
+):
+    root, ckpt = setup
+    argv = [a.replace("CKPT", str(ckpt)).replace("NOFOLDER", str(tmp_path / "none"))
+            for a in extra]  # fmt: skip
+    argv = [str(tmp_path) if a == "TMP" else a for a in argv]
+    base = ["evaluate", "--data", str(root), "--split", "val"]
+    if "--baselines" not in argv:
+        base += ["--baselines", "center"]
+    assert main([*base, *argv]) == 2
+    out, err = capsys.readouterr()
+    assert named in err and "Model" not in out  # refused before any method ran
+
+
+def test_evaluate_on_a_split_without_labels_is_a_dataset_error(setup, tmp_path, capsys):
+    import shutil
+
+    root, _ = setup
+    bare = tmp_path / "bare"
+    shutil.copytree(root / "images", bare / "images")
+    (bare / "labels").mkdir()
+    assert main(["evaluate", "--data", str(bare), "--split", "val", "--baselines", "center"]) == 2
+    assert "two labelled frames" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("extra", "named"),
+    [
+        (["--train-videos", "0", "--val-videos", "0"], "at least one video"),  # a silent no-op
+        (["--jpeg-quality", "101"], "jpeg_quality"),  # OpenCV fell back to 100 with a warning
+        (["--jpeg-quality", "-5"], "jpeg_quality"),
+        (["--seed", "-1"], "--seed"),  # numpy's ValueError
+        (["--width", "100000", "--height", "100000"], "width/height"),  # a 30 GiB allocation
+        (["--frames-max", "99999999999999"], "frames_min/max"),
+    ],
+)
+def test_generate_values_out_of_range_are_exit_2(tmp_path, capsys, extra, named):
+    argv = ["generate", "--out", str(tmp_path / "g"), "--train-videos", "1",
+            "--val-videos", "0", "--width", "40", "--height", "32", "--frames-min", "3",
+            "--frames-max", "3"]  # fmt: skip
+    for i in range(0, len(extra), 2):  # the case's values replace the defaults above
+        if extra[i] in argv:
+            argv[argv.index(extra[i]) + 1] = extra[i + 1]
+        else:
+            argv += extra[i : i + 2]
+    assert main(argv) == 2
+    assert named in capsys.readouterr().err
+    assert not (tmp_path / "g" / "images").exists()
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [["--long-frames", "40"], ["--threads", "-1"], ["--shipped-frames", "0"],
+     ["--paper-e2e", "--paper-frames", "0"], ["--decode", "--decode-rounds", "-1"]],
+)  # fmt: skip
+def test_bench_flags_too_small_for_their_statistic_are_exit_2_up_front(capsys, argv):
+    from perception.bench import main as bench_main
+
+    assert bench_main(argv) == 2  # before the heads benchmark ran (which takes minutes)
+    out, err = capsys.readouterr()
+    assert argv[-2] in err and "expected an integer >=" in err and "heads" not in out

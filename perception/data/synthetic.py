@@ -60,6 +60,10 @@ def _rotate2(c: float, s: float, d: np.ndarray) -> np.ndarray:
     return np.array([_fma(c, d0, -s * d1), _fma(s, d0, c * d1)])
 
 
+MAX_SIDE = 4096  # [px] a frame side of the generator: 4K video; a video is held in memory
+MAX_FRAMES = 100_000  # frames per video (about an hour at 30 fps)
+
+
 @dataclass(frozen=True)
 class SyntheticConfig(Config):
     """Frame size, video length and encoding of the synthetic videos (`generate` flags)."""
@@ -75,14 +79,18 @@ class SyntheticConfig(Config):
     jpeg_quality: int = field(default=90, metadata=doc("JPEG quality of the written frames"))
 
     def __post_init__(self) -> None:
-        if self.width < 32 or self.height < 32:
-            raise InvalidConfig("width/height", (self.width, self.height), "at least 32 px each")
-        if not 1 <= self.frames_min <= self.frames_max:
+        if not (32 <= self.width <= MAX_SIDE and 32 <= self.height <= MAX_SIDE):
+            raise InvalidConfig(
+                "width/height", (self.width, self.height), f"32 to {MAX_SIDE} px each"
+            )
+        if not 1 <= self.frames_min <= self.frames_max <= MAX_FRAMES:
             raise InvalidConfig(
                 "frames_min/max",
                 (self.frames_min, self.frames_max),
-                "1 <= frames_min <= frames_max",
+                f"1 <= frames_min <= frames_max <= {MAX_FRAMES}",
             )
+        if not 0 <= self.jpeg_quality <= 100:
+            raise InvalidConfig("jpeg_quality", self.jpeg_quality, "0 to 100 (OpenCV's range)")
 
 
 def _smooth_noise(

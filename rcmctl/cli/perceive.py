@@ -371,8 +371,17 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+MIN_FRAME_SIDE = 16  # [px] smaller frames hold no picture to track (the model's input is 128)
+
+
 def _check_picture(args: argparse.Namespace, width: float, height: float) -> None:
-    """A --picture rectangle must lie inside the frame (exit 2 naming it)."""
+    """The frame must be at least MIN_FRAME_SIDE px each way, and a --picture rectangle
+    must lie inside it (exit 2 naming them)."""
+    if 0 < width < MIN_FRAME_SIDE or 0 < height < MIN_FRAME_SIDE:
+        raise InvalidValue(
+            f"--video {str(args.video)!r}: frames of {int(width)} x {int(height)} px; expected "
+            f"at least {MIN_FRAME_SIDE} x {MIN_FRAME_SIDE} px (nothing to track in less)"
+        )
     if not isinstance(args.picture, tuple) or not (width > 0 and height > 0):
         return  # no rectangle, or the container does not say: checked at the first frame
     x0, y0, x1, y1 = args.picture
