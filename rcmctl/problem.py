@@ -112,7 +112,7 @@ def _name(v: Any) -> bool:
 
 
 def _line(v: Any) -> bool:
-    return isinstance(v, str) and v.isprintable()
+    return isinstance(v, str) and v.replace("\t", " ").isprintable()  # a tab is whitespace
 
 
 def _strings(v: Any) -> bool:
@@ -143,7 +143,7 @@ _number.__doc__ = "a finite number"
 _positive.__doc__ = "a number > 0"
 _string.__doc__ = "a non-empty string"
 _name.__doc__ = "a non-empty string of printable characters (no NUL, newline or other control)"
-_line.__doc__ = "one line of printable characters (no NUL, newline or other control)"
+_line.__doc__ = "one line of printable characters or tabs (no NUL, newline or other control)"
 _strings.__doc__ = "a list of strings"
 _table.__doc__ = "a table"
 

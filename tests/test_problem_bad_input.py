@@ -570,3 +570,9 @@ def test_staged_folder_takes_a_name_as_long_as_the_file_system_allows(tmp_path: 
     with staged_folder(out) as tmp:
         (tmp / "a.txt").write_text("x")
     assert (out / "a.txt").read_text() == "x"
+
+
+def test_a_description_may_hold_a_tab(tmp_path: Path) -> None:
+    """Descriptions are one line of printable text; a tab is whitespace, not a control."""
+    path = _variant(tmp_path, 'description = "', 'description = "a\\tb ')
+    assert "\t" in Problem.load(path).description
