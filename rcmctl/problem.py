@@ -340,7 +340,10 @@ class Problem:
         spec = self.scope_spec
         mount = spec["mount_frame"] or robot.default_mount_frame
         if mount is None:
-            raise ProblemError("scope.mount_frame is required for a robot loaded from a URDF")
+            raise ProblemError(
+                "scope.mount_frame is required for a robot loaded from a URDF: the frame "
+                "the scope is clamped to (--mount-frame FRAME with rcmctl solve-init --urdf)"
+            )
         return Laparoscope.from_xyz_rpy(
             mount,
             spec["length"],

@@ -160,3 +160,48 @@ def test_scope_validation() -> None:
         Laparoscope("panda_link8", -0.1)
     with pytest.raises(InvalidValue, match="angle"):
         Laparoscope("panda_link8", 0.3, angle=2.0)
+
+
+SO100 = "example-robot-data/robots/so_arm_description/urdf/so100.urdf"
+
+
+def test_a_link_and_a_joint_sharing_a_name_load_lock_and_resolve_to_the_link() -> None:
+    """SO-100's link and joint are both called 'gripper': pinocchio's getFrameId and
+    buildReducedModel refuse such a name ("Several frames match the filter"), which
+    reached the CLI as an internal error. The link's frame is taken; names stay as they
+    are, in the full model and in the reduced one."""
+    import pinocchio as pin
+
+    from rcmctl.control.state import ControlState
+    from rcmctl.kinematics.rcm import RcmKinematics
+
+    path = example_robot_data_share() / SO100
+    robot = load_robot(path)
+    fid = robot.frame_id("gripper")
+    assert robot.model.frames[fid].type == pin.FrameType.BODY
+    locked = load_robot(path, locked_joints=["gripper"])
+    assert locked.nv == robot.nv - 1
+    names = [f.name for f in locked.model.frames]
+    assert "gripper" in names and not any("\x00" in n for n in names)
+    assert locked.model.frames[locked.frame_id("gripper")].type == pin.FrameType.BODY
+    # the clamp frame by that name, and a task's frame query at a state
+    kin = RcmKinematics(robot, Laparoscope.from_xyz_rpy("gripper", 0.2))
+    q = robot.neutral()
+    pose = ControlState(kin, q, 0.5).frame_pose("gripper")
+    data = robot.model.createData()
+    pin.framesForwardKinematics(robot.model, data, q)
+    assert pose.isApprox(data.oMf[fid])
+
+
+def test_solve_init_on_a_urdf_whose_link_and_joint_share_a_name(capsys) -> None:
+    from rcmctl.cli import EXIT_BAD_INPUT, main
+
+    path = str(example_robot_data_share() / SO100)
+    assert main(["solve-init", "--urdf", path, "--mount-frame", "gripper"]) == 0
+    capsys.readouterr()
+    argv = ["solve-init", "--urdf", path, "--mount-frame", "wrist", "--locked-joint", "gripper"]
+    assert main(argv) == EXIT_BAD_INPUT  # 5 joints left: too few, said plainly
+    err = capsys.readouterr().err
+    assert "has 5 joints" in err and "internal error" not in err
+    assert main(["solve-init", "--urdf", path]) == EXIT_BAD_INPUT
+    assert "--mount-frame" in capsys.readouterr().err

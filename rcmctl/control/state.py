@@ -23,6 +23,7 @@ from rcmctl import _validate
 from rcmctl.control import kernel
 from rcmctl.errors import FrameNotFound
 from rcmctl.kinematics.rcm import KinematicState, RcmKinematics
+from rcmctl.kinematics.robot import find_frame
 
 Vec = NDArray[np.float64]
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
@@ -129,8 +130,9 @@ class ControlState:
     def _frame_id(self, frame: str | int) -> int:
         model = self.kin.robot.model
         if isinstance(frame, str):
-            if model.existFrame(frame):
-                return int(model.getFrameId(frame))
+            fid = find_frame(model, frame)
+            if fid is not None:
+                return fid
         elif isinstance(frame, (int, np.integer)) and 0 <= int(frame) < model.nframes:
             return int(frame)
         raise FrameNotFound(str(frame), [f.name for f in model.frames])

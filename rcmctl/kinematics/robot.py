@@ -164,7 +164,8 @@ class Robot:
             joints = [self.joint_names[i] for i in bad]
             raise UrdfError(
                 f"{urdf_path}: joints {joints} have no positive velocity limit; "
-                "give one with velocity_limits={name: value}"
+                "give one: robot.velocity_limits = { name = value } in a problem file "
+                "(rcmctl solve-init --problem), velocity_limits={name: value} in load_robot"
             )
         # Keep pinocchio's own limits in sync (used by pin.randomConfiguration and PlaCo).
         for j in range(1, model.njoints):
@@ -191,10 +192,13 @@ class Robot:
             raise JointNotFound(joint, self.joint_names) from None
 
     def frame_id(self, frame: str) -> int:
-        """pinocchio frame id, or `FrameNotFound` listing the frames of the model."""
-        if not self.model.existFrame(frame):
+        """pinocchio frame id, or `FrameNotFound` listing the frames of the model. A name
+        that several frames carry (a URDF whose link and joint share a name) is the link's
+        (`find_frame`)."""
+        fid = find_frame(self.model, frame)
+        if fid is None:
             raise FrameNotFound(frame, [f.name for f in self.model.frames])
-        return int(self.model.getFrameId(frame))
+        return fid
 
     # -- configurations --------------------------------------------------------------
     def neutral(self) -> NDArray[np.float64]:
@@ -283,8 +287,9 @@ class Robot:
         parent_id = self.frame_id(parent_frame)
         parent = self.model.frames[parent_id]
         full = parent.placement * placement
-        if self.model.existFrame(name):
-            fid = int(self.model.getFrameId(name))
+        fid_or_none = find_frame(self.model, name)
+        if fid_or_none is not None:
+            fid = fid_or_none
             existing = self.model.frames[fid]
             if existing.parentJoint == parent.parentJoint and existing.placement.isApprox(full):
                 return fid
@@ -317,6 +322,53 @@ class Robot:
 
     def __repr__(self) -> str:
         return f"Robot({self.name!r}, nq={self.nq}, nv={self.nv}, joints={self.joint_names})"
+
+
+# the frame types a name is looked up in when several frames carry it: the link first
+_FRAME_PREFERENCE = (pin.FrameType.BODY, pin.FrameType.FIXED_JOINT, pin.FrameType.JOINT)
+_CLASH_SUFFIX = "\x00rcmctl-body"  # no URDF name holds a NUL
+
+
+def find_frame(model: pin.Model, name: str) -> int | None:
+    """The id of the frame called `name`, or None. pinocchio's `getFrameId(name)` refuses a
+    name that several frames carry ("Several frames match the filter"), as in URDFs whose
+    link and joint share a name (SO-100's `gripper`); then the link's frame is taken (a
+    URDF link's frame is its parent joint's frame: the same placement)."""
+    if not model.existFrame(name):
+        return None
+    matches = [f.type for f in model.frames if f.name == name]
+    if len(matches) == 1:
+        return int(model.getFrameId(name))
+    for kind in _FRAME_PREFERENCE:
+        if kind in matches:
+            return int(model.getFrameId(name, kind))
+    return int(model.getFrameId(name, matches[0]))
+
+
+def _reduced(full: pin.Model, lock_ids: list[int], q_ref: np.ndarray) -> pin.Model:
+    """`pin.buildReducedModel`, also for a model whose link and joint share a name, which
+    pinocchio's reduction refuses ("Several frames match the filter"): such links' frames
+    are renamed for the reduction and named back in the reduced model."""
+    names = [f.name for f in full.frames]
+    clash = {n for n in names if names.count(n) > 1}
+    renamed = []
+    for i, f in enumerate(full.frames):
+        if f.name in clash and f.type == pin.FrameType.BODY:
+            f.name = f.name + _CLASH_SUFFIX
+            full.frames[i] = f
+            renamed.append(i)
+    try:
+        model = pin.buildReducedModel(full, lock_ids, q_ref)
+    finally:
+        for i in renamed:  # (the full model too: it is the caller's)
+            f = full.frames[i]
+            f.name = f.name[: -len(_CLASH_SUFFIX)]
+            full.frames[i] = f
+    for i, f in enumerate(model.frames):
+        if f.name.endswith(_CLASH_SUFFIX):
+            f.name = f.name[: -len(_CLASH_SUFFIX)]
+            model.frames[i] = f
+    return model
 
 
 def load_robot(
@@ -396,7 +448,7 @@ def load_robot(
     for joint in locked_positions or {}:
         if joint not in lock_names:
             raise JointNotFound(joint, lock_names)
-    model = pin.buildReducedModel(full, sorted(lock_ids), q_ref) if lock_ids else full
+    model = _reduced(full, sorted(lock_ids), q_ref) if lock_ids else full
     return Robot(
         model,
         name=name,
