@@ -336,9 +336,10 @@ def find_frame(model: pin.Model, name: str) -> int | None:
     URDF link's frame is its parent joint's frame: the same placement)."""
     if not model.existFrame(name):
         return None
-    matches = [f.type for f in model.frames if f.name == name]
-    if len(matches) == 1:
-        return int(model.getFrameId(name))
+    try:
+        return int(model.getFrameId(name))  # (C++: cheap for a task's per-tick query)
+    except ValueError:  # several frames carry the name
+        matches = [f.type for f in model.frames if f.name == name]
     for kind in _FRAME_PREFERENCE:
         if kind in matches:
             return int(model.getFrameId(name, kind))
