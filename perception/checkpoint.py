@@ -23,6 +23,7 @@ from typing import Any
 
 import torch
 
+from perception._files import replace_file
 from perception.backbones import build_encoder, encoder_spec
 from perception.config import EncoderSpec, SurgLATConfig, TrainConfig
 from perception.errors import InvalidConfig, WeightsNotFound
@@ -119,9 +120,7 @@ def write_checkpoint(path: str | os.PathLike[str], checkpoint: Checkpoint) -> No
         "resume": checkpoint.resume,
     }
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(str(path) + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    replace_file(path, lambda tmp: torch.save(payload, tmp))
 
 
 def read_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:

@@ -23,6 +23,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from perception._files import replace_file
 from perception.config import SurgLATConfig, TrainConfig
 from perception.data.synthetic import GENERATOR_VERSIONS, SyntheticConfig
 from perception.errors import ConfigFileError, InvalidConfig, PerceptionError
@@ -335,13 +336,11 @@ def _evaluate(args: argparse.Namespace) -> None:
         tips=args.tips,
     )
     print(format_table(results, args.data, args.split))
-    if json_path is not None:  # whole or not at all: a temporary file renamed over it
-        tmp = json_path.with_name(f".{json_path.name[:200]}.{os.getpid()}.partial")
+    if json_path is not None:
+        text = json.dumps(results, indent=2)
         try:
-            tmp.write_text(json.dumps(results, indent=2))
-            os.replace(tmp, json_path)
+            replace_file(json_path, lambda tmp: tmp.write_text(text))
         except OSError as exc:
-            tmp.unlink(missing_ok=True)
             raise InvalidConfig("--json", args.json, f"a writable file ({exc.strerror})") from exc
 
 

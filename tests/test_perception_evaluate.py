@@ -240,3 +240,21 @@ def test_bench_flags_too_small_for_their_statistic_are_exit_2_up_front(capsys, a
     assert bench_main(argv) == 2  # before the heads benchmark ran (which takes minutes)
     out, err = capsys.readouterr()
     assert argv[-2] in err and "expected an integer >=" in err and "heads" not in out
+
+
+def test_replace_file_leaves_the_old_file_when_writing_fails(tmp_path):
+    """Result files and checkpoints are written whole or not at all (perception._files)."""
+    from perception._files import replace_file
+
+    path = tmp_path / "r.json"
+    path.write_text("old")
+
+    def half(tmp):
+        tmp.write_text("half")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        replace_file(path, half)
+    assert path.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["r.json"]
+    replace_file(path, lambda tmp: tmp.write_text("new"))
+    assert path.read_text() == "new" and len(list(tmp_path.iterdir())) == 1
