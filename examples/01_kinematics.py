@@ -1,10 +1,11 @@
 """01 - Kinematics: a robot with a laparoscope, the virtual-axis RCM and its Jacobian.
 
 Loads a bundled robot (or a URDF path), clamps a 0.35 m forward-viewing scope to its
-flange, finds the shaft point closest to the trocar (lambda) and checks the RCM Jacobian
+flange (--mount-frame; default: a bundled robot's flange, for a URDF path the model's last
+link), finds the shaft point closest to the trocar (lambda) and checks the RCM Jacobian
 J_rcm (3, nv + 1) against central finite differences.
 
-    python examples/01_kinematics.py [--robot panda|xarm7|PATH.urdf] [--seed 0]
+    python examples/01_kinematics.py [--robot panda|xarm7|PATH.urdf] [--mount-frame NAME] [--seed 0]
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
+import pinocchio as pin
 
 from rcmctl import Laparoscope, RcmKinematics, load_robot
 
@@ -19,11 +21,25 @@ from rcmctl import Laparoscope, RcmKinematics, load_robot
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--robot", default="panda", help="bundled robot name or URDF path")
+    ap.add_argument(
+        "--mount-frame",
+        metavar="NAME",
+        help="frame the scope is clamped to (default: the bundled robot's flange, "
+        "else the model's last link)",
+    )
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
     robot = load_robot(args.robot)  # grippers' fingers are locked for the bundled names
-    kin = RcmKinematics(robot, Laparoscope(robot.default_mount_frame, length=0.35))
+    links = [f.name for f in robot.model.frames if f.type == pin.FrameType.BODY]
+    mount = args.mount_frame
+    if mount is None:
+        # a URDF path has no default mount frame: take the last link (the tip of a chain)
+        mount = robot.default_mount_frame or links[-1]
+        print(f"mount frame: {mount} (pass --mount-frame NAME for another)")
+    if not robot.model.existFrame(mount):
+        ap.error(f"--mount-frame {mount!r} is not a frame of {robot.name}; its links: {links}")
+    kin = RcmKinematics(robot, Laparoscope(mount, length=0.35))
     q = robot.random_configuration(np.random.default_rng(args.seed))
     state = kin.state(q)
     p_trocar = kin.p_rcm(q, 0.7) + np.array([0.001, -0.002, 0.0])  # near the shaft

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from rcmctl.kinematics.robot import example_robot_data_share
+
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 
 RUNS = {
@@ -40,3 +42,37 @@ def test_example_runs(script: str) -> None:
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert proc.stdout.strip()
+
+
+# example-robot-data is a dependency (pyproject.toml): its arms are URDF paths that rcmctl
+# does not bundle, so they have no default mount frame
+URDF_ARMS = ["ur_description/urdf/ur10_robot.urdf", "z1_description/urdf/z1.urdf"]
+
+
+def _run_01(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(EXAMPLES / "01_kinematics.py"), *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+@pytest.mark.parametrize("urdf", URDF_ARMS)
+def test_example_01_on_a_urdf_path(urdf: str) -> None:
+    """`--robot PATH.urdf` as advertised: the scope goes on the model's last link (it
+    crashed with a Boost.Python.ArgumentError on `default_mount_frame` None)."""
+    path = example_robot_data_share() / "example-robot-data" / "robots" / urdf
+    proc = _run_01("--robot", str(path))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "mount frame:" in proc.stdout and "max |J - J_fd|" in proc.stdout
+
+
+def test_example_01_mount_frame_option() -> None:
+    proc = _run_01("--robot", "panda", "--mount-frame", "panda_hand")
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "scope on panda_hand" in proc.stdout
+    proc = _run_01("--robot", "panda", "--mount-frame", "no_such_link")
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert "--mount-frame 'no_such_link' is not a frame of panda" in proc.stderr
+    assert "Traceback" not in proc.stderr

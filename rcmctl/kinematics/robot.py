@@ -333,9 +333,15 @@ def find_frame(model: pin.Model, name: str) -> int | None:
     """The id of the frame called `name`, or None. pinocchio's `getFrameId(name)` refuses a
     name that several frames carry ("Several frames match the filter"), as in URDFs whose
     link and joint share a name (SO-100's `gripper`); then the link's frame is taken (a
-    URDF link's frame is its parent joint's frame: the same placement)."""
-    if not model.existFrame(name):
-        return None
+    URDF link's frame is its parent joint's frame: the same placement). A name that is
+    not a str raises `InvalidValue` (not pinocchio's Boost.Python argument error)."""
+    try:
+        if not model.existFrame(name):
+            return None
+    except TypeError:  # Boost.Python.ArgumentError: not a str (None: no mount frame given)
+        raise InvalidValue(
+            f"frame name: expected a str (a frame of the model), got {name!r}"
+        ) from None
     try:
         return int(model.getFrameId(name))  # (C++: cheap for a task's per-tick query)
     except ValueError:  # several frames carry the name

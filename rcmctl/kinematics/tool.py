@@ -49,6 +49,12 @@ class Laparoscope:
     mount_offset: pin.SE3 = field(default_factory=pin.SE3.Identity)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.mount_frame, str):
+            raise InvalidValue(
+                f"scope mount_frame: expected a frame name (str) of the robot, got "
+                f"{self.mount_frame!r} (a robot loaded from a URDF path has no "
+                "default_mount_frame: name its flange frame)"
+            )
         if not (np.isfinite(self.length) and self.length > 0):
             raise InvalidValue(f"scope length must be > 0 [m], got {self.length}")
         if not (np.isfinite(self.angle) and abs(self.angle) < np.pi / 2):
