@@ -309,13 +309,16 @@ def test_general_user_limit_hqp_holds_pinv_does_not_unless_all(panda):
 
 
 # -- the HQP's box bounds follow the row's structure -------------------------------------
+@pytest.mark.parametrize("active_set", [True, False], ids=["active_set", "proxqp"])
 @pytest.mark.parametrize("sign", [1.0, -1.0])
-def test_hqp_box_row_moving_between_columns(sign):
+def test_hqp_box_row_moving_between_columns(sign, active_set):
     """A user box row with one non-zero entry that moves between columns from tick to tick
-    (same labels, same kinds) bounds the variable where it is on each tick."""
+    (same labels, same kinds) bounds the variable where it is on each tick. The box-bound
+    cache (`HqpSolver._split`, keyed on the row's structure) is on the ProxQP path only
+    (active_set=False): the active-set cascade takes every row as a general row."""
     n = 4
     labels, kinds = ("user:moving",), (LimitKind.BOX,)
-    solver = HqpSolver()
+    solver = HqpSolver(active_set=active_set)
     J = np.eye(n)
     v = -sign * np.ones(n)  # the unconstrained optimum breaks the row: the QP path
     for col in [1, 2, 0, 3, 2, 2, 1]:
