@@ -174,8 +174,11 @@ class PlacoRcmSolver:
         self._build_index(names)
         solver = placo.KinematicsSolver(self.placo_robot)
         solver.mask_fbase(True)
-        solver.enable_joint_limits(True)
-        solver.enable_velocity_limits(True)
+        # the solver's limit switches, kept for `limit_rows` (what PlaCo's QP holds)
+        self.joint_limits = True
+        self.velocity_limits = True
+        solver.enable_joint_limits(self.joint_limits)
+        solver.enable_velocity_limits(self.velocity_limits)
         solver.dt = self.dt
         self.rcm_task = solver.add_position_task(RCM_FRAME, self.p_trocar)
         self.rcm_task.configure("rcm", "hard", 1.0)
@@ -187,6 +190,42 @@ class PlacoRcmSolver:
         self.posture_task.configure("posture", "soft", float(posture_weight))
         self.solver = solver
         self.last_cpu_time = 0.0
+
+    @property
+    def collision_geometries(self) -> int:
+        """Collision geometries in PlaCo's model: 0, since the URDF's geometry is stripped and
+        the model loaded with `Flags.ignore_collisions` (PlaCo needs only kinematics)."""
+        return int(self.placo_robot.collision_model.ngeoms)
+
+    def limit_rows(self) -> dict[str, str]:
+        """The limit rows of PlaCo's QP, read back from the solver's switches and PlaCo's
+        model (for a benchmark's printout; nothing here is on the tick).
+
+        Keyed by the `Limit.name` of the rcmctl limit each stands for: "joint_position"
+        (the Robot's position limits, continuous joints have none), "velocity" (joints and
+        the insertion rate) and "insertion" (the insertion range: the virtual slide joint's
+        position limits). There is never a "collision" entry: no distance constraint is
+        added to the solver and its model holds `collision_geometries` (0), so the
+        problem's obstacles are not part of PlaCo's problem."""
+        pr, robot, L = self.placo_robot, self.robot, self.length
+        rows: dict[str, str] = {}
+        if self.joint_limits:
+            # a joint without limits holds +-DBL_MAX (pinocchio's default) or infinities
+            bounded = sum(
+                bool(np.all(np.abs(pr.get_joint_limits(n)) < 1e300)) for n in robot.joint_names
+            )
+            rows["joint_position"] = f"joint position ({bounded} joints)"
+            lo, hi = (float(x) / L for x in pr.get_joint_limits(SLIDE_JOINT))
+            rows["insertion"] = f"insertion range [{lo:.4g}, {hi:.4g}]"
+        if self.velocity_limits:
+            v = np.asarray(pr.model.velocityLimit)
+            joints = np.array([v[pr.get_joint_v_offset(n)] for n in robot.joint_names])
+            scale = joints / robot.velocity_limit
+            lo, hi = float(scale.min()), float(scale.max())
+            scales = f"{lo:.4g}x" if hi - lo < 1e-12 else f"{lo:.4g}-{hi:.4g}x"
+            rate = v[pr.get_joint_v_offset(SLIDE_JOINT)] / L
+            rows["velocity"] = f"velocity (joints {scales} URDF, insertion {rate:.4g}/s)"
+        return rows
 
     def _build_index(self, placo_names: list[str]) -> None:
         """Index arrays between rcmctl's q (nq,) and PlaCo's state vector, built once.
