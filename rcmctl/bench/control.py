@@ -24,6 +24,13 @@ state vector written in one array operation, the targets, `update_kinematics()` 
 `solve(True)`, the state read back); its wall and CPU times stop before the adapter
 builds its `Diagnostics`.
 
+The report opens with one line on what PlaCo's problem lacks of rcmctl's limit rows and
+what it holds (`placo_rows_line`, from the controllers' limits and the adapter's
+`PlacoRcmSolver.limit_rows`): PlaCo is given no collision geometry, so its tick has no
+Coal distance rows. The goals are judged only on a run whose every rcmctl method had both
+free and limit-active ticks after the warm-up; a short run (1000 ticks on panda or xarm7
+stays away from the limits) prints its goal lines as not judged.
+
 Wall time is what a real-time loop sees; on a shared machine its p99 is dominated by
 the scheduler (another process running for a few ms), so each line also gives the p99
 of the thread's CPU time (`time.thread_time`), which excludes the time it was not
@@ -76,12 +83,66 @@ def bench_control(problem: Problem, ticks: int, with_placo: bool = True) -> list
     q0 = problem.q0_configuration(kin.robot)
     lam0 = kin.lambda_at(q0, np.asarray(problem.p_trocar)).lam
     pixels = _targets(intr, ticks // CAMERA_PERIOD + 1, np.random.default_rng(0))
-    refs = _placo_references(problem, kin, q0, lam0, pixels, ticks) if with_placo else None
     lines: list[str] = []
+    if with_placo:  # untimed, before the timed runs: what PlaCo's problem holds and lacks
+        rows_ctrl = LaparoscopeController.from_problem(problem, hierarchy="hqp", kinematics=kin)
+        lines.append(placo_rows_line(rows_ctrl, _placo_peer(problem, kin)))
+    refs = _placo_references(problem, kin, q0, lam0, pixels, ticks) if with_placo else None
     for title, block in SCHEDULES.items():
         lines.append(f"schedule: {title}")
         lines += _run(problem, kin, q0, lam0, pixels, refs, ticks, block)
     return lines
+
+
+def check_bench_control(problem: Problem, with_placo: bool = True) -> None:
+    """Refuse what `bench_control` would refuse before its first timed tick, without
+    timing anything: a q0 no closed-loop run can start from (`ProblemError`) and, with
+    PlaCo, a robot the PlaCo adapter cannot load (`InvalidValue`, e.g. a joint locked at a
+    value other than 0). `rcmctl bench control` checks every problem of its list this way
+    before it times the first."""
+    kin = problem.kinematics()
+    problem.check_closed_loop_start(kin, ControllerConfig())
+    if with_placo:
+        _placo_peer(problem, kin)
+
+
+def _placo_peer(problem: Problem, kin):
+    """The PlaCo peer of a timed run (and of the rows line: the same setup)."""
+    from rcmctl.peers.placo_rcm import PlacoRcmSolver
+
+    return PlacoRcmSolver(
+        kin, problem.p_trocar, lambda_range=(problem.lambda_min, problem.lambda_max)
+    )
+
+
+def placo_rows_line(ctrl: LaparoscopeController, peer) -> str:
+    """One line: the limit rows of rcmctl's problem (`ctrl.limits`, by `Limit.name`) that
+    PlaCo's lacks, and those it holds, as the adapter reads them back from PlaCo
+    (`PlacoRcmSolver.limit_rows`)."""
+    placo = peer.limit_rows()
+    ours = [lim.name for lim in ctrl.limits]
+    lacks = [_rcmctl_rows(ctrl, lim, peer) for lim in ctrl.limits if lim.name not in placo]
+    has = [placo[name] for name in ours if name in placo]
+    has += [placo[name] for name in placo if name not in ours]  # none of rcmctl's
+    joint = next((lim for lim in ctrl.limits if lim.name == "joint_position"), None)
+    margin = getattr(joint, "margin", 0.0)
+    if "joint_position" in placo and margin > 0:
+        has[has.index(placo["joint_position"])] += f", without rcmctl's {margin:g} rad margin"
+    lacked = "; ".join(lacks) if lacks else "none of rcmctl's limit rows"
+    return f"PlaCo lacks: {lacked}; PlaCo has: {', '.join(has) or 'no limit rows'}"
+
+
+def _rcmctl_rows(ctrl: LaparoscopeController, limit, peer) -> str:
+    """rcmctl's rows of one limit, in words, for the rows PlaCo lacks."""
+    if ctrl.collision is not None and limit is ctrl.collision:
+        checker = ctrl.collision.checker
+        return (
+            f"collision distance rows (rcmctl's: {len(checker.geoms)} robot geometries x "
+            f"{len(checker.obstacles)} obstacles, {', '.join(o.name for o in checker.obstacles)}, "
+            f"d_safe {ctrl.collision.d_safe:g} m; PlaCo's model has "
+            f"{peer.collision_geometries} collision geometries)"
+        )
+    return f"{limit.name} rows"
 
 
 def _placo_references(problem, kin, q0, lam0, pixels, ticks: int) -> list:
@@ -123,11 +184,7 @@ def _run(problem, kin, q0, lam0, pixels, refs, ticks: int, block: int) -> list[s
     names: list[str] = list(ctrls)
     peer = None
     if refs is not None:
-        from rcmctl.peers.placo_rcm import PlacoRcmSolver
-
-        peer = PlacoRcmSolver(
-            kin, problem.p_trocar, lambda_range=(problem.lambda_min, problem.lambda_max)
-        )
+        peer = _placo_peer(problem, kin)
         names.append(PLACO)
     times = {name: np.empty(ticks) for name in names}
     steps = {name: np.empty(ticks) for name in ctrls}
@@ -231,18 +288,33 @@ def _lines(ctrls, times, steps, cpu, rcm_max, ticks: int, with_placo: bool, acti
         free = f"{np.median(t[~a]) * 1e6:8.2f} us (n={int((~a).sum())})" if (~a).any() else "none"
         busy = f"{np.median(t[a]) * 1e6:8.2f} us (n={int(a.sum())})" if a.any() else "none"
         lines.append(f"  {name:<14s} free {free}   limit-active {busy}")
+    unjudged = _not_judged({name: active[name][warm:] for name in ctrls})
     if base is not None:
         for name, goal in RATIO_GOALS.items():
             ratio = np.median(times[name][warm:]) / base
-            verdict = "met" if ratio <= goal else "missed"
+            verdict = unjudged or ("met" if ratio <= goal else "missed")
             lines.append(
                 f"goal {name:<14s} tick median <= {goal:g}x lean PlaCo: {ratio:.2f}x ({verdict})"
             )
     for name in ctrls:
         p99 = np.percentile(steps[name][warm:], 99)
-        verdict = "met" if p99 < WHOLE_STEP_P99_GOAL else "missed"
+        verdict = unjudged or ("met" if p99 < WHOLE_STEP_P99_GOAL else "missed")
         lines.append(
             f"goal {name:<14s} whole-step p99 < {WHOLE_STEP_P99_GOAL * 1e6:.0f} us: "
             f"{p99 * 1e6:.0f} us ({verdict})"
         )
     return lines
+
+
+def _not_judged(active: dict[str, np.ndarray]) -> str | None:
+    """The goal lines' note instead of a verdict when a timed rcmctl method's run (after
+    the warm-up) had no limit-active tick or no free tick: a median of free ticks alone
+    (a short run stays away from the limits) says nothing about the goals. None: judge."""
+    missing = []
+    if any(not a.any() for a in active.values()):
+        missing.append("no limit-active ticks")
+    if any(a.all() for a in active.values()):
+        missing.append("no free ticks")
+    if not missing:
+        return None
+    return f"not judged: {' and '.join(missing)} in this run; run more ticks"
