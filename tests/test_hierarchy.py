@@ -327,3 +327,20 @@ def test_hqp_non_finite_lower_level_keeps_the_level_above():
         # level 3 is optimal within level 1's null space, as if level 2 were absent
         ref = HqpSolver().solve_problem(HierarchyProblem((J1, J3), (v1, v3), p.limits, n))
         np.testing.assert_allclose(sol.xi_dot, ref.xi_dot, atol=1e-9)
+
+
+@pytest.mark.parametrize("h0", [0.0, -7.8e-16, -0.05])
+def test_pinv_all_mode_moves_no_further_into_a_row_with_h_below_zero(h0):
+    """limit_mode="all": a damper's h rounded just below 0 at its bound (or an escape row)
+    leaves no room; the row used to be dropped from the scaling, and the level drove on
+    at full speed (through an obstacle, in a review's closed loop)."""
+    n = 3
+    J, v = np.eye(n), np.ones(n)
+    rows = LimitRows(np.array([[1.0, 0.0, 0.0]]), np.array([h0]), ("bound",), (LimitKind.BOX,))
+    p = HierarchyProblem((J,), (v,), rows, n)
+    xi = PinvSolver(limit_mode="all").solve_problem(p).xi_dot
+    assert xi[0] <= max(h0, 0.0) + 1e-12  # no further into the row
+    assert PinvSolver().solve_problem(p).xi_dot[0] == pytest.approx(1.0)  # default: not held
+    # a level moving out of the row is not held back
+    p_out = HierarchyProblem((J,), (-v,), rows, n)
+    assert PinvSolver(limit_mode="all").solve_problem(p_out).xi_dot[0] == pytest.approx(-1.0)

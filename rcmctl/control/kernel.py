@@ -778,8 +778,8 @@ def pinv_solve(J, v, lev, G, h, scale_rows, damping, thr, rtol, tol, xi, res, sc
     G xi <= h.
 
     xi_k = xi_{k-1} + (J_k N_{k-1})^# (v_k - J_k xi_{k-1}), N_k = N_{k-1} - V_k V_k^T;
-    then, if any row in `scale_rows` (indices; the velocity-kind rows, or every row with
-    h >= 0) is exceeded, the priority-ordered scaling of the contributions (see
+    then, if any row in `scale_rows` (indices: the velocity-kind rows, or, in "all" mode,
+    every row) is exceeded, the priority-ordered scaling of the contributions (see
     `PinvSolver`). Writes xi (n,), res (levels,) = ||J_k xi - v_k||, scales (levels,) and
     the indices of the active or violated rows (G xi >= h - tol (1 + |h|), G row non-zero)
     into active; returns (number of active rows, flags: F_FAILED for a non-finite xi,

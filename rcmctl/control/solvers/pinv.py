@@ -32,12 +32,14 @@ class PinvSolver(Solver):
     sum_{i<k} s_i dxi_i + s_k dxi_k within the rows, so a secondary task is sacrificed
     before the RCM correction, and xi_dot = 0 (always feasible for h >= 0) bounds the
     result. Which rows, by their `LimitKind`: `limit_mode="velocity"` (default) scales to
-    the rows of kind `velocity`; `"all"` to every row with h >= 0 whatever its kind
-    (position dampers, general and collision rows included: at a bound the motion stops
-    instead of sliding along it, which only a QP can do); `"none"` returns the raw
-    projection. pinv cannot hold the `box`, `general` and `collision` kinds (nor, in
-    `"all"`, a row with h < 0, e.g. a collision row asking to move away): rows still
-    violated are reported in `active_limits`.
+    the rows of kind `velocity`; `"all"` to every row whatever its kind (position dampers,
+    general and collision rows included: at a bound the motion stops instead of sliding
+    along it, which only a QP can do; a row with h < 0, e.g. a collision row asking to
+    move away, or a damper's h rounded to -1e-16 at its bound, leaves no room: no level
+    may move further into it, xi_dot = 0 still being feasible for it, but none is made
+    to move out); `"none"` returns the raw projection. pinv cannot hold the `box`,
+    `general` and `collision` kinds (nor, in `"all"`, make an h < 0 row's escape): rows
+    still violated are reported in `active_limits`.
 
     The arithmetic is the control kernel's (`kernel.pinv_solve`, `kernel.damped_pinv`).
     """
@@ -65,8 +67,8 @@ class PinvSolver(Solver):
         """Indices of the rows the levels are scaled to (see the class docstring)."""
         if self.limit_mode == "none" or not rows.size:
             return _NO_ROWS
-        if self.limit_mode == "all":
-            return np.flatnonzero(rows.h >= 0.0).astype(np.int64)
+        if self.limit_mode == "all":  # every row; one with h < 0 gives no room (kernel)
+            return np.arange(rows.size, dtype=np.int64)
         if rows.kinds is not self._mask_kinds:
             sel = [i for i, k in enumerate(rows.kinds) if k is LimitKind.VELOCITY]
             self._mask = np.array(sel, dtype=np.int64)
