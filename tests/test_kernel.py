@@ -500,15 +500,71 @@ def test_plain_python_fallback_is_lockstep_with_the_compiled_kernel(hierarchy):
 
 
 def test_cache_directory_is_per_user(tmp_path):
-    """Without NUMBA_CACHE_DIR the compiled kernels go to $XDG_CACHE_HOME/rcmctl/numba."""
+    """Without NUMBA_CACHE_DIR the compiled kernels go to $XDG_CACHE_HOME/rcmctl/numba,
+    and numba's own setting (for the host's other functions) is left as it was."""
+    if not _jit.ENABLED:
+        pytest.skip("numba is not available")
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     env["XDG_CACHE_HOME"] = str(tmp_path / "xdg")
     env["RCMCTL_NO_JIT"] = "0"
-    code = "from rcmctl.control import _jit; import numba; print(numba.config.CACHE_DIR)"
+    code = (
+        "import os, numba; from rcmctl.control import kernel; "
+        "print(kernel.fk._cache._cache_path); print(repr(numba.config.CACHE_DIR)); "
+        "print('NUMBA_CACHE_DIR' in os.environ)"
+    )
     res = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
     )
-    assert Path(res.stdout.strip()) == tmp_path / "xdg" / "rcmctl" / "numba"
+    path, numba_dir, env_set = res.stdout.split()
+    assert Path(path).parent == tmp_path / "xdg" / "rcmctl" / "numba"
+    assert numba_dir == "''" and env_set == "False"
+
+
+def test_kernel_sources_lists_every_module_with_njit_functions():
+    """Every cached function's stamp covers `_jit.KERNEL_SOURCES`: a module with njit
+    functions missing from it could change without recompiling its callers."""
+    root = Path(_jit.__file__).resolve().parent.parent
+    found = sorted(
+        str(p.relative_to(root))
+        for p in root.rglob("*.py")
+        if "\n@njit" in p.read_text() or p.name == "_jit.py"
+    )
+    assert found == sorted(_jit.KERNEL_SOURCES)
+
+
+def test_a_change_to_any_kernel_module_changes_every_cached_functions_stamp(tmp_path, monkeypatch):
+    """numba stamps a cached function with its own file only: `active_set`'s functions,
+    which compile `kernel`'s in, kept running the old kernel after kernel.py changed (a
+    review's reproduction: an edited `level_residuals` called directly gave the new result,
+    through `active_set.cascade` the old one). The stamp here covers every kernel module,
+    and numba recompiles a function whose stored stamp differs."""
+    if not _jit.ENABLED:
+        pytest.skip("numba is not available")
+    from rcmctl.control.solvers import active_set
+
+    for rel in _jit.KERNEL_SOURCES:
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_bytes((_jit._PACKAGE / rel).read_bytes())
+    monkeypatch.setattr(_jit, "_PACKAGE", tmp_path)
+    locator = active_set.cascade._cache._impl.locator
+    own, before = locator.get_source_stamp()
+    with open(tmp_path / "control" / "kernel.py", "a") as f:
+        f.write("# changed\n")
+    own_after, after = locator.get_source_stamp()
+    assert own_after == own and after != before
+    assert type(locator).__name__ == "_KernelCacheLocator"
+
+
+def test_other_numba_functions_keep_numba_s_own_cache_locators():
+    if not _jit.ENABLED:
+        pytest.skip("numba is not available")
+    import numba
+
+    def plain(x):
+        return x + 1.0
+
+    d = numba.njit(cache=True)(plain)  # not compiled: only its cache's locator is read
+    assert type(d._cache._impl.locator).__name__ != "_KernelCacheLocator"
 
 
 def test_two_processes_compiling_at_once_both_succeed(tmp_path):

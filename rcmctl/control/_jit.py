@@ -7,21 +7,34 @@ lockstep against the compiled path in tests/test_kernel.py).
 
 Compiled code is cached per user, not in site-packages: in $NUMBA_CACHE_DIR when the
 user set it, else in `cache_dir()` ($XDG_CACHE_HOME/rcmctl/numba, default
-~/.cache/rcmctl/numba). numba keys each cached function on its source file (path,
-modification time and size), its argument types, the CPU and numba's version; the robot
-is data passed as arrays, so nothing is compiled per URDF. numba writes a cache file
-under a temporary name and renames it into place (`numba.core.caching._CacheFile`), so
-two processes compiling at once both succeed (tests/test_kernel.py runs two).
+~/.cache/rcmctl/numba), through a cache locator of its own (`_KernelCacheLocator`) that
+numba consults for the functions compiled by `njit` only: the host process's numba
+settings and its other cached functions are left alone. numba keys each cached function
+on its argument types, the CPU, numba's version and a source stamp; numba's own stamp
+is the content of the function's file only, so a function that calls kernel functions
+from another module (`solvers.active_set` calls `kernel`'s, and numba compiles them in)
+would keep running the old callee after an upgrade or an edit of that module. The stamp
+here is the hash of the function's file and of every kernel module (`KERNEL_SOURCES`):
+any change to any of them recompiles everything. The robot is data passed as arrays, so
+nothing is compiled per URDF. numba writes a cache file under a temporary name and
+renames it into place (`numba.core.caching._CacheFile`), so two processes compiling at
+once both succeed (tests/test_kernel.py runs two).
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
 F = TypeVar("F", bound=Callable[..., Any])
+
+KERNEL_SOURCES = ("control/_jit.py", "control/kernel.py", "control/solvers/active_set.py")
+"""The package's modules (relative to rcmctl/) that hold `njit` functions: every cached
+function's source stamp covers all of them (tests/test_kernel.py checks the list)."""
+_PACKAGE = Path(__file__).resolve().parent.parent
 
 
 def cache_dir() -> Path:
@@ -33,18 +46,59 @@ def cache_dir() -> Path:
     return Path(base) / "rcmctl" / "numba"
 
 
+def kernel_stamp() -> str:
+    """sha256 of the kernel modules' contents (`KERNEL_SOURCES`), part of every cached
+    function's source stamp (hashed again only when a file's modification time or size
+    changed, as numba does for its own stamp)."""
+    files = [_PACKAGE / rel for rel in KERNEL_SOURCES]
+    key = tuple((str(f), f.stat().st_mtime_ns, f.stat().st_size) for f in files)
+    if key not in _STAMPS:
+        h = hashlib.sha256()
+        for rel, f in zip(KERNEL_SOURCES, files, strict=True):
+            h.update(rel.encode())
+            h.update(f.read_bytes())
+        _STAMPS[key] = h.hexdigest()
+    return _STAMPS[key]
+
+
+_STAMPS: dict[tuple, str] = {}
+
+
+_OURS: set[Any] = set()  # the Python functions `njit` compiled (the locator's to cache)
+
+
 def _load() -> Any:
     if os.environ.get("RCMCTL_NO_JIT", "0") not in ("", "0"):
         return None
-    os.environ.setdefault("NUMBA_CACHE_DIR", str(cache_dir()))
     try:
         import numba
+        from numba.core import caching
     except ImportError:
         return None
-    # numba read NUMBA_CACHE_DIR when it was first imported; a process that imported it
-    # before rcmctl gets the same directory through its config (read when a cached
-    # function is decorated, below)
-    numba.config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
+
+    class _KernelCacheLocator(caching.UserProvidedCacheLocator):
+        """numba's locator for a user-provided directory, for `njit`'s functions only,
+        in `cache_dir()` and with the kernel modules' hash in the source stamp."""
+
+        def __init__(self, py_func: Any, py_file: str):
+            self._py_file = py_file
+            self._lineno = py_func.__code__.co_firstlineno
+            sub = self.get_suitable_cache_subpath(py_file)
+            self._cache_path = str(cache_dir() / sub)
+
+        def get_source_stamp(self) -> Any:
+            return (super().get_source_stamp(), kernel_stamp())
+
+        @classmethod
+        def from_function(cls, py_func: Any, py_file: str) -> Any:
+            if py_func not in _OURS:
+                return None  # another library's function: numba's own locators
+            return super(caching.UserProvidedCacheLocator, cls).from_function(py_func, py_file)
+
+    impl = caching.CacheImpl
+    impl._locator_classes = [_KernelCacheLocator] + [
+        c for c in impl._locator_classes if c.__name__ != "_KernelCacheLocator"
+    ]
     return numba
 
 
@@ -61,6 +115,7 @@ def njit(fn: F) -> F:
     """numba.njit(cache=True, error_model="numpy") of `fn`, or `fn` itself without numba."""
     if _numba is None:
         return fn
+    _OURS.add(fn)
     dispatcher = _numba.njit(cache=True, error_model="numpy")(fn)
     _DISPATCHERS.append(dispatcher)
     return dispatcher  # type: ignore[no-any-return]
