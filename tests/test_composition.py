@@ -263,7 +263,9 @@ def test_user_view_task_and_velocity_limit_in_hold_hqp_and_pinv(panda):
         assert max(w_max) <= 0.2 + 1e-6, hierarchy  # the user limit held at every tick
         assert max(w_max) > 0.19  # and it did bind
         offset = np.linalg.norm(view.error(ControlState(kin, q, lam)))
-        assert offset < 3e-3, hierarchy  # from 0.36 (17 deg) to about a pixel
+        # from 0.36 (17 deg) to about a pixel; the held axis in the same level is deadbeat
+        # (K = 1 / dt), so the weighted compromise leaves 3.1e-3 (2.0e-3 with K = 5 /s)
+        assert offset < 4e-3, hierarchy
         assert rcm < 1e-5, hierarchy  # deadbeat RCM (with k_rcm = 100/s: 65 um)
 
 

@@ -667,3 +667,53 @@ def test_a_huge_pixel_aligns_to_its_direction(panda, far, reference):
 def test_from_perception_names_a_number_too_large_for_a_float(line, field):
     with pytest.raises(InvalidValue, match=rf"'{field}'"):
         Target.from_perception(line)
+
+
+def test_the_limit_and_extra_task_lists_cannot_be_reassigned(panda):
+    # a reassigned `limits` was silently ignored (the stacked rows are laid out for the
+    # constructor's limits): it is an error now
+    ctrl = _make(panda)
+    n = len(ctrl.limits)
+    with pytest.raises(AttributeError):
+        ctrl.limits = ctrl.limits + ctrl.limits[:1]
+    with pytest.raises(AttributeError):
+        ctrl.extra_tasks = ()
+    with pytest.raises(AttributeError):
+        ctrl._limit_set.limits = ()
+    assert len(ctrl.limits) == n and isinstance(ctrl.limits, tuple)
+
+
+class _CapView(Limit):
+    """v_0 <= cap, returned as read-only views of buffers the limit refills each tick."""
+
+    kind = LimitKind.VELOCITY
+    name = "cap_view"
+
+    def __init__(self, caps):
+        self._G, self._h = np.zeros((1, N)), np.zeros(1)
+        self._G[0, 0] = 1.0
+        G, h = self._G.view(), self._h.view()
+        G.flags.writeable = h.flags.writeable = False
+        self.out, self.caps, self.k = LimitRows(G, h, ("cap_view",)), caps, 0
+
+    def rows(self, state):
+        self._h[0] = self.caps[min(self.k, len(self.caps) - 1)]
+        self.k += 1
+        return self.out
+
+
+def test_a_user_limit_refilling_read_only_views_is_read_every_tick(panda):
+    # the same read-only LimitRows object each tick used to be taken as constant: the cap
+    # dropping to 0 at tick 5 was never seen, and qdot[0] kept rising (reported as nothing)
+    _, _, q0, lam0 = panda
+    lim = _CapView([1.0] * 5 + [0.0])
+    ctrl = _make(panda, extra_limits=[lim])
+    target = q0.copy()
+    target[0] += 0.5
+    ctrl.initialize(target)
+    q, lam = q0.copy(), lam0
+    for i in range(12):
+        cmd = ctrl.step(q, lam)
+        if i >= 5:
+            assert cmd.qdot[0] <= 1e-9  # hqp holds the refilled cap
+        q, lam = cmd.q_next, cmd.lam_next

@@ -3,16 +3,20 @@
 The RCM task corrects K_rcm dt = `rcm_gain_per_tick` (default 1: the whole error, to first
 order) of its error per tick; what remains after a tick is the second-order (curvature)
 term of the shaft's motion, O(dt^2). Every first-order task gain must have K dt <= 1: a dt
-beyond 1 / K is rejected, naming the gain.
+beyond 1 / K is rejected, naming the gain, and so is a dt beyond `MAX_DT` (50 Hz). The
+orientation task is deadbeat by default too: the commanded orientation is the reference's.
 """
 
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from rcmctl import ControllerConfig, LaparoscopeController, Problem, Target
+from rcmctl.control.controller import MAX_DT
 from rcmctl.errors import InvalidValue
+from rcmctl.kinematics.rotation import rotation_angle
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +97,12 @@ def test_deadbeat_corrects_an_rcm_offset_in_one_tick(panda):
     [
         (ControllerConfig(k_orientation=100.0), 0.02, "k_orientation = 100", "0.01"),
         (ControllerConfig(k_posture=60.0), 0.02, "k_posture = 60", "0.0166667"),
-        (ControllerConfig(), 0.25, "k_orientation = 5", "0.2"),
+        (
+            ControllerConfig(k_orientation=5.0, k_insertion=100.0),
+            0.015,
+            "k_insertion = 100",
+            "0.01",
+        ),
         (ControllerConfig(k_insertion=1000.0), 0.0011, "k_insertion = 1000", "0.001"),
     ],
 )
@@ -105,10 +114,47 @@ def test_a_dt_beyond_one_over_a_gain_is_rejected_naming_it(panda, config, dt, na
 
 def test_the_largest_accepted_dt_is_one_over_the_largest_gain(panda):
     problem, kin = panda
-    cfg = ControllerConfig(k_orientation=50.0)
-    LaparoscopeController.from_problem(problem, dt=0.02, config=cfg, kinematics=kin)  # K dt = 1
+    cfg = ControllerConfig(k_orientation=100.0)
+    LaparoscopeController.from_problem(problem, dt=0.01, config=cfg, kinematics=kin)  # K dt = 1
     with pytest.raises(InvalidValue, match="k_orientation"):
-        LaparoscopeController.from_problem(problem, dt=0.0201, config=cfg, kinematics=kin)
+        LaparoscopeController.from_problem(problem, dt=0.0101, config=cfg, kinematics=kin)
+
+
+@pytest.mark.parametrize("dt", [MAX_DT * 1.001, 0.05, 0.25])
+def test_a_dt_beyond_the_longest_period_is_rejected(panda, dt):
+    # what a tick leaves of the RCM error grows as dt^2: 0.4-1.3 mm at 0.05 s, stops at 0.1
+    problem, kin = panda
+    with pytest.raises(InvalidValue, match=rf"dt = {dt:g} s is above the longest control period"):
+        LaparoscopeController.from_problem(problem, dt=dt, kinematics=kin)
+    LaparoscopeController.from_problem(problem, dt=MAX_DT, kinematics=kin)
+
+
+def test_the_deadbeat_orientation_commands_the_shaped_reference(panda):
+    # k_orientation None (default): K = 1 / dt, so the commanded camera orientation is the
+    # reference one tick on, exp(omega_ff dt) R_ref, to first order; a first-order K = 5 /s
+    # integrates the reference's rate from the measured orientation instead and trails it
+    problem, kin = panda
+    worst = {}
+    for k in (None, 5.0):
+        ctrl = LaparoscopeController.from_problem(
+            problem, hierarchy="pinv", config=ControllerConfig(k_orientation=k), kinematics=kin
+        )
+        assert ctrl._orient.gain == pytest.approx(1e3 if k is None else 5.0)
+        q = problem.q0_configuration(kin.robot)
+        lam = kin.lambda_at(q, problem.p_trocar).lam
+        ctrl.track(Target(pixel=(400.0, 300.0), stamp=0.0), q, lam)
+        errs = []
+        for _ in range(300):
+            q_meas = q + 1e-5 * np.sin(np.arange(q.size) + len(errs))  # a servo's small lag
+            cmd = ctrl.step(q_meas, lam)
+            R_cmd = kin.state(cmd.q_next).R_cam_world
+            refs = ctrl.references
+            R_next = pin.exp3(refs.omega_ff * ctrl.dt) @ refs.R_ref
+            errs.append(rotation_angle(R_cmd, R_next))
+            q, lam = cmd.q_next, cmd.lam_next
+        worst[k] = max(errs)
+    assert worst[None] < 1e-6  # second order: a tick's rotation squared
+    assert worst[5.0] > 10 * worst[None]
 
 
 @pytest.mark.parametrize("gain", [0.0, -0.5, 1.5, float("nan")])

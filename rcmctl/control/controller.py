@@ -97,6 +97,12 @@ __all__ = [
 Vec = NDArray[np.float64]
 
 
+MAX_DT = 0.02
+"""[s] the longest control period `LaparoscopeController` accepts (50 Hz): the kinematic
+closed loop holds the RCM within 0.1 mm at it (tests/test_rcm_gain.py); one tick's
+second-order term grows as dt^2."""
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     """Every hyperparameter of the controller, with its default and where it comes from."""
@@ -110,10 +116,21 @@ class ControllerConfig:
     # weight of the RCM rows in its level: if the limits make [RCM, orientation] infeasible,
     # the least-squares trade-off costs the RCM 1e4 times more than the orientation
     rcm_weight: float = 100.0
-    k_orientation: float = 5.0
+    # orientation (and the optical-axis task): None = deadbeat, K = 1 / dt (per-tick gain
+    # 1, like the RCM's): the commanded camera orientation is the shaped reference R_ref,
+    # as PlaCo's position-level task gives it; a number is a first-order K [1/s] (the
+    # former default, 5 /s: the command then integrates the reference's rate from the
+    # measured, lagging orientation, and the MuJoCo compare's RCM error was higher than
+    # PlaCo's in 18 of 25 runs; docs/benchmarks.md, "Compare")
+    k_orientation: float | None = None
     k_insertion: float = 5.0
     k_posture: float = 2.0  # toward q* (initialize) and the posture reference (track)
-    max_angular_speed: float = 0.5  # [rad/s] reference and task saturation
+    # [rad/s] the reference's angular speed (Ruckig) and the orientation task's saturation:
+    # sat(K e + omega_ff) at max_angular_speed for a first-order k_orientation, at twice it
+    # for the deadbeat one, whose velocity is the reference's rate plus this tick's
+    # residual error / dt (a cap at the reference's own limit stops the task from following
+    # its reference: 0.11 mm RCM transients in the compare)
+    max_angular_speed: float = 0.5
     orientation_axis_only: bool = False  # track: 2-row optical-axis task (roll left free)
     track_posture: bool = True  # track: a third level pulling toward the posture reference
     # pinv: singular-value-dependent damping (Maciejewski & Klein)
@@ -331,6 +348,11 @@ def _check_config(cfg: ControllerConfig) -> None:
                 raise InvalidValue(f"{name} must be finite, got {value!r}")
         elif isinstance(default, str) and not isinstance(value, str):
             raise InvalidValue(f"{name} must be a str, got {value!r}")
+        elif default is None and value is not None:  # None (a documented default) or a number
+            if not _is_real(value):
+                raise InvalidValue(f"{name} must be None or a number, got {value!r}")
+            if not math.isfinite(value):
+                raise InvalidValue(f"{name} must be None or finite, got {value!r}")
     if not cfg.joint_margin >= 0:  # a negative margin moves the bounds past the URDF's
         raise InvalidValue(
             f"ControllerConfig.joint_margin must be >= 0 [rad] (kept inside the URDF "
@@ -420,6 +442,13 @@ class LaparoscopeController:
         if not _is_real(dt) and not (isinstance(dt, np.ndarray) and dt.dtype.kind in "fiu"):
             raise InvalidValue(f"dt [s] must be a number, got {dt!r}")  # float() parses "1e-3"
         self.dt = _validate.positive("dt [s]", dt)
+        if self.dt > MAX_DT:
+            raise InvalidValue(
+                f"dt = {self.dt:g} s is above the longest control period, {MAX_DT:g} s "
+                f"({1 / MAX_DT:g} Hz): what one tick leaves of the RCM error grows as dt^2 "
+                "(about 0.06 mm at 0.02 s, 0.4-1.3 mm at 0.05 s, past the 2 mm stop at 0.1 s, "
+                "tracking moving targets); run the controller at 50 Hz or faster"
+            )
         self.config = config if config is not None else ControllerConfig()
         if not isinstance(self.config, ControllerConfig):
             raise InvalidValue(f"config must be a ControllerConfig, got {type(config).__name__}")
@@ -476,28 +505,30 @@ class LaparoscopeController:
         limits.extend(_extras("extra_limits", extra_limits, "Limit objects"))
         # validates every limit's kind; the extra limits' rows are checked every tick
         self._limit_set = LimitSet(limits, user_from=n_builtin)
-        # immutable: a limit appended later could not join the stacked rows
-        self.limits: tuple[Limit, ...] = self._limit_set.limits
-        self.extra_tasks: tuple[ExtraTask, ...] = tuple(
+        self._extra_tasks: tuple[ExtraTask, ...] = tuple(
             _extra_task(e)
             for e in _extras("extra_tasks", extra_tasks, "(task, level[, modes]) entries")
         )
+        deadbeat = cfg.k_orientation is None
+        k_orientation = 1.0 / self.dt if deadbeat else float(cfg.k_orientation)  # type: ignore[arg-type]
         check_gains(
             self.dt,
             [
-                ("ControllerConfig.k_orientation", cfg.k_orientation),
+                *((("ControllerConfig.k_orientation", k_orientation),) if not deadbeat else ()),
                 ("ControllerConfig.k_insertion", cfg.k_insertion),
                 ("ControllerConfig.k_posture", cfg.k_posture),
-                *((f"extra task {e.task.name!r} gain", e.task.gain) for e in self.extra_tasks),
+                *((f"extra task {e.task.name!r} gain", e.task.gain) for e in self._extra_tasks),
             ],
         )
         # tasks (the tick reads its targets from the references; `apply_references` sets them
         # on these objects for a caller that evaluates them through the protocol)
         self._rcm = RcmTask(self.p_trocar, rcm_gain / self.dt, cfg.rcm_weight)
         self._orient = OrientationTask(
-            np.eye(3), cfg.k_orientation, max_speed=cfg.max_angular_speed
+            np.eye(3),
+            k_orientation,
+            max_speed=cfg.max_angular_speed * (2.0 if deadbeat else 1.0),
         )
-        self._axis = OrientationTask(np.eye(3), cfg.k_orientation, axis_only=True, max_speed=None)
+        self._axis = OrientationTask(np.eye(3), k_orientation, axis_only=True, max_speed=None)
         self._insert = InsertionTask(0.5, cfg.k_insertion)
         self._posture = PostureTask(robot.model, robot.neutral(), cfg.k_posture)
         self.reference_generator = ReferenceGenerator(
@@ -516,6 +547,18 @@ class LaparoscopeController:
         self.last_alignment: AlignmentResult | None = None
         self._init_kernel(limits[0], limits[1], limits[2])  # type: ignore[arg-type]
         self.reset()
+
+    @property
+    def limits(self) -> tuple[Limit, ...]:
+        """Every limit, built-in first, then `extra_limits`: fixed at construction (a tuple,
+        and read-only: a limit added later could not join the stacked rows, so the attempt
+        is an error rather than a limit silently ignored)."""
+        return self._limit_set.limits
+
+    @property
+    def extra_tasks(self) -> tuple[ExtraTask, ...]:
+        """The `extra_tasks` entries as constructed (read-only, like `limits`)."""
+        return self._extra_tasks
 
     def _init_kernel(
         self, joint: JointPositionLimit, velocity: VelocityLimit, insertion: InsertionLimit

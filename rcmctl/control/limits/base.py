@@ -193,10 +193,10 @@ class LimitSet:
     The tuple is immutable (`limits`): a limit cannot be appended and then silently left
     out. Every limit has a fixed row count, so G and h are laid out at the first call and
     `rows(state)` fills them in place (a limit whose row count changes raises
-    `InvalidShape`); a part's G is copied once while the limit returns the same read-only
-    array, every tick otherwise. The per-row kinds are built once; the label tuple is
-    rebuilt only when a limit's labels change (collision pairs). The returned arrays are
-    overwritten by the next call.
+    `InvalidShape`); a built-in limit's G is copied once while the limit returns the same
+    read-only array, every tick otherwise, and a user limit's G and h every tick. The
+    per-row kinds are built once; the label tuple is rebuilt only when a limit's labels
+    change (collision pairs). The returned arrays are overwritten by the next call.
 
     The limits from index `user_from` on (the controller's extra limits; by default all)
     are user code, checked at every call before anything is written: a malformed
@@ -205,7 +205,7 @@ class LimitSet:
     """
 
     def __init__(self, limits: Sequence[Limit], user_from: int = 0):
-        self.limits: tuple[Limit, ...] = tuple(limits)
+        self._limits: tuple[Limit, ...] = tuple(limits)
         self.user_from = int(user_from)
         self._kinds_of = tuple(check_limit(lim) for lim in self.limits)
         self._G = np.zeros((0, 0))
@@ -219,6 +219,11 @@ class LimitSet:
         self._last_parts: list[LimitRows | None] = []
         self._out: LimitRows | None = None  # the returned rows (its buffers are refilled)
         self._names = [getattr(lim, "name", type(lim).__name__) for lim in self.limits]
+
+    @property
+    def limits(self) -> tuple[Limit, ...]:
+        """The limits, in row order (fixed: the buffers are laid out for them)."""
+        return self._limits
 
     def __len__(self) -> int:
         return len(self.limits)
@@ -275,21 +280,26 @@ class LimitSet:
             self._layout(parts, n)
         changed = False
         last = self._last_parts
+        user_from = self.user_from
         for i, (p, sl) in enumerate(zip(parts, self._slices[skip:], strict=True), skip):
-            if p is last[i] and not (p.G.flags.writeable or p.h.flags.writeable):
+            # a user limit's rows are copied every call: its read-only arrays may be views of
+            # a buffer it refills (a read-only view of a writeable array)
+            user = i >= user_from
+            if not user and p is last[i] and not (p.G.flags.writeable or p.h.flags.writeable):
                 continue  # the same read-only rows as last time: the buffers hold them
             last[i] = p
             if p.h.shape != self._shapes[i]:  # a limit's row count is fixed
                 raise InvalidShape(f"{self._names[i]} rows h", self._shapes[i], p.h.shape)
-            if p.G is not self._part_G[i]:
-                # constant read-only rows (joint, velocity, insertion limits) are copied once;
-                # a writeable G is kept as None: copied again every tick
+            if user or p.G is not self._part_G[i]:
+                # the built-in limits' constant read-only rows (joint, velocity, insertion)
+                # are copied once; a writeable G or a user limit's is kept as None: copied
+                # again every tick
                 if p.G.shape != (sl.stop - sl.start, state.n):
                     raise InvalidShape(
                         f"{self._names[i]} rows G", (sl.stop - sl.start, state.n), p.G.shape
                     )
                 self._G[sl] = p.G
-                self._part_G[i] = None if p.G.flags.writeable else p.G
+                self._part_G[i] = None if (user or p.G.flags.writeable) else p.G
             self._h[sl] = p.h
             if p.labels is not self._part_labels[i] and p.labels != self._part_labels[i]:
                 if len(p.labels) != sl.stop - sl.start:
