@@ -64,7 +64,7 @@ def test_kinematic_loop_holds_the_rcm_at_every_accepted_dt(panda, hierarchy, dt)
     # the top level is met at every tick (hqp: its weighted residual is the regularisation's,
     # reg / c_1 ~ 1e-5 with the RCM rows weighted 100, i.e. ~1e-7 m/s on the RCM)
     assert np.all(res0 < 1e-4)
-    # one tick's curvature term: ~0.14 um at 1 ms, growing as dt^2 (2.2 um at 4 ms, 45 at 20)
+    # one tick's curvature term: ~0.12 um at 1 ms, growing as dt^2 (1.8 um at 4 ms, 45 at 20)
     bound = 1e-6 * (dt / 1e-3) ** 2
     assert rcm_in[1:].max() <= bound and rcm_cmd.max() <= bound
     if dt == 0.001:
