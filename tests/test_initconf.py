@@ -248,3 +248,48 @@ def test_the_steps_compose_to_the_solve() -> None:
     assert accept(prob, basis, best, failed) == (best, "best_seed")
     assert seed_grid(InitConfig(grid=1), basis)[0].tolist() == [0.0]
     assert seed_grid(cfg, basis[:, :1])[1].tolist() == [0.0]  # 1-D null space: beta = 0
+
+
+def _fake_problem(theta0, q0_score, q0_feasible=True):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(
+        config=SimpleNamespace(projection_tol=1e-10),
+        robot=SimpleNamespace(limit_violations=lambda q: [] if q0_feasible else ["j"]),
+        q0=np.zeros(2),
+        theta0=np.asarray(theta0, dtype=float),
+        metrics=lambda theta: SimpleNamespace(score=float(theta[0])),
+    ), SimpleNamespace(e_ini=0.0, score=q0_score)
+
+
+def test_seeds_tied_on_score_pick_the_one_nearest_theta0_whatever_their_order():
+    """Two seeds whose scores differ by rounding (a roll about the shaft that leaves the
+    score as it is): the one nearest theta0 wins in either order, so the last bit of the
+    machine's BLAS does not pick q* (panda's joint 7 came out 1.199 or -0.300 rad)."""
+    from rcmctl.initconf.solve import SeedSearch, select_best
+
+    prob, q0m = _fake_problem([0.0, 0.0], q0_score=-1.0)
+    near = (0.8320, np.array([0.1, 0.0]), 0.1, 0.0)
+    far = (0.8320 + 1e-13, np.array([1.5, 0.0]), 1.5, 0.0)  # ahead by rounding only
+    for order in ([near, far], [far, near]):
+        seeds = SeedSearch(np.zeros(2), np.zeros(1), [[0.0, 0.0]], order, 0)
+        assert select_best(prob, seeds, q0m).alpha == 0.1
+    better = (0.8320 + 1e-6, np.array([1.5, 0.0]), 1.5, 0.0)  # ahead for real
+    seeds = SeedSearch(np.zeros(2), np.zeros(1), [[0.0, 0.0]], [near, better], 0)
+    assert select_best(prob, seeds, q0m).alpha == 1.5
+
+
+def test_q0_wins_only_when_it_scores_above_every_seed_beyond_the_tie():
+    from rcmctl.initconf.solve import SeedSearch, select_best
+
+    seed = (0.5, np.array([0.3, 0.0]), 0.3, 0.0)
+    seeds = SeedSearch(np.zeros(1), np.zeros(1), [[0.5]], [seed], 0)
+    tie = _fake_problem([0.0, 0.0], q0_score=0.5 + 1e-13)
+    assert select_best(tie[0], seeds, tie[1]).alpha == 0.3  # a tie keeps the seed
+    ahead = _fake_problem([0.0, 0.0], q0_score=0.6)
+    assert select_best(ahead[0], seeds, ahead[1]).angles == (0.0, 0.0)  # q0 itself
+    empty = SeedSearch(np.zeros(1), np.zeros(1), [[None]], [], 1)
+    assert select_best(ahead[0], empty, ahead[1]).angles == (0.0, 0.0)
+    with pytest.raises(InfeasibleProblem):
+        infeasible = _fake_problem([0.0, 0.0], q0_score=0.6, q0_feasible=False)
+        select_best(infeasible[0], empty, infeasible[1])

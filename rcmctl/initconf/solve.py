@@ -74,22 +74,37 @@ def project_seeds(prob: InitConfProblem, basis: Vec, alphas: Vec, betas: Vec) ->
     return SeedSearch(alphas, betas, grid_score, feasible, failed)
 
 
+SCORE_TIE_RTOL = 1e-9
+"""Seeds whose scores are within this (relative) of the best tie: rotations that leave the
+score unchanged (e.g. a roll joint about the shaft whose margin does not set the minimum)
+give equal scores up to rounding, and the last bit of the BLAS in use would pick one."""
+
+
 def select_best(prob: InitConfProblem, seeds: SeedSearch, q0_metrics: Metrics) -> Candidate:
-    """The highest-scoring projected seed; q0 competes (last, so a tie keeps the seed) when
-    it meets e_ini = 0 and the joint limits. Raises `InfeasibleProblem` if nothing does."""
+    """The highest-scoring projected seed; among seeds tied with it (`SCORE_TIE_RTOL`) the
+    one nearest theta0, so that the choice does not depend on the machine's rounding. q0
+    competes when it meets e_ini = 0 and the joint limits, and wins only when it scores
+    above every seed beyond the tie. Raises `InfeasibleProblem` if nothing is feasible."""
     cfg = prob.config
     feasible = list(seeds.feasible)
     q0_feasible = q0_metrics.e_ini < cfg.projection_tol and not prob.robot.limit_violations(prob.q0)
-    if q0_feasible:
-        feasible.append((q0_metrics.score, prob.theta0.copy(), 0.0, 0.0))
-    if not feasible:
+    if not feasible and not q0_feasible:
         raise InfeasibleProblem(
             f"none of the {seeds.total} seeds could be projected onto the scope pose "
             f"within the joint limits (||e_ini|| < {cfg.projection_tol:g}), and q0 is not "
             "feasible either: the scope pose at q0 is not reachable within the limits"
         )
-    _, theta, alpha, beta = max(feasible, key=lambda c: c[0])
-    return Candidate(tuple(theta.tolist()), prob.metrics(theta), alpha, beta)
+    if feasible:
+        top = max(c[0] for c in feasible)
+        tol = SCORE_TIE_RTOL * max(1.0, abs(top))
+        if not (q0_feasible and q0_metrics.score > top + tol):
+            tied = [c for c in feasible if c[0] >= top - tol]
+            _, theta, alpha, beta = min(
+                tied, key=lambda c: float(np.linalg.norm(c[1] - prob.theta0))
+            )
+            return Candidate(tuple(theta.tolist()), prob.metrics(theta), alpha, beta)
+    theta = prob.theta0.copy()
+    return Candidate(tuple(theta.tolist()), prob.metrics(theta), 0.0, 0.0)
 
 
 def accept(
