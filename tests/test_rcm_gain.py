@@ -122,7 +122,7 @@ def test_the_largest_accepted_dt_is_one_over_the_largest_gain(panda):
 
 @pytest.mark.parametrize("dt", [MAX_DT * 1.001, 0.05, 0.25])
 def test_a_dt_beyond_the_longest_period_is_rejected(panda, dt):
-    # what a tick leaves of the RCM error grows as dt^2: 0.4-1.3 mm at 0.05 s, stops at 0.1
+    # what a tick leaves of the RCM error grows as dt^2: 0.36-1.5 mm at 0.05 s, stops at 0.1
     problem, kin = panda
     with pytest.raises(InvalidValue, match=rf"dt = {dt:g} s is above the longest control period"):
         LaparoscopeController.from_problem(problem, dt=dt, kinematics=kin)
@@ -171,3 +171,25 @@ def test_a_dt_that_is_no_period_is_rejected(panda, dt):
     problem, kin = panda
     with pytest.raises((InvalidValue, ValueError), match="dt"):
         LaparoscopeController.from_problem(problem, dt=dt, kinematics=kin)
+
+
+@pytest.mark.parametrize("k", [0.0, -5.0])
+def test_a_non_positive_orientation_gain_is_rejected_naming_the_field(panda, k):
+    problem, kin = panda
+    with pytest.raises(InvalidValue, match=r"ControllerConfig.k_orientation must be > 0"):
+        LaparoscopeController.from_problem(
+            problem, config=ControllerConfig(k_orientation=k), kinematics=kin
+        )
+
+
+def test_the_deadbeat_gain_given_as_a_number_saturates_as_none_does(panda):
+    # K = 1 / dt is the deadbeat gain whichever way it is given: its task saturation is
+    # twice max_angular_speed (at 1x it engaged in normal tracking)
+    problem, kin = panda
+    caps = []
+    for k in (None, 1e3, 500.0):
+        ctrl = LaparoscopeController.from_problem(
+            problem, config=ControllerConfig(k_orientation=k), kinematics=kin
+        )
+        caps.append(ctrl._orient.max_speed)
+    assert caps == [1.0, 1.0, 0.5]

@@ -99,8 +99,9 @@ Vec = NDArray[np.float64]
 
 MAX_DT = 0.02
 """[s] the longest control period `LaparoscopeController` accepts (50 Hz): the kinematic
-closed loop holds the RCM within 0.1 mm at it (tests/test_rcm_gain.py); one tick's
-second-order term grows as dt^2."""
+closed loop tracking moving targets holds the RCM within 0.31 mm at it (3 s, six seeds;
+0.05 mm in tests/test_rcm_gain.py's 1.5 s run); one tick's second-order term grows as
+dt^2."""
 
 
 @dataclass(frozen=True)
@@ -127,9 +128,10 @@ class ControllerConfig:
     k_posture: float = 2.0  # toward q* (initialize) and the posture reference (track)
     # [rad/s] the reference's angular speed (Ruckig) and the orientation task's saturation:
     # sat(K e + omega_ff) at max_angular_speed for a first-order k_orientation, at twice it
-    # for the deadbeat one, whose velocity is the reference's rate plus this tick's
-    # residual error / dt (a cap at the reference's own limit stops the task from following
-    # its reference: 0.11 mm RCM transients in the compare)
+    # for the deadbeat one (None, or K = 1 / dt given as a number), whose velocity is the
+    # reference's rate plus this tick's residual error / dt (a cap at the reference's own
+    # limit stops the task from following its reference: 0.11 mm RCM transients in the
+    # compare)
     max_angular_speed: float = 0.5
     orientation_axis_only: bool = False  # track: 2-row optical-axis task (roll left free)
     track_posture: bool = True  # track: a third level pulling toward the posture reference
@@ -446,8 +448,8 @@ class LaparoscopeController:
             raise InvalidValue(
                 f"dt = {self.dt:g} s is above the longest control period, {MAX_DT:g} s "
                 f"({1 / MAX_DT:g} Hz): what one tick leaves of the RCM error grows as dt^2 "
-                "(about 0.06 mm at 0.02 s, 0.4-1.3 mm at 0.05 s, past the 2 mm stop at 0.1 s, "
-                "tracking moving targets); run the controller at 50 Hz or faster"
+                "(tracking moving targets, up to 0.3 mm at 0.02 s, 0.4-1.5 mm at 0.05 s, past "
+                "the 2 mm stop at 0.1 s); run the controller at 50 Hz or faster"
             )
         self.config = config if config is not None else ControllerConfig()
         if not isinstance(self.config, ControllerConfig):
@@ -509,12 +511,22 @@ class LaparoscopeController:
             _extra_task(e)
             for e in _extras("extra_tasks", extra_tasks, "(task, level[, modes]) entries")
         )
-        deadbeat = cfg.k_orientation is None
-        k_orientation = 1.0 / self.dt if deadbeat else float(cfg.k_orientation)  # type: ignore[arg-type]
+        k_orientation = 1.0 / self.dt if cfg.k_orientation is None else float(cfg.k_orientation)
+        if not k_orientation > 0:
+            raise InvalidValue(
+                f"ControllerConfig.k_orientation must be > 0 [1/s], or None for the deadbeat "
+                f"gain 1 / dt, got {cfg.k_orientation!r}"
+            )
+        # deadbeat: None, or a number that is 1 / dt (a larger one is refused just below)
+        deadbeat = cfg.k_orientation is None or k_orientation * self.dt >= 1.0 - 1e-9
         check_gains(
             self.dt,
             [
-                *((("ControllerConfig.k_orientation", k_orientation),) if not deadbeat else ()),
+                *(
+                    ()
+                    if cfg.k_orientation is None
+                    else (("ControllerConfig.k_orientation", k_orientation),)
+                ),
                 ("ControllerConfig.k_insertion", cfg.k_insertion),
                 ("ControllerConfig.k_posture", cfg.k_posture),
                 *((f"extra task {e.task.name!r} gain", e.task.gain) for e in self._extra_tasks),
@@ -1025,7 +1037,7 @@ class LaparoscopeController:
             live = False  # collision rows of this tick in the buffers
             if code == kernel.A_NEAR:  # admitted; the broad phase does not decide alone
                 if n:
-                    if f.limit_mode == "all":  # rows scaled to by their h's sign: checked
+                    if f.limit_mode == "all":  # such ticks take the checked path (the same rows)
                         gen.undo_advance()
                         return None
                     G, h = f.coll_rows
@@ -1292,7 +1304,7 @@ class _FastTick:
         damping = threshold = 0.0
         if not isinstance(sv, PinvSolver):  # hqp: the rows only
             scale = np.zeros(0, dtype=np.int64)
-        elif sv.limit_mode == "all":  # every row has h >= 0 on a fast tick (idle collision)
+        elif sv.limit_mode == "all":  # every row (`PinvSolver.scale_rows`)
             scale = np.arange(mG, dtype=np.int64)
         else:
             scale = np.asarray(sv.scale_rows(ls._out), dtype=np.int64)  # by kind: fixed
