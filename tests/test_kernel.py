@@ -520,6 +520,34 @@ def test_cache_directory_is_per_user(tmp_path):
     assert numba_dir == "''" and env_set == "False"
 
 
+def test_an_unwritable_cache_directory_falls_back_to_a_per_user_temporary_one(tmp_path):
+    """A read-only home: numba's own locators would then cache in the package's
+    __pycache__, stamped with each function's file only (the stale-kernel bug, found by
+    review); rcmctl's kernels go to a per-user folder of the temporary directory, with
+    the kernel stamp. With numba's locators replaced (NUMBA_CACHE_LOCATOR_CLASSES) they
+    are not cached at all."""
+    if not _jit.ENABLED:
+        pytest.skip("numba is not available")
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env.update(XDG_CACHE_HOME="/dev/null/cache", TMPDIR=str(tmp_path), RCMCTL_NO_JIT="0")
+    code = (
+        "from rcmctl.control import kernel; c = kernel.fk._cache; "
+        "print(c._cache_path, type(c._impl.locator).__name__)"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+    )
+    path, locator = res.stdout.split()
+    assert Path(path).parent.parent == tmp_path and locator == "_KernelCacheLocator"
+    assert Path(path).parent.name.startswith("rcmctl-numba-")
+    env["NUMBA_CACHE_LOCATOR_CLASSES"] = "UserWideCacheLocator"
+    code = "from rcmctl.control import kernel; print(type(kernel.fk._cache).__name__)"
+    res = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+    )
+    assert res.stdout.strip() == "NullCache"
+
+
 def test_kernel_sources_lists_every_module_with_njit_functions():
     """Every cached function's stamp covers `_jit.KERNEL_SOURCES`: a module with njit
     functions missing from it could change without recompiling its callers."""

@@ -15,16 +15,21 @@ is the content of the function's file only, so a function that calls kernel func
 from another module (`solvers.active_set` calls `kernel`'s, and numba compiles them in)
 would keep running the old callee after an upgrade or an edit of that module. The stamp
 here is the hash of the function's file and of every kernel module (`KERNEL_SOURCES`):
-any change to any of them recompiles everything. The robot is data passed as arrays, so
-nothing is compiled per URDF. numba writes a cache file under a temporary name and
-renames it into place (`numba.core.caching._CacheFile`), so two processes compiling at
-once both succeed (tests/test_kernel.py runs two).
+any change to any of them recompiles everything. Where that directory cannot be
+written (a read-only home), a per-user folder in the system's temporary directory is
+used; where neither can, or `NUMBA_CACHE_LOCATOR_CLASSES` replaces numba's locators, the
+kernels are compiled in each process without a cache (never cached by numba's own
+locators, whose stamp is the function's file only). The robot is data passed as arrays,
+so nothing is compiled per URDF. numba writes a cache file under a temporary name and
+renames it into place (`numba.core.caching.IndexDataCacheFile`), so two processes
+compiling at once both succeed (tests/test_kernel.py runs two).
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
@@ -65,6 +70,26 @@ _STAMPS: dict[tuple, str] = {}
 
 
 _OURS: set[Any] = set()  # the Python functions `njit` compiled (the locator's to cache)
+_ROOT: list[Path | None] = []  # the cache root in use, once chosen (`_cache_root`)
+
+
+def _writable(path: Path) -> bool:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=path).close()
+    except OSError:
+        return False
+    return True
+
+
+def _cache_root() -> Path | None:
+    """`cache_dir()` if it can be written, else a per-user folder in the temporary
+    directory, else None (no cache); chosen once per process."""
+    if not _ROOT:
+        uid = os.getuid() if hasattr(os, "getuid") else os.getlogin()
+        fallback = Path(tempfile.gettempdir()) / f"rcmctl-numba-{uid}"
+        _ROOT.append(next((p for p in (cache_dir(), fallback) if _writable(p)), None))
+    return _ROOT[0]
 
 
 def _load() -> Any:
@@ -84,7 +109,7 @@ def _load() -> Any:
             self._py_file = py_file
             self._lineno = py_func.__code__.co_firstlineno
             sub = self.get_suitable_cache_subpath(py_file)
-            self._cache_path = str(cache_dir() / sub)
+            self._cache_path = str(_cache_root() / sub)  # type: ignore[operator]
 
         def get_source_stamp(self) -> Any:
             return (super().get_source_stamp(), kernel_stamp())
@@ -116,7 +141,9 @@ def njit(fn: F) -> F:
     if _numba is None:
         return fn
     _OURS.add(fn)
-    dispatcher = _numba.njit(cache=True, error_model="numpy")(fn)
+    # numba's own locators would cache it stamped with its file only: no cache instead
+    cache = _cache_root() is not None and not _numba.config.CACHE_LOCATOR_CLASSES
+    dispatcher = _numba.njit(cache=cache, error_model="numpy")(fn)
     _DISPATCHERS.append(dispatcher)
     return dispatcher  # type: ignore[no-any-return]
 
