@@ -361,20 +361,25 @@ def test_fast_tick_with_an_obstacle_just_outside_influence_equals_the_checked_pa
         assert x[1:] == y[1:]
 
 
-@pytest.mark.parametrize("hierarchy", ["pinv", "hqp"])
-def test_fast_tick_with_collision_rows_equals_the_checked_path(hierarchy, monkeypatch):
+@pytest.mark.parametrize(
+    ("hierarchy", "limit_mode"), [("pinv", "velocity"), ("pinv", "all"), ("hqp", None)]
+)
+def test_fast_tick_with_collision_rows_equals_the_checked_path(hierarchy, limit_mode, monkeypatch):
     """A box 3 mm beyond d_influence of the arm at the start, d_safe 45 mm (d_influence 50
     mm), with faults: the arm comes within influence and leaves it, and Coal's narrow
     phase runs on the common tick, its collision rows joining the solve there
     (`CollisionLimit.fill` into the limit set's buffers, back to padding when the pairs
     leave), with the checked path's commands bit for bit, active rows (collision pairs
-    among them), minimum distances and stops."""
+    among them), minimum distances and stops. pinv's limit_mode="all" (every row scaled
+    to, collision rows included) stays on the common tick too."""
     from rcmctl.control.controller import ControllerConfig
 
     cfg = ControllerConfig(velocity_scale=0.1)
     problem = _near_obstacle_problem(0.003, cfg)
     problem = dataclasses.replace(problem, limits={**problem.limits, "d_safe": 0.045})
     fast = LaparoscopeController.from_problem(problem, hierarchy=hierarchy, config=cfg)
+    if limit_mode is not None:
+        fast.solver.limit_mode = limit_mode
     rows_on_fast = 0
     fast_step = fast._fast_step
 
@@ -387,11 +392,16 @@ def test_fast_tick_with_collision_rows_equals_the_checked_path(hierarchy, monkey
     monkeypatch.setattr(fast, "_fast_step", counting)
     a = _closed_loop(fast, problem, 500)
     checked = LaparoscopeController.from_problem(problem, hierarchy=hierarchy, config=cfg)
+    if limit_mode is not None:
+        checked.solver.limit_mode = limit_mode
     monkeypatch.setattr(checked, "_make_fast", lambda: None)
     b = _closed_loop(checked, problem, 500)
     live = np.array([x[8] is not None for x in a])
     assert 100 < live.sum() < 450 and np.abs(np.diff(live.astype(int))).sum() >= 3  # in, out
-    assert sum(any(r.endswith("|shelf") for r in x[1]) for x in a) > 100  # active pair rows
+    if limit_mode == "all":  # scaled to: the pairs stay at d_safe (45 mm), never active
+        assert min(x[8] for x in a if x[8] is not None) >= 0.045
+    else:
+        assert sum(any(r.endswith("|shelf") for r in x[1]) for x in a) > 100  # active pair rows
     assert rows_on_fast > 300  # collision rows solved on the common tick
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x[0], y[0])

@@ -1037,9 +1037,6 @@ class LaparoscopeController:
             live = False  # collision rows of this tick in the buffers
             if code == kernel.A_NEAR:  # admitted; the broad phase does not decide alone
                 if n:
-                    if f.limit_mode == "all":  # such ticks take the checked path (the same rows)
-                        gen.undo_advance()
-                        return None
                     G, h = f.coll_rows
                     labels = coll.fill(f.kb, f.JT, n, G, h)  # Coal's narrow phase
                     live = labels is not coll._pad_labels
@@ -1304,10 +1301,8 @@ class _FastTick:
         damping = threshold = 0.0
         if not isinstance(sv, PinvSolver):  # hqp: the rows only
             scale = np.zeros(0, dtype=np.int64)
-        elif sv.limit_mode == "all":  # every row (`PinvSolver.scale_rows`)
-            scale = np.arange(mG, dtype=np.int64)
-        else:
-            scale = np.asarray(sv.scale_rows(ls._out), dtype=np.int64)  # by kind: fixed
+        else:  # by kind, or every row ("all"): fixed for the limit set's layout
+            scale = np.asarray(sv.scale_rows(ls._out), dtype=np.int64)
         self.limit_mode = None
         if isinstance(sv, PinvSolver):
             damping, threshold, self.limit_mode = sv.damping, sv.threshold, sv.limit_mode
